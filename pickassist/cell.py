@@ -12,13 +12,39 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["CELL_SERVICES", "CellOptions", "service_command", "REPO"]
+__all__ = ["CELL_SERVICES", "CELL_NICENESS", "CellOptions", "service_command", "service_niceness", "REPO"]
 
 REPO = Path(__file__).resolve().parent.parent
 
 CELL_SERVICES: tuple[str, ...] = ("world", "tracker", "obstacle", "grasp", "predictor", "executor",
                                   "recorder")
 """Start order: sensors before their consumers, the recorder last (it records everyone)."""
+
+CELL_NICENESS: dict[str, int] = {"world": 5, "obstacle": 10, "grasp": 10, "recorder": 5}
+"""Niceness (``nice(2)`` increment, 0..19) each service runs at under the local launcher;
+services not named run at the launcher's own priority (0).
+
+Why: on one small machine every service shares the cores, and the hand sample → plan/robot
+path (``tracker`` → ``predictor`` → ``executor``) is the latency-critical one (issue target:
+p99 ≤ 5 ms through the router).  The predictor is idle between samples and needs ~2-3 ms
+per sample; what delays it is waiting for a core held by a CPU-bound neighbour.  Linux's
+CFS scheduler gives a woken nice-0 task precedence over nice-5/10 ones and weights their
+shares 1024 : 335 : 110, so the latency path runs first while the others still get every
+idle cycle (a nice process is not slowed when the machine is not full).
+
+* ``world`` (5): stands in for physical reality and the camera drivers, which on a real
+  cell run on their own hardware; it is not part of the cell's computing budget.  Only
+  5: its frame rate is the cameras' rate, so it still gets a fair share.
+* ``obstacle``, ``grasp`` (10): slow perception (RGB-D point-cloud fits, ~30-40 % of a
+  core each while frames come); their results are latest-value streams used seconds
+  later, so a few ms more per frame costs nothing.
+* ``recorder`` (5): writes everything to the MCAP file; its subscriptions buffer, but it
+  must keep up with the camera frames on average or blocking publishers would wait for
+  it, hence only 5.
+* ``tracker``, ``predictor``, ``executor`` (0): the hand path and the robot controller.
+
+Lowering a priority needs no privileges.  ``compose.yaml`` runs each service in its own
+container, where the equivalent is the container's CPU shares, not this table."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +91,13 @@ def _scenario_prepare(scenario: str) -> str | None:
         return robot_prepare(json.loads(p.read_text()), str(p))
     except (OSError, ValueError, UserError, AttributeError):
         return None
+
+
+def service_niceness(name: str) -> int:
+    """Niceness of service ``name`` under the local launcher (:data:`CELL_NICENESS`, else 0)."""
+    if name not in CELL_SERVICES:
+        raise KeyError(f"unknown service {name!r}; the cell's services are {', '.join(CELL_SERVICES)}")
+    return CELL_NICENESS.get(name, 0)
 
 
 def service_command(name: str, opts: CellOptions, connect: str | None = None,

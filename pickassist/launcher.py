@@ -5,21 +5,28 @@ service is ``python -m services.<name>`` as a child, its output prefixed with it
 a service that dies is restarted with exponential backoff; Ctrl-C (SIGINT) or SIGTERM
 stops every child by its PID (SIGTERM, then SIGKILL after a grace period) and closes the
 router.  Liveliness tokens (``pickassist/alive/<service>``) tell which services are up.
+
+Each child runs at its service's niceness (:data:`pickassist.cell.CELL_NICENESS`: the
+world, the slow perception services and the recorder below the hand → plan path; the
+reasons are there).  The niceness is set by ``nice -n N`` exec'ing the service, so the
+interpreter and every thread it starts (Zenoh's, OpenBLAS's) run at it from the first
+instruction; a restarted child gets it again.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence, TextIO
+from typing import Callable, Mapping, Sequence, TextIO
 
 from pickassist.bus.session import free_port, open_router
-from pickassist.cell import REPO, CellOptions, service_command
+from pickassist.cell import CELL_NICENESS, CELL_SERVICES, REPO, CellOptions, service_command
 from pickassist.errors import UserError
 
 __all__ = ["Launcher", "Child"]
@@ -37,6 +44,22 @@ class Child:
     backoff_s: float = 0.5
     next_start_mono: float = 0.0
     exit_codes: list[int] = field(default_factory=list)
+    niceness: int = 0
+    """``nice(2)`` increment the service runs at (0: the launcher's own priority)."""
+
+
+def _check_niceness(table: Mapping[str, int]) -> dict[str, int]:
+    """Validate a service → niceness table (known services, integers 0..19)."""
+    out = {}
+    for name, value in table.items():
+        if name not in CELL_SERVICES:
+            raise UserError(f"niceness: unknown service {name!r}; the cell's services are "
+                            f"{', '.join(CELL_SERVICES)}")
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 19:
+            raise UserError(f"niceness of {name}: {value!r} is not an integer in 0..19 "
+                            "(only lowering a priority needs no privileges)")
+        out[name] = value
+    return out
 
 
 class Launcher:
@@ -51,15 +74,22 @@ class Launcher:
     restart :
         Restart a service that exits (backoff 0.5 s doubling to ``max_backoff_s``; a
         service that ran for ``stable_s`` starts again from 0.5 s).
+    niceness :
+        Service name → niceness increment (0..19) for its process; default
+        :data:`pickassist.cell.CELL_NICENESS`; ``{}`` runs every service at the
+        launcher's priority (the benchmark's "before").
     """
 
     def __init__(self, services: Sequence[str], opts: CellOptions = CellOptions(), port: int = 7447,
                  namespace: str | None = None, restart: bool = True, out: TextIO = sys.stdout,
-                 max_backoff_s: float = 10.0, stable_s: float = 30.0, grace_s: float = 5.0):
+                 max_backoff_s: float = 10.0, stable_s: float = 30.0, grace_s: float = 5.0,
+                 niceness: Mapping[str, int] | None = None):
+        nice = _check_niceness(CELL_NICENESS if niceness is None else niceness)
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace
-        self.children = [Child(n, service_command(n, opts, connect=self.endpoint, namespace=namespace))
+        self.children = [Child(n, service_command(n, opts, connect=self.endpoint, namespace=namespace),
+                               niceness=nice.get(n, 0))
                          for n in services]
         self.restart = restart
         self.out = out
@@ -95,10 +125,20 @@ class Launcher:
 
     def _spawn(self, child: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        child.proc = subprocess.Popen(child.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        cmd = child.cmd
+        if child.niceness:
+            # nice(1) execs the service (same PID, so stop() signals the service itself);
+            # unlike a preexec_fn it is safe with this process's threads.
+            nice = shutil.which("nice")
+            if nice is None:
+                raise UserError("`nice` (coreutils) is not on PATH: needed to run services at "
+                                "a lower priority; pass niceness={} to run them all at one")
+            cmd = [nice, "-n", str(child.niceness), *cmd]
+        child.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, text=True, bufsize=1, cwd=REPO, env=env)
         child.started_mono = time.monotonic()
-        self.say("launcher", f"started {child.name} (pid {child.proc.pid})")
+        niced = f", nice {child.niceness}" if child.niceness else ""
+        self.say("launcher", f"started {child.name} (pid {child.proc.pid}{niced})")
         t = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True,
                              name=f"out-{child.name}")
         t.start()

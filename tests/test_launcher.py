@@ -97,3 +97,55 @@ def test_up_refuses_bad_arguments(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["up", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
     assert "pickassist train" in capsys.readouterr().err
+
+
+def _thread_niceness(pid: int) -> set[int]:
+    """Niceness of every thread of ``pid`` (field 19 of /proc/<pid>/task/<tid>/stat)."""
+    out = set()
+    for stat in (f"/proc/{pid}/task/{tid}/stat" for tid in os.listdir(f"/proc/{pid}/task")):
+        try:
+            with open(stat) as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except FileNotFoundError:  # a thread that just ended
+            continue
+        out.add(int(fields[16]))  # fields after "comm)": state is field 3, nice field 19
+    return out
+
+
+def test_services_run_at_their_niceness_also_after_a_restart(model_path, tmp_path):
+    out = io.StringIO()
+    opts = CellOptions(model=model_path, runs_dir=str(tmp_path / "runs"))
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    launcher = Launcher(["predictor", "recorder"], opts, port=0, out=out, niceness={"recorder": 7})
+    launcher.start()
+    try:
+        ok, _, seen = launcher.wait_alive(timeout_s=15.0)
+        assert ok, (seen, out.getvalue()[-2000:])
+        predictor, recorder = launcher.children
+        # Alive means its Zenoh session (its threads) is up: every thread carries the niceness.
+        assert _thread_niceness(recorder.proc.pid) == {min(base + 7, 19)}
+        assert _thread_niceness(predictor.proc.pid) == {base}
+        first = recorder.proc.pid
+        os.kill(first, signal.SIGKILL)
+        assert wait_until(lambda: (launcher.poll() or True) and recorder.proc is not None
+                          and recorder.proc.pid != first, timeout_s=10.0)
+        assert launcher.wait_alive(timeout_s=15.0)[0]
+        assert _thread_niceness(recorder.proc.pid) == {min(base + 7, 19)}
+    finally:
+        launcher.stop()
+    assert "started recorder (pid" in out.getvalue() and ", nice 7)" in out.getvalue()
+
+
+def test_default_niceness_is_the_cells_table_and_bad_values_are_refused():
+    from pickassist.cell import CELL_NICENESS
+    from pickassist.errors import UserError
+
+    launcher = Launcher(list(CELL_SERVICES), CellOptions(model="m.msgpack"), port=0)
+    assert {c.name: c.niceness for c in launcher.children} == {n: CELL_NICENESS.get(n, 0) for n in CELL_SERVICES}
+    # The latency path runs at full priority, the world and the slow perception below it.
+    assert {c.name for c in launcher.children if c.niceness == 0} == {"tracker", "predictor", "executor"}
+    assert all(c.niceness == 0 for c in Launcher(["world", "grasp"], port=0, niceness={}).children)
+    with pytest.raises(UserError, match="unknown service 'warp'"):
+        Launcher(["world"], port=0, niceness={"warp": 3})
+    with pytest.raises(UserError, match="0..19"):
+        Launcher(["world"], port=0, niceness={"world": -5})
