@@ -23,6 +23,27 @@ A motion starts when the hand has moved ``start_distance`` from where it rested 
 observation then begins at the last resting sample, the shared start of Assumption 2)
 and ends when it rests again near the end of its phase (or rests for ``stop_rest_s``
 anywhere), or when samples stop coming.
+
+**Start gate.**  Recognition by likelihood (Qian et al., §4) compares the tasks with each
+other: the posterior ``p(task | obs)`` sums to one even when the observation fits no
+task at all, and then the least bad task wins with probability 1.  That is what decided
+OHTR_screwdriver and OCWC after a finished hand-over (cell runs, series final3, seeds 5
+and 9): the robot's gripper hid part of the resting glove, the tracked position moved
+4-5 cm, a "motion" started from the end of the reach, and 2 samples later one task had
+it.  Every demonstration of a task starts from that task's start (Assumption 2), so a
+motion is a candidate for task ``k`` only if its first point ``s`` is plausible under
+task ``k``'s primitive at phase 0:
+
+    d_k^2 = (s - mu_k(0))^T (Sigma_k(0) + r^2 I)^-1 (s - mu_k(0)) <= chi2_3(start_quantile)
+
+with ``mu_k(0), Sigma_k(0)`` the human marginal of the (E)IProMP prior at ``z = 0``
+(Maeda et al. 2017, §3) and ``r = start_tolerance`` the uncertainty of the resting point
+itself (tracker bias, the 3 cm start threshold).  Tasks that fail it get likelihood 0;
+a motion that no task's start admits (a resting hand's tracker drift, a second motion
+from where the first ended) is followed for its end but publishes nothing, so it can
+neither decide nor replace the decision of the motion before it.  In the 40 recorded
+runs every real motion started within 1.1 cm of its task's start and every spurious one
+23 cm or more from any task's start.
 """
 
 from __future__ import annotations
@@ -34,6 +55,7 @@ from typing import Mapping
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from pickassist.models import TaskModel
 from pickassist.phase.suii import SUIITracker
@@ -90,6 +112,12 @@ class PredictorConfig:
     """Samples kept per motion; a longer motion is cut (it cannot be a demonstrated one)."""
     min_confidence: float = 0.3
     """Hand samples with a lower confidence are ignored."""
+    start_tolerance: float = 0.02
+    """``r`` of the start gate (module docstring): standard deviation (m) of where a
+    resting hand is taken to start, added to the task's own start spread."""
+    start_quantile: float = 0.999
+    """The start gate admits a task when the start's squared Mahalanobis distance is
+    within this quantile of chi-square with 3 degrees of freedom (radius about 4 r)."""
     axis_tolerance: float = 0.01
     """Reversal (m) along a task's monotone SUII axis taken as tracker noise (the
     non-advancing samples are dropped, Algorithm 1 needs a monotone axis).  Without it a
@@ -135,6 +163,13 @@ class PredictorCore:
                 raise ValueError(f"priors must give every task {sorted(self.models)} a positive "
                                  f"probability, got {dict(priors)}")
         self.priors = dict(priors) if priors else None
+        # Human marginal of each task's prior at phase 0 (the start gate's mu_k(0), Sigma_k(0)).
+        self._starts = {}
+        for name, m in self.models.items():
+            pred = m.forecaster.model.predict(np.zeros(1))
+            cov = pred.human_cov[0] + config.start_tolerance ** 2 * np.eye(pred.human_cov.shape[1])
+            self._starts[name] = (pred.human_mean[0], np.linalg.inv(cov))
+        self._start_bound = float(chi2.ppf(config.start_quantile, df=len(next(iter(self._starts.values()))[0])))
         self.obstacle: dict | None = None
         self.obstacle_key: str | None = None
         self._reset_motion()
@@ -175,6 +210,7 @@ class PredictorCore:
         self._t: list[float] = []
         self._x: list[np.ndarray] = []
         self._trackers = {name: None for name in getattr(self, "models", {})}
+        self._candidates: tuple[str, ...] = ()
         self._decided: str | None = None
         self._leading: tuple[str | None, int] = (None, 0)  # task over the threshold, samples in a row
         self._rest_since: int | None = None
@@ -208,8 +244,20 @@ class PredictorCore:
         self.moving = True
         self._t0_ns = a_stamp
         self._t, self._x = [0.0], [a_pos]
-        self._trackers = {name: SUIITracker(self._suii(m)) for name, m in self.models.items()}
+        self._candidates = self.start_candidates(a_pos)
+        self._trackers = {name: SUIITracker(self._suii(self.models[name])) for name in self._candidates}
         return self._moving(stamp, p, key, msg, speed)
+
+    def start_candidates(self, start) -> tuple[str, ...]:
+        """Tasks whose demonstrated start admits a motion starting at ``start`` (the start
+        gate of the module docstring: ``d_k^2 <= chi2_3(start_quantile)``)."""
+        s = np.asarray(start, float)
+        out = []
+        for name, (mu, prec) in self._starts.items():
+            d = s - mu
+            if float(d @ prec @ d) <= self._start_bound:
+                out.append(name)
+        return tuple(out)
 
     def _moving(self, stamp, p, key, msg, speed=None):
         cfg = self.config
@@ -259,7 +307,12 @@ class PredictorCore:
         t = np.asarray(self._t)
         x = np.asarray(self._x)
         estimates, loglik = {}, {}
+        if not self._candidates:
+            return []  # no task starts here (start gate): nothing to recognise or predict
         for name, model in self.models.items():
+            if name not in self._candidates:
+                loglik[name] = -np.inf  # its demonstrations never start here
+                continue
             try:
                 est = model.forecaster.estimate_phase(t, x, tracker=self._trackers[name])
             except ValueError:

@@ -184,3 +184,53 @@ def test_resting_jitter_and_a_single_jump_do_not_change_the_decision(setup):
     outs = run(PredictorCore(models), drift)
     decided = {o["decided"] for out in outs for t, o in out if t == "task_intent"} - {None}
     assert decided == set()
+
+
+def test_a_motion_from_where_no_task_starts_decides_nothing(setup):
+    """Cell runs (series final3, OHTH_screwdriver seeds 5 and 9): after the reach, the robot's
+    gripper hid part of the resting glove and the tracked hand moved 4-5 cm over a few
+    samples; that "motion" started at the end of the reach, where no task starts, and
+    decided OHTR_screwdriver / OCWC.  The start gate leaves it without any output."""
+    models, held = setup
+    demo = held["handover_screwdriver"]
+    msgs, start, end = stream(demo, rest_s=1.5)
+    core = PredictorCore(models)
+    outs = run(core, msgs)
+    assert {o["decided"] for out in outs for t, o in out if t == "task_intent"} - {None} == {"OHTH_screwdriver"}
+    assert not core.moving
+    last = msgs[-1]
+    rest = np.asarray(last["position"], float)
+    # the recorded shift: 5 cm towards -x over 3 samples, held for 6, then back
+    shift = np.array([-0.054, -0.025, -0.001])
+    late = []
+    for k in range(30):
+        f = min(k, 3) / 3.0 if k < 10 else max(0.0, 1.0 - (k - 10) / 3.0)
+        late.append(dict(last, seq=last["seq"] + 1 + k, stamp_ns=last["stamp_ns"] + (k + 1) * 90_000_000,
+                         position=(rest + f * shift).tolist()))
+    late_outs = run(core, late)
+    assert core.start_candidates(rest) == ()
+    assert all(out == [] for out in late_outs)
+    # control: with the gate opened the same samples are a motion that some task wins
+    from pickassist.predictor_core import PredictorConfig
+    open_gate = PredictorCore(models, PredictorConfig(start_tolerance=10.0))
+    run(open_gate, msgs)
+    assert any(out for out in run(open_gate, late))
+
+
+def test_the_start_gate_admits_each_tasks_own_start_and_a_next_task(setup):
+    """Every held-out demonstration starts where its own task's start admits it; a second
+    task after the first (hand-over, then the person hands the screwdriver back) is
+    recognised as usual."""
+    models, held = setup
+    core = PredictorCore(models)
+    for label, demo in held.items():
+        assert CELL_NAME[label] in core.start_candidates(demo.human[0]), label
+    a, _, _ = stream(held["handover_screwdriver"], rest_s=0.5)
+    b, _, _ = stream(held["fetch_screwdriver"], rest_s=0.5)
+    shift = a[-1]["stamp_ns"] + 2_000_000_000 - b[0]["stamp_ns"]  # 2 s without samples in between
+    b = [dict(m, seq=len(a) + m["seq"], stamp_ns=m["stamp_ns"] + shift) for m in b]
+    outs = run(core, a + b)
+    decided = [o["decided"] for out in outs for t, o in out if t == "task_intent" and o["decided"]]
+    assert decided and decided[0] == "OHTH_screwdriver" and decided[-1] == "OHTR_screwdriver"
+    first_b = decided.index("OHTR_screwdriver")
+    assert set(decided[:first_b]) == {"OHTH_screwdriver"} and set(decided[first_b:]) == {"OHTR_screwdriver"}
