@@ -1,13 +1,35 @@
 """A hand sample to its plan/robot through the router, with the whole cell running.
 
-Brings the cell up (`pickassist scenario`, all services, embedded router) unless given a
-recording, then measures from the recording: for every plan/robot, the recorder's
-receive time of it minus the receive time of the hands/right sample it names in
-``inputs`` (both stamped by the same process, so the clocks agree).  That is the
-predictor's whole path: router → predictor (decode, core, encode) → router → recorder.
-Also reports how long the services took to come up.  Prints one JSON object.
+Issue target: p99 <= 5 ms from a ``hands/right`` sample to the ``plan/robot`` computed
+from it, with every service of the cell running (world renderer, tracker, obstacle,
+grasp, predictor, executor, recorder).
 
-    python benchmarks/bench_cell_latency.py [--recording RUN.mcap] [--task OHTH_screwdriver]
+Each run brings the whole cell up as ``pickassist scenario`` does (the launcher, its
+embedded router, one child process per service, a held-out person played by the world)
+and stops it shortly after the person's motion ends.  A probe in this process subscribes
+to ``hands/*`` and ``plan/robot`` on the launcher's router session and stamps each sample
+on arrival; the router runs in this process too, so the probe sees a sample when the
+router routes it.  A plan's latency is its arrival time minus the arrival time of the
+hand sample its ``inputs[0]`` names (key and seq): the predictor's whole path, router →
+predictor (wake-up, decode, core, encode) → router.  Both stamps come from one clock and
+one process that nothing else slows down (the recorder's receive times, the previous
+figure, are also given; under ``--niceness on`` the recorder runs at a lower priority, so
+they carry its own scheduling delay as well).
+
+Breakdown per plan: ``compute`` is the predictor core's time for that hand sample,
+measured afterwards in this process by feeding the run's recorded hand and obstacle
+messages to a fresh :class:`~pickassist.predictor_core.PredictorCore` (the replay
+regression's order; it must reproduce the run's plans exactly, ``replay_exact``), the
+minimum over ``--replays`` replays (the work itself, without contention); ``codec`` the
+decode of the hand sample plus the encode of the three outputs; ``bus_sched`` =
+latency - compute - codec: routing, the predictor's wake-up and waiting for a core.
+
+``--niceness both`` (the default) alternates runs with every service at one priority
+(``off``, the "before") and with :data:`pickassist.cell.CELL_NICENESS` (``on``), in
+ABBA order, so both see the same machine load.  Prints one JSON object.
+
+    python benchmarks/bench_cell_latency.py [--tasks all|OCWC,...] [--runs 1] [--niceness both]
+    python benchmarks/bench_cell_latency.py --recording RUN.mcap   # recorder times only
 """
 
 from __future__ import annotations
@@ -17,16 +39,36 @@ import json
 import os
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
 from pickassist.recording.reader import iter_messages
 
+TARGET_P99_MS = 5.0
+PERCENTILES = (50, 90, 99)
 
-def latencies(recording: str) -> np.ndarray:
+
+def stats(values_ms) -> dict:
+    """n, mean, p50/p90/p99 and max of a list of milliseconds (n only when empty)."""
+    a = np.asarray(values_ms, dtype=float)
+    if a.size == 0:
+        return {"n": 0}
+    out = {"n": int(a.size), "mean_ms": float(a.mean())}
+    out.update({f"p{p}_ms": float(np.percentile(a, p)) for p in PERCENTILES})
+    out["max_ms"] = float(a.max())
+    return out
+
+
+# --------------------------------------------------------------------------- measurements
+
+def recorder_latencies(recording: str) -> dict[tuple[str, int], float]:
+    """(hand key, hand seq) → plan/robot receive time minus that hand sample's receive
+    time, both as the recorder logged them (ms)."""
     hands: dict[tuple[str, int], int] = {}
-    out = []
+    out = {}
     for m in iter_messages(recording, keys=["hands/*", "plan/robot"], skip_invalid=True):
         if m.msg_type == "hand_observation":
             hands[(m.key, m.message["seq"])] = m.log_time_ns
@@ -34,33 +76,282 @@ def latencies(recording: str) -> np.ndarray:
             src = m.message["inputs"][0]
             t = hands.get((src["key"], src["seq"]))
             if t is not None:
-                out.append((m.log_time_ns - t) * 1e-6)
-    return np.array(out)
+                out[(src["key"], src["seq"])] = (m.log_time_ns - t) * 1e-6
+    return out
 
 
-def main() -> int:
+def _replay_inputs(recording: str):
+    """The run's hand samples in the order the predictor handled them, each with the
+    obstacle message it had (as :func:`pickassist.regression.replay_predictor` orders them)."""
+    hands, obstacles, obstacle_for = [], {}, {}
+    for m in iter_messages(recording, keys=["hands/*", "env/obstacle", "predict/human"], skip_invalid=True):
+        if m.msg_type == "hand_observation":
+            hands.append((m.key, m.message, m.payload))
+        elif m.msg_type == "obstacle":
+            obstacles[m.message["seq"]] = (m.key, m.message)
+        else:
+            ins = m.message["inputs"]
+            obs = [i["seq"] for i in ins if i["key"].endswith("env/obstacle")]
+            if obs:
+                obstacle_for[(ins[0]["key"], ins[0]["seq"])] = obs[0]
+    hands.sort(key=lambda h: (h[0], h[1]["seq"]))
+    return hands, obstacles, obstacle_for
+
+
+def compute_times(recording: str, model: str, replays: int = 3) -> dict[tuple[str, int], dict]:
+    """Per hand sample that produced a plan: the core's time (min over ``replays`` fresh
+    replays) and the codec time (decode of the sample, encode of the outputs), in ms."""
+    from pickassist.bus.codec import decode, encode
+    from pickassist.bus.schemas import SCHEMA_VERSION, compile_all
+    from pickassist.models import load_model
+    from pickassist.predictor_core import PredictorCore
+
+    compile_all()  # as every service does at start, off the hot path
+    models, _ = load_model(model)
+    hands, obstacles, obstacle_for = _replay_inputs(recording)
+    best: dict[tuple[str, int], float] = {}
+    codec: dict[tuple[str, int], float] = {}
+    for r in range(replays):
+        core = PredictorCore(models)
+        current = None
+        for key, msg, payload in hands:
+            want = obstacle_for.get((key, msg["seq"]))
+            if want is not None and want != current and want in obstacles:
+                core.on_obstacle(obstacles[want][1], obstacles[want][0])
+                current = want
+            t0 = time.perf_counter_ns()
+            out = core.on_hand(msg, key)
+            dt = (time.perf_counter_ns() - t0) * 1e-6
+            if not any(t == "robot_plan" for t, _ in out):
+                continue
+            k = (key, msg["seq"])
+            best[k] = min(dt, best.get(k, dt))
+            if r == 0:
+                t0 = time.perf_counter_ns()
+                decode("hand_observation", payload)
+                for i, (msg_type, o) in enumerate(out):
+                    encode(msg_type, dict(o, seq=i, schema_version=SCHEMA_VERSION))
+                codec[k] = (time.perf_counter_ns() - t0) * 1e-6
+    return {k: {"compute_ms": v, "codec_ms": codec[k]} for k, v in best.items()}
+
+
+class Probe:
+    """Stamps ``hands/*``, ``plan/robot`` and ``sim/truth`` samples as the router routes
+    them (callbacks on the router session's threads: stamp and keep the bytes, nothing else)."""
+
+    def __init__(self, session):
+        self.samples: list[tuple[int, str, bytes]] = []
+        self.person_end_mono: float | None = None
+        self._lock = threading.Lock()
+
+        def on_sample(sample):
+            t = time.monotonic_ns()
+            item = (t, str(sample.key_expr), sample.payload.to_bytes())
+            with self._lock:
+                self.samples.append(item)
+
+        def on_truth(sample):
+            from pickassist.bus.codec import decode
+
+            if self.person_end_mono is None:
+                try:
+                    m = decode("sim_truth", sample.payload.to_bytes())
+                except Exception:  # noqa: BLE001 - a bad truth message only delays the stop
+                    return
+                if m.get("phase") is not None and m["phase"] >= 1.0:
+                    self.person_end_mono = time.monotonic()
+
+        self.subs = [session.declare_subscriber("hands/*", on_sample),
+                     session.declare_subscriber("plan/robot", on_sample),
+                     session.declare_subscriber("sim/truth", on_truth)]
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+    def latencies(self) -> dict[tuple[str, int], float]:
+        """(hand key, hand seq) → plan arrival minus that hand sample's arrival (ms)."""
+        with self._lock:
+            return match_latencies(list(self.samples))
+
+
+def match_latencies(samples: list[tuple[int, str, bytes]]) -> dict[tuple[str, int], float]:
+    """Pair each plan/robot with the hand sample its ``inputs[0]`` names.
+
+    ``samples`` are ``(arrival ns, key, payload)`` in arrival order; returns (hand key,
+    hand seq) → plan arrival minus hand arrival (ms).  Plans whose hand sample was not
+    seen (the probe subscribed late) are left out.
+    """
+    from pickassist.bus.codec import decode
+
+    hands, out = {}, {}
+    for t, key, payload in samples:
+        if key.startswith("hands/"):
+            hands[(key, decode("hand_observation", payload)["seq"])] = t
+        else:
+            src = decode("robot_plan", payload)["inputs"][0]
+            t_hand = hands.get((src["key"], src["seq"]))
+            if t_hand is not None:
+                out[(src["key"], src["seq"])] = (t - t_hand) * 1e-6
+    return out
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """Fields of /proc/<pid>/stat after the command name (field 3 onwards)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def cpu_seconds(pids: list[int]) -> dict[int, float]:
+    """User + system CPU time so far (s) of each process and all its descendants (the
+    world's render workers, for one), from /proc."""
+    parent, cpu = {}, {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (f := _proc_stat(int(entry))) is not None:
+            parent[int(entry)] = int(f[1])
+            cpu[int(entry)] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    out = {}
+    for pid in pids:
+        total = 0.0
+        for p, c in cpu.items():
+            q = p
+            while q > 1 and q != pid:
+                q = parent.get(q, 0)
+            if q == pid:
+                total += c
+        out[pid] = total
+    return out
+
+
+def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, tail_s: float,
+             replays: int) -> dict:
+    """One whole-cell run of ``task``'s scenario; its latencies and their breakdown."""
+    from pickassist.cell import CELL_SERVICES, CellOptions
+    from pickassist.cli.scenario_cmd import _scenario_doc
+    from pickassist.launcher import Launcher
+    from pickassist.regression import replay_predictor
+
+    run_dir = out_dir / f"{task}-s{seed}-nice-{'on' if niceness else 'off'}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scenario = run_dir / "scenario.json"
+    scenario.write_text(json.dumps(_scenario_doc(task, seed, None, None), indent=2) + "\n")
+    recording = run_dir / "run.mcap"
+    opts = CellOptions(scenario=str(scenario.resolve()), model=model, record_file=str(recording.resolve()),
+                       seed=seed)
+    load_before = os.getloadavg()
+    t0 = time.monotonic()
+    with open(run_dir / "cell.log", "w") as log:
+        launcher = Launcher(list(CELL_SERVICES), opts, port=0, out=log,
+                            niceness=None if niceness else {}).start()
+        probe = None
+        cpu = {}
+        try:
+            ok, alive_s, seen = launcher.wait_alive(timeout_s=30.0)
+            probe = Probe(launcher.router)
+            while time.monotonic() - t0 < 120.0:
+                launcher.poll()
+                if probe.person_end_mono is not None and time.monotonic() - probe.person_end_mono > tail_s:
+                    break
+                time.sleep(0.1)
+            live = [c for c in launcher.children if c.proc is not None]
+            by_pid = cpu_seconds([c.proc.pid for c in live])
+            cpu = {c.name: by_pid[c.proc.pid] for c in live}
+        finally:
+            if probe is not None:
+                probe.close()
+            launcher.stop()
+    wall_s = time.monotonic() - t0
+    load_after = os.getloadavg()
+    lat = probe.latencies()
+    rec = recorder_latencies(str(recording))
+    comp = compute_times(str(recording), model, replays)
+    samples = []
+    for k, ms in sorted(lat.items(), key=lambda kv: kv[0][1]):
+        c = comp.get(k)
+        samples.append({"seq": k[1], "latency_ms": ms, "recorder_latency_ms": rec.get(k),
+                        "compute_ms": None if c is None else c["compute_ms"],
+                        "codec_ms": None if c is None else c["codec_ms"]})
+    return {"task": task, "seed": seed, "niceness": "on" if niceness else "off",
+            "services_alive_s": alive_s if ok else None, "person_ended": probe.person_end_mono is not None,
+            "wall_s": wall_s, "load_avg_before": list(load_before), "load_avg_after": list(load_after),
+            "cpu_s": cpu, "replay_exact": replay_predictor(recording, model).ok,
+            "recording": str(recording), "samples": samples}
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Latency, recorder latency, compute, codec and bus/scheduling statistics over runs."""
+    s = [x for r in runs for x in r["samples"]]
+    full = [x for x in s if x["compute_ms"] is not None]
+    out = {"runs": len(runs), "latency": stats([x["latency_ms"] for x in s]),
+           "recorder_latency": stats([x["recorder_latency_ms"] for x in s if x["recorder_latency_ms"] is not None]),
+           "compute": stats([x["compute_ms"] for x in full]),
+           "codec": stats([x["codec_ms"] for x in full]),
+           "bus_sched": stats([x["latency_ms"] - x["compute_ms"] - x["codec_ms"] for x in full]),
+           "load_avg_1min": [r["load_avg_before"][0] for r in runs],
+           "replay_exact": all(r["replay_exact"] for r in runs)}
+    lat = out["latency"]
+    out["met"] = lat["n"] > 0 and lat["p99_ms"] <= TARGET_P99_MS
+    cpu: dict[str, float] = {}
+    for r in runs:
+        for name, v in r["cpu_s"].items():
+            cpu[name] = cpu.get(name, 0.0) + (v or 0.0) / max(r["wall_s"], 1e-9) / len(runs)
+    # CPU seconds per wall second of the run (start-up included), children included.
+    out["cpu_share_of_one_core"] = {k: round(v, 3) for k, v in cpu.items()}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pickassist.cli.scenario_cmd import SCENARIO_FILES
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--recording", default=None)
-    ap.add_argument("--task", default="OHTH_screwdriver")
-    args = ap.parse_args()
-    result = {"benchmark": "cell_latency", "target_p99_ms": 5.0, "load_avg_1min": os.getloadavg()[0]}
-    if args.recording is None:
-        from pickassist.cli.scenario_cmd import run_once
-        out = Path(tempfile.mkdtemp(prefix="bench-cell-"))
-        ns = argparse.Namespace(env=None, obstacle=None, model="out/model.msgpack", timeout=15.0, port=0)
-        report = run_once(args.task, 0, ns, out)
-        result["services_alive_s"] = report.get("services_alive_s")
-        result["alive_target_s"] = 15.0
-        recording = report["recording"]
-    else:
-        recording = args.recording
-    lat = latencies(recording)
-    result["recording"] = recording
-    result["samples"] = int(lat.size)
-    if lat.size:
-        result.update({"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-                       "max_ms": float(lat.max())})
-        result["met"] = result["p99_ms"] <= 5.0
+    ap.add_argument("--recording", default=None,
+                    help="only measure an existing recording (recorder receive times)")
+    ap.add_argument("--tasks", default="all", help=f"comma-separated, of {', '.join(SCENARIO_FILES)}, or all")
+    ap.add_argument("--runs", type=int, default=1, help="seeds per task and niceness setting")
+    ap.add_argument("--seed", type=int, default=0, help="first seed (held-out person 1000 + seed)")
+    ap.add_argument("--niceness", choices=["off", "on", "both"], default="both")
+    ap.add_argument("--model", default="out/model.msgpack")
+    ap.add_argument("--tail", type=float, default=2.0, help="seconds to keep running after the person stops")
+    ap.add_argument("--replays", type=int, default=3, help="in-process replays for the compute time")
+    ap.add_argument("--out", type=Path, default=None, help="run folders (default: a temporary one)")
+    ap.add_argument("--samples", action="store_true", help="include every sample in the output")
+    args = ap.parse_args(argv)
+    result = {"benchmark": "cell_latency", "target_p99_ms": TARGET_P99_MS, "cpus": os.cpu_count()}
+    if args.recording is not None:
+        lat = list(recorder_latencies(args.recording).values())
+        result.update({"recording": args.recording, "recorder_latency": stats(lat),
+                       "load_avg": list(os.getloadavg())})
+        json.dump(result, sys.stdout, indent=2)
+        print()
+        return 0
+    from pickassist.cli.cell_cmds import ensure_model
+
+    tasks = list(SCENARIO_FILES) if args.tasks == "all" else args.tasks.split(",")
+    bad = [t for t in tasks if t not in SCENARIO_FILES]
+    if bad or args.runs < 1:
+        ap.error(f"unknown task(s) {bad}" if bad else "--runs must be at least 1")
+    model = str(Path(ensure_model(args.model)).resolve())
+    out_dir = args.out or Path(tempfile.mkdtemp(prefix="bench-cell-"))
+    settings = {"off": [False], "on": [True], "both": [False, True]}[args.niceness]
+    plan = []
+    for k, (task, seed) in enumerate((t, args.seed + i) for i in range(args.runs) for t in tasks):
+        # ABBA: alternate which setting goes first so a load trend hits both alike.
+        for nice in (settings if k % 2 == 0 else settings[::-1]):
+            plan.append((task, seed, nice))
+    runs = []
+    for task, seed, nice in plan:
+        print(f"run {len(runs) + 1}/{len(plan)}: {task} seed {seed} niceness {'on' if nice else 'off'} "
+              f"(load {os.getloadavg()[0]:.2f})", file=sys.stderr, flush=True)
+        runs.append(run_cell(task, seed, nice, out_dir, model, args.tail, args.replays))
+    result["out"] = str(out_dir)
+    result["tasks"] = tasks
+    for setting in sorted({r["niceness"] for r in runs}):
+        result[f"niceness_{setting}"] = summarise([r for r in runs if r["niceness"] == setting])
+    result["per_run"] = [{k: v for k, v in r.items() if k != "samples" or args.samples}
+                         | {"latency": stats([x["latency_ms"] for x in r["samples"]])} for r in runs]
     json.dump(result, sys.stdout, indent=2)
     print()
     return 0
