@@ -256,3 +256,27 @@ def test_configs_are_local_and_never_scout():
         if cfg["mode"] == "client":
             assert cfg["connect"]["timeout_ms"] == -1 and cfg["connect"]["exit_on_failure"] is False
         zenoh.Config.from_json5(json.dumps(cfg))  # zenoh accepts every file
+
+
+def test_slow_callback_on_a_busy_stream_does_not_starve_timers(zenoh_router, services):
+    """A callback slower than its stream (the executor's plan checks under load) must leave
+    room for the control tick: timers run between the messages queued at each wake-up."""
+    got: list = []
+
+    def slow(msg, key):
+        got.append(msg["seq"])
+        time.sleep(0.03)
+
+    _, sub, _, pub = _pair(zenoh_router.client_config(), services, callback=slow)
+    ticks: list[float] = []
+    sub.every(0.01, lambda: ticks.append(time.monotonic()))
+    seq = _publish_until(pub, got)
+    t_end = time.monotonic() + 1.5
+    while time.monotonic() < t_end:  # three times faster than the callback keeps up with
+        pub.publish(_hand(seq))
+        seq += 1
+        time.sleep(0.01)
+    window = [t for t in ticks if t >= t_end - 1.5]
+    assert len(got) > 10 and len(window) > 10, (len(got), len(window))
+    gaps = [b - a for a, b in zip(window, window[1:])]
+    assert max(gaps) < 0.5, f"timer starved for {max(gaps):.2f} s"

@@ -511,3 +511,29 @@ def test_handover_meets_a_hand_that_rests_off_the_predicted_end(arm):
         t += DT
     assert released_at is not None
     assert np.linalg.norm(core.tcp_position - hand) < core.cfg.release_distance
+
+
+def test_a_late_control_step_is_made_up_in_sub_steps(arm):
+    """A control call 0.4 s late (the process was not scheduled) moves the arm as the
+    100 Hz loop would have, and is reported, instead of one 0.4 s integration step."""
+    def follow(core):
+        t = _enter(core, "OHTR_screwdriver", "FO", T0)
+        start = core.tcp_position
+        tt, pp, oo, _ = segment(start, start + [0.2, 0.0, 0.1], down_quat(), down_quat(), t + 20_000_000, 1.5)
+        assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+        return t
+
+    steady = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    late = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t1, t2 = follow(steady), follow(late)
+    assert t1 == t2
+    for k in range(1, 41):
+        steady.on_hand(_hand_msg(t1 + k * DT, HO_POINT + [0.3, 0, 0]), t1 + k * DT)
+        steady.step(t1 + k * DT)
+    late.on_hand(_hand_msg(t2 + 40 * DT, HO_POINT + [0.3, 0, 0]), t2 + 40 * DT)
+    late.step(t2 + 40 * DT)
+    moved = np.max(np.abs(steady.follower.q - late.follower.q))
+    assert np.max(np.abs(steady.follower.qd)) > 0.1  # mid-motion, so the comparison means something
+    assert moved < 0.02, moved  # sub-steps of 20 ms against steps of 10 ms
+    diags = [m for k, m in late.drain() if k == "diagnostic"]
+    assert any(d["code"] == "control_late" and "made up in sub-steps" in d["message"] for d in diags), [(d["code"], d["message"]) for d in diags]

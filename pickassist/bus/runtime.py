@@ -413,8 +413,12 @@ class Service:
         self._wake.set()
 
     def _dispatch(self, sub: Subscription) -> None:
+        # Only what is queued now, with due timers run between messages: a callback slower
+        # than its stream's rate (the executor's plan checks under CPU contention) would
+        # otherwise keep this loop busy and starve the timers - a 1.37 s gap in the
+        # executor's 100 Hz control loop, measured in a covering run.
         buf = sub.buffer
-        while buf:
+        for _ in range(len(buf)):
             try:
                 recv_ns, key, payload = buf.popleft()
             except IndexError:
@@ -446,6 +450,8 @@ class Service:
                 self.counters.callback_errors += 1
                 self.log.exception("callback for %s failed", key)
                 self._problem(key, "callback_error", f"{type(exc).__name__}: {exc}")
+            if self._timers and self._timers[0][0] <= time.monotonic():
+                self._run_timers()  # a due control tick goes before the next message
 
     def _answer_queries(self) -> None:
         while self._queries:

@@ -125,6 +125,10 @@ class ExecutorConfig:
     together when the person starts covering; a later PUO of that object is then done)."""
     prepare_lift: float = 0.03
     """How far the prepared object is lifted (m): the cloth's edge just off the table."""
+    max_step_ns: int = 20_000_000
+    """Longest single control step; a longer gap between calls is made up in sub-steps."""
+    late_report_ns: int = 100_000_000
+    """A gap between control steps longer than this is reported (``control_late``)."""
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     follower: FollowerConfig = field(default_factory=FollowerConfig)
 
@@ -538,9 +542,34 @@ class ExecutorCore:
 
     # --------------------------------------------------------------------- step
     def step(self, now_ns: int) -> None:
-        """Advance the controller to ``now_ns``."""
+        """Advance the controller to ``now_ns``, in steps of at most ``max_step_ns``.
+
+        A late call (the process was not scheduled, or a plan check held its thread) is
+        made up in sub-steps, each with its own live clearance check: the arm's own
+        controller runs on regardless of the planning process, as a robot controller
+        does, instead of moving the whole gap in one integration step.
+        """
         now = int(now_ns)
+        prev = self._prev_now
+        if prev is not None and now - prev > self.cfg.max_step_ns:
+            gap = now - prev
+            if gap > self.cfg.late_report_ns:
+                self.late_steps += 1
+                if self.late_steps == 1 or self.late_steps % 100 == 0:
+                    self._diag("warning", "control_late",
+                               f"control step {gap / 1e6:.0f} ms after the last ({self.late_steps} so far): "
+                               "made up in sub-steps", now)
+            n = -(-gap // self.cfg.max_step_ns)
+            for k in range(1, n):
+                self._step_once(prev + (gap * k) // n)
+        self._step_once(now)
+
+    late_steps: int = 0
+
+    def _step_once(self, now: int) -> None:
         self._now = now
+        dt = 0.0 if self._prev_now is None else (now - self._prev_now) * 1e-9
+        self._prev_now = now
         if self.pstop.active:
             self.follower.step(now)
             self.pstop.update(self.follower.at_rest)
@@ -573,8 +602,6 @@ class ExecutorCore:
                            "stopping smoothly", now)
         self.follower.step(now)
         # gripper moves towards its target at a fixed rate
-        dt = 0.0 if self._prev_now is None else (now - self._prev_now) * 1e-9
-        self._prev_now = now
         d = self.gripper_target - self.gripper_width
         self.gripper_width += float(np.clip(d, -self.cfg.gripper_speed * dt, self.cfg.gripper_speed * dt))
         self._kinematics()
