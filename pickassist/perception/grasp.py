@@ -67,7 +67,8 @@ direction, z along the approach (down), y = z x x.
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -153,6 +154,31 @@ OBJECTS: tuple[ObjectSpec, ...] = (
 _DOP_DIRS = np.array([d for d in ((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1))
                       if any(d)], float)
 _DOP_DIRS /= np.linalg.norm(_DOP_DIRS, axis=1, keepdims=True)
+
+_CLEAR_SAT = 0.01
+"""Clearance (m) at which the score's clearance term ``c = min(1, clearance / 1 cm)`` saturates."""
+
+
+def _masked_quantile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
+    """Row-wise ``q`` quantile of ``values`` where ``mask`` (NumPy's default linear interpolation).
+
+    For the ``k`` selected values of a row sorted ascending, ``x[j] + f (x[j+1] - x[j])``
+    with ``j + f = q (k - 1)``, as ``np.quantile``; NaN for a row with nothing selected.
+    One sort of the whole (rows x points) array instead of one ``np.quantile`` call per
+    row (10 000 calls a frame, 130 us each, in the profile of the per-candidate loop).
+    """
+    v = np.where(mask, values, np.inf)
+    v.sort(axis=1)
+    k = mask.sum(axis=1)
+    pos = q * np.maximum(k - 1, 0)
+    j = np.floor(pos).astype(np.int64)
+    j1 = np.minimum(j + 1, np.maximum(k - 1, 0))
+    rows = np.arange(len(v))
+    lo, hi = v[rows, j], v[rows, j1]
+    out = lo + (pos - j) * np.where(j1 > j, hi - lo, 0.0)
+    out[k == 0] = np.nan
+    return out
+
 
 def grasp_quaternion(a: np.ndarray) -> np.ndarray:
     """TCP orientation (x, y, z, w) of a top-down grasp closing along the horizontal unit vector ``a``.
@@ -262,6 +288,15 @@ class GripperModel:
         return cls(openings, tuple(hulls), np.array(lowest), pad_info[0], pad_info[1], float(m.max_opening),
                    float(approach))
 
+    @property
+    def reach(self) -> float:
+        """Largest horizontal distance (m) from the TCP axis of any hull's bounding box, at any opening."""
+        r = 0.0
+        for eqs in self.hulls:
+            for _planes, lo, hi in eqs:
+                r = max(r, float(np.hypot(max(abs(lo[0]), abs(hi[0])), max(abs(lo[1]), abs(hi[1])))))
+        return r
+
     def index(self, opening: float) -> int:
         """Index of the table opening nearest above ``opening`` (conservative)."""
         k = int(np.searchsorted(self.openings, min(opening, self.openings[-1]) - 1e-9))
@@ -288,6 +323,44 @@ class GripperModel:
                 val[near] = np.maximum((local[near] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
             np.minimum(best, val, out=best)
         return best
+
+    @cached_property
+    def boxes(self) -> tuple:
+        """Per table opening: the hulls' bounding boxes stacked ((H, 3) lows, (H, 3) highs) and their union's."""
+        out = []
+        for eqs in self.hulls:
+            lo = np.array([lo for _e, lo, _h in eqs])
+            hi = np.array([hi for _e, _l, hi in eqs])
+            out.append((lo, hi, lo.min(axis=0), hi.max(axis=0)))
+        return tuple(out)
+
+    def clearance(self, local: np.ndarray, opening: float, cap: float) -> float:
+        """``min(cap, min distance)`` of TCP-frame points to the swept gripper (:meth:`distance`'s bound).
+
+        The same lower bound as :meth:`distance`, computed only where it can fall under
+        ``cap``: a point farther than ``cap`` outside the union of the hulls' boxes along
+        an axis is at least ``cap`` from every hull (each k-DOP has its box's faces among
+        its planes), so it is left out; the rest get all boxes at once and the planes
+        where a box is within 1 cm.  Measured on a rendered scene frame: 800 points a
+        check, 280 of them in the union box + 1 cm, 56 within 1 cm of a hull's box, 4 of
+        the 12 hulls involved; the full per-hull :meth:`distance` took 1 ms a check.
+        """
+        if len(local) == 0:
+            return float(cap)
+        k = self.index(opening)
+        lo, hi, ulo, uhi = self.boxes[k]
+        local = local[np.all((local >= ulo - cap) & (local <= uhi + cap), axis=1)]
+        if len(local) == 0:
+            return float(cap)
+        p = local[:, None, :]
+        d = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+        val = np.sqrt((d * d).sum(axis=2))
+        pi, hj = np.nonzero(val < 0.01)
+        for h in np.unique(hj):
+            rows = pi[hj == h]
+            eq = self.hulls[k][h][0]
+            val[rows, h] = np.maximum((local[rows] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
+        return float(min(cap, val.min()))
 
 
 # --------------------------------------------------------------------------- detection
@@ -327,6 +400,7 @@ class GraspCandidate:
     closing: np.ndarray
     antipodal: float
     clearance: float
+    """Distance (m) from the gripper to the nearest scene point, capped at 1 cm (where the score saturates)."""
 
 
 @dataclass
@@ -436,30 +510,30 @@ class GraspDetector:
         obj_mask = np.zeros(depth.size, bool)
         obj_mask[obj.pixels] = True
         offsets = np.arange(0.0, 0.12, 0.001)
-        counts = []
-        for off in offsets:
-            s = front - off
-            q = p - 2.0 * (proj - s)[:, None] * m
-            uv, z = frame.project(q)
-            u = np.round(uv[:, 0]).astype(np.int64)
-            v = np.round(uv[:, 1]).astype(np.int64)
+        # every offset's mirrored cloud projected at once (offsets x points), violations
+        # counted per offset with bincount (the loop over 120 offsets was 45 ms a frame)
+        n_p = len(p)
+        q_all = (p[None] - 2.0 * (proj[None, :] - (front - offsets)[:, None])[:, :, None] * m).reshape(-1, 3)
+        which = np.repeat(np.arange(len(offsets)), n_p)
+        uv, z = frame.project(q_all)
+        with np.errstate(invalid="ignore"):
+            u = np.round(uv[:, 0])
+            v = np.round(uv[:, 1])
             inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
-            flat = v[inside] * w + u[inside]
-            dd = depth.reshape(-1)[flat]
-            zz = z[inside]
-            seen = dd > 0
-            front_v = seen & (zz < dd - cfg.visibility_tol)
-            behind = seen & (zz > dd + cfg.visibility_tol) & ~obj_mask[flat]
-            if behind.any():
-                # behind a non-object pixel: a violation only if that pixel is bare table
-                bu, bv = flat[behind] % w, flat[behind] // w
-                wp = frame.deproject(bu, bv, dd[behind])
-                table = wp[:, 2] < cfg.table_z + 0.005
-                n_behind = int(table.sum())
-            else:
-                n_behind = 0
-            counts.append(int(front_v.sum()) + n_behind)
-        counts = np.array(counts)
+        flat = v[inside].astype(np.int64) * w + u[inside].astype(np.int64)
+        which = which[inside]
+        dd = depth.reshape(-1)[flat]
+        zz = z[inside]
+        seen = dd > 0
+        front_v = seen & (zz < dd - cfg.visibility_tol)
+        behind = seen & (zz > dd + cfg.visibility_tol) & ~obj_mask[flat]
+        # behind a non-object pixel: a violation only if that pixel is bare table
+        viol = front_v.astype(np.int64)
+        if behind.any():
+            bu, bv = flat[behind] % w, flat[behind] // w
+            wp = frame.deproject(bu, bv, dd[behind])
+            viol[np.flatnonzero(behind)[wp[:, 2] < cfg.table_z + 0.005]] += 1
+        counts = np.bincount(which, weights=viol, minlength=len(offsets)).astype(np.int64)
         # the offsets whose violations are within noise of the fewest (mean of them)
         band = counts <= counts.min() + max(2, int(0.02 * len(p)))
         s = front - float(offsets[band].mean())
@@ -479,6 +553,14 @@ class GraspDetector:
 
         ``rejected``, if given, counts the candidates turned down per reason (``width``,
         ``antipodal``, ``table``, ``collision``, ``part``, ``hand``).
+
+        The cheap tests (steps 4 and 6's part-in-the-pads test, and the table) run for
+        every seed, closing direction and TCP height at once as (candidates x points)
+        arrays; only the survivors get the gripper collision check, in candidate order,
+        the first height that passes giving the seed's grasp.  (Profiled on rendered
+        scene frames, cProfile: 830 per-candidate ``evaluate`` calls a frame, 70 % of the
+        detector's 400-500 ms, mostly NumPy call overhead on 100-900 point arrays;
+        ``np.quantile`` alone 25 %.)
         """
         from scipy.spatial import cKDTree
 
@@ -499,12 +581,123 @@ class GraspDetector:
         cos_f = float(np.cos(np.arctan(cfg.mu)))
         pz0, pz1 = g.pad_z  # TCP-frame z of the pads (approach axis, + towards the tip)
         phw = g.pad_half_width
-        # the table top is checked as a plane; everything standing on it as points, and the
-        # object's own (completed) points wherever they are not between the pads
+        half_open = g.max_opening / 2 + 0.01
+        up = np.array([0.0, 0.0, 1.0])
+
+        def reject(reason: str) -> None:
+            why[reason] = why.get(reason, 0) + 1
+
+        # -- closing directions: PCA of each seed's horizontal neighbourhood, all seeds at
+        # once (cov = E[x x^T] - mu mu^T over the points within ``neighbourhood``)
+        S = obj.points[seeds_idx]
+        Pxy = P[:, :2]
+        nb = ((Pxy[None, :, :] - S[:, None, :2]) ** 2).sum(axis=2) < cfg.neighbourhood ** 2
+        w_nb = nb / np.maximum(nb.sum(axis=1), 1)[:, None]
+        mu = w_nb @ Pxy
+        cov = (w_nb @ (Pxy[:, :, None] * Pxy[:, None, :]).reshape(-1, 4)).reshape(-1, 2, 2) \
+            - mu[:, :, None] * mu[:, None, :]
+        ev, evec = np.linalg.eigh(cov)
+        seed_of, yaws, axes = [], [], []
+        for i in range(len(S)):
+            if ev[i, 1] > 3.0 * ev[i, 0]:
+                axis = np.array([evec[i, 0, 1], evec[i, 1, 1], 0.0])
+                base = np.arctan2(axis[1], axis[0]) + np.pi / 2
+                ys = base + np.radians([0.0, -20.0, 20.0])
+            else:
+                axis = None
+                ys = np.radians(np.arange(0.0, 180.0, 45.0))
+            seed_of += [i] * len(ys)
+            yaws += list(ys)
+            axes += [axis] * len(ys)
+        yaw = np.array(yaws)
+        A = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)])
+        A[A @ HOME_CLOSING < -1e-9] *= -1.0  # the gripper is symmetric: keep the wrist within 90 deg of home
+        B = np.cross(up, A)
+
+        def slabs(c):
+            # s_a = (p - c) . a, s_b = (p - c) . b for every (candidate, point)
+            sa = A @ P.T - np.einsum("ij,ij->i", c, A)[:, None]
+            sb = B @ P.T - np.einsum("ij,ij->i", c, B)[:, None]
+            return sa, sb, (np.abs(sb) <= phw) & (np.abs(sa) <= half_open)
+
+        c0 = S[np.array(seed_of, int)]
+        _, sb, slab = slabs(c0)
+        n_slab = slab.sum(axis=1)
+        # centre the pads' width on what lies between them (a compact part grasped off
+        # its middle slips out sideways); one refinement of the slab
+        c1 = c0 + (np.where(slab, sb, 0.0).sum(axis=1) / np.maximum(n_slab, 1))[:, None] * B
+        sa, _, slab = slabs(c1)
+        ok = (n_slab >= 3) & (slab.sum(axis=1) >= 3)
+        Z = P[:, 2]
+        zt = np.where(slab, Z[None], -np.inf).max(axis=1)
+        zb = np.where(slab, Z[None], np.inf).min(axis=1)
+        # TCP heights tried: mid-height of what is in the slab, then near its top; the
+        # tips (pz1 below the TCP) stay clear of the table
+        lo_z = cfg.table_z + pz1 + cfg.collision_margin
+        ev_c, ev_z = [], []
+        for k in np.flatnonzero(ok):
+            top, hs = float(zt[k]), []
+            for z in (0.5 * (top + float(zb[k])), top - 0.012, top - 0.008):
+                z = min(max(z, lo_z), top - 0.004)
+                if all(abs(z - h) > 0.003 for h in hs):
+                    hs.append(z)
+            ev_c += [k] * len(hs)
+            ev_z += hs
+        if not ev_c:
+            return []
+        ec, ez = np.array(ev_c, int), np.array(ev_z)
+        a_e = A[ec]
+        s_e = sa[ec]
+        # pads cover world z in [z_tcp - pz1, z_tcp - pz0]
+        region = slab[ec] & (Z[None] >= (ez - pz1)[:, None]) & (Z[None] <= (ez - pz0)[:, None])
+        count = region.sum(axis=1)
+        smin = np.where(region, s_e, np.inf).min(axis=1)
+        smax = np.where(region, s_e, -np.inf).max(axis=1)
+        width = smax - smin
+        reason = np.full(len(ec), "", dtype=object)
+
+        def fail(mask, why_):
+            reason[mask & (reason == "")] = why_
+
+        fail(count < 3, "empty")
+        fail((width + 0.01 > g.max_opening) | (width < 0.001), "width")
+        if person is not None:
+            fail((region & (L == person)[None]).any(axis=1), "part")
+        thin = width < cfg.thin_width
+        q_anti = np.zeros(len(ec))
+        for e in np.flatnonzero(thin & (reason == "")):
+            # a rod thinner than two pixels: convex, grasped square to its axis
+            axis = axes[ec[e]]
+            q_anti[e] = 1.0 if axis is None else float(np.sqrt(max(0.0, 1.0 - (a_e[e] @ axis) ** 2)))
+        live = np.flatnonzero(~thin & (reason == ""))
+        if len(live):
+            # contact normals: points within contact_band of each extreme; the upper
+            # quartile of their alignment (edge points of a top face between the pads
+            # face up, not at the pad)
+            na = np.einsum("ek,mk->em", a_e[live], N)
+            reg, sl = region[live], s_e[live]
+            q1 = _masked_quantile(na, reg & (sl >= (smax[live] - cfg.contact_band)[:, None]), 0.75)
+            q2 = _masked_quantile(-na, reg & (sl <= (smin[live] + cfg.contact_band)[:, None]), 0.75)
+            q_anti[live] = np.minimum(q1, q2)
+        fail(q_anti < cos_f, "antipodal")
+        opening = np.minimum(width + cfg.open_extra, g.max_opening)
+        k_open = np.minimum(np.searchsorted(g.openings, np.minimum(opening, g.openings[-1]) - 1e-9),
+                            len(g.openings) - 1)
+        fail(ez - g.lowest[k_open] < cfg.table_z + cfg.collision_margin, "table")
+        qn = (q_anti - cos_f) / (1 - cos_f)
+        qn[thin] *= 0.5  # the rod assumption is weaker evidence than measured normals
+        tcps = c1[ec] + (0.5 * (smin + smax))[:, None] * a_e
+        tcps[:, 2] = ez
+
+        # -- the gripper check on the survivors.  The table top is checked as a plane;
+        # everything standing on it as points, and the object's own (completed) points
+        # wherever they are not between the pads.  Only points within the gripper's
+        # horizontal reach + 1 cm can come within 1 cm of it (its hulls lie inside
+        # their boxes), where the collision test and the clearance score saturate:
+        # the KD-tree query radius is that, not a fixed 16 cm (a third of the points).
         near = (np.linalg.norm(scene - obj.points.mean(axis=0), axis=1) < 0.35) & \
                (scene[:, 2] > cfg.table_z + 0.003)
         others = np.vstack([scene[near], P])
-        reach = 0.16  # horizontal reach of the gripper's hulls from the TCP (< 0.09 m) and a margin
         tree = cKDTree(others[:, :2])
         hand_pts = None
         if fetch:
@@ -514,117 +707,43 @@ class GraspDetector:
             hand_pts = np.vstack(hp) if hp else None
         part_pts = P[~allowed] if person is not None else None
         centre = P.mean(axis=0)  # the object's centroid: the nearer, the less torque on the grasp
-        up = np.array([0.0, 0.0, 1.0])
+        r_query = g.reach + _CLEAR_SAT
 
-        def reject(reason: str) -> None:
-            why[reason] = why.get(reason, 0) + 1
-
-        def evaluate(c, a, axis, z_tcp, slab, sa):
-            # pads cover world z in [z_tcp - pz1, z_tcp - pz0]
-            region = slab & (P[:, 2] >= z_tcp - pz1) & (P[:, 2] <= z_tcp - pz0)
-            if region.sum() < 3:
-                return "empty"
-            s_reg = sa[region]
-            smin, smax = float(s_reg.min()), float(s_reg.max())
-            width = smax - smin
-            if width + 0.01 > g.max_opening or width < 0.001:
-                return "width"
-            lab_reg = L[region]
-            if person is not None and np.any(lab_reg == person):
-                return "part"
-            if width < cfg.thin_width:
-                # a rod thinner than two pixels: convex, grasped square to its axis
-                q_anti = 1.0 if axis is None else float(np.sqrt(max(0.0, 1.0 - (a @ axis) ** 2)))
-            else:
-                # contact normals: points within contact_band of each extreme; the upper
-                # quartile of their alignment (edge points of a top face between the pads
-                # face up, not at the pad)
-                nreg = N[region]
-                q1 = float(np.quantile(nreg[s_reg >= smax - cfg.contact_band] @ a, 0.75))
-                q2 = float(np.quantile(-(nreg[s_reg <= smin + cfg.contact_band] @ a), 0.75))
-                q_anti = min(q1, q2)
-            if q_anti < cos_f:
-                return "antipodal"
-            qn = (q_anti - cos_f) / (1 - cos_f)
-            if width < cfg.thin_width:
-                qn *= 0.5  # the rod assumption is weaker evidence than measured normals
-            tcp = c + 0.5 * (smin + smax) * a
-            tcp[2] = z_tcp
-            opening = min(width + cfg.open_extra, g.max_opening)
-            rot = np.column_stack([a, np.cross(-up, a), -up])  # TCP frame axes in the world
-            if z_tcp - float(g.lowest[g.index(opening)]) < cfg.table_z + cfg.collision_margin:
-                return "table"
-            nb_idx = tree.query_ball_point(tcp[:2], reach)
-            local = (others[nb_idx] - tcp) @ rot
-            inner = (np.abs(local[:, 0]) < opening / 2) & (np.abs(local[:, 1]) <= phw) & \
+        def grip(e):
+            a, tcp, op = a_e[e], tcps[e], float(opening[e])
+            # TCP frame axes in the world: x = a, y = z_g x a = (a_y, -a_x, 0), z_g = -up
+            rot = np.array([[a[0], a[1], 0.0], [a[1], -a[0], 0.0], [0.0, 0.0, -1.0]])
+            local = (others[tree.query_ball_point(tcp[:2], r_query)] - tcp) @ rot
+            inner = (np.abs(local[:, 0]) < op / 2) & (np.abs(local[:, 1]) <= phw) & \
                     (local[:, 2] >= pz0) & (local[:, 2] <= pz1)
-            dist = g.distance(local[~inner], opening)
-            clearance = float(dist.min()) if dist.size else 1.0
+            clearance = g.clearance(local[~inner], op, _CLEAR_SAT)
             if clearance < cfg.collision_margin:
                 return "collision"
             if part_pts is not None and len(part_pts):
-                if g.distance((part_pts - tcp) @ rot, opening).min() < cfg.part_margin:
+                if g.clearance((part_pts - tcp) @ rot, op, cfg.part_margin) < cfg.part_margin:
                     return "part"
             if hand_pts is not None:
-                if g.distance((hand_pts - tcp) @ rot, opening).min() < cfg.hand_clearance:
+                if g.clearance((hand_pts - tcp) @ rot, op, cfg.hand_clearance) < cfg.hand_clearance:
                     return "hand"
-            vals, cnt = np.unique(lab_reg, return_counts=True)
-            part = label_names[int(vals[np.argmax(cnt)])]
-            k_c = float(np.exp(-(np.linalg.norm((tcp - centre)[:2]) / 0.06) ** 2))
-            score = 0.4 * qn + 0.2 * min(1.0, clearance / 0.01) + 0.4 * k_c
-            return GraspCandidate(tcp, grasp_quaternion(a), float(width), float(np.clip(score, 0, 1)),
-                                  part, a, float(q_anti), clearance)
+            part = label_names[int(np.argmax(np.bincount(L[region[e]])))]  # the part most between the pads
+            k_c = float(np.exp(-(np.hypot(tcp[0] - centre[0], tcp[1] - centre[1]) / 0.06) ** 2))
+            score = 0.4 * qn[e] + 0.2 * min(1.0, clearance / _CLEAR_SAT) + 0.4 * k_c
+            # orientation filled in for the kept candidates only (scipy's Rotation: 0.4 ms each)
+            return GraspCandidate(tcp.copy(), None, float(width[e]), float(np.clip(score, 0, 1)),
+                                  part, a.copy(), float(q_anti[e]), clearance)
 
         out: list[GraspCandidate] = []
-        for si in seeds_idx:
-            seed_pt = obj.points[si]
-            nb = np.linalg.norm(P[:, :2] - seed_pt[:2], axis=1) < cfg.neighbourhood
-            xy = P[nb, :2] - P[nb, :2].mean(axis=0)
-            ev, evec = np.linalg.eigh(xy.T @ xy / max(nb.sum(), 1))
-            if ev[1] > 3.0 * ev[0]:
-                axis = np.array([evec[0, 1], evec[1, 1], 0.0])
-                base = np.arctan2(axis[1], axis[0]) + np.pi / 2
-                yaws = base + np.radians([0.0, -20.0, 20.0])
+        starts = np.flatnonzero(np.r_[True, ec[1:] != ec[:-1]])
+        for lo, hi in zip(starts, np.r_[starts[1:], len(ec)]):
+            first = None
+            for e in range(lo, hi):
+                r = reason[e] or grip(e)
+                if isinstance(r, GraspCandidate):
+                    out.append(r)
+                    break
+                first = r if first is None else first
             else:
-                axis = None
-                yaws = np.radians(np.arange(0.0, 180.0, 45.0))
-            for yaw in yaws:
-                c = seed_pt
-                a = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-                if a @ HOME_CLOSING < -1e-9:
-                    a = -a  # the gripper is symmetric: keep the wrist within 90 deg of home
-                b = np.cross(up, a)
-                rel = P - c
-                sa, sb = rel @ a, rel @ b
-                slab = (np.abs(sb) <= phw) & (np.abs(sa) <= g.max_opening / 2 + 0.01)
-                if slab.sum() < 3:
-                    continue
-                # centre the pads' width on what lies between them (a compact part grasped
-                # off its middle slips out sideways); one refinement of the slab
-                c = c + float(np.mean(sb[slab])) * b
-                rel = P - c
-                sa, sb = rel @ a, rel @ b
-                slab = (np.abs(sb) <= phw) & (np.abs(sa) <= g.max_opening / 2 + 0.01)
-                if slab.sum() < 3:
-                    continue
-                zt, zb = float(P[slab, 2].max()), float(P[slab, 2].min())
-                # TCP heights tried: mid-height of what is in the slab, then near its top;
-                # the tips (pz1 below the TCP) stay clear of the table
-                lo_z = cfg.table_z + pz1 + cfg.collision_margin
-                heights = []
-                for z in (0.5 * (zt + zb), zt - 0.012, zt - 0.008):
-                    z = float(np.clip(z, lo_z, zt - 0.004))
-                    if all(abs(z - h) > 0.003 for h in heights):
-                        heights.append(z)
-                reasons = []
-                for z_tcp in heights:
-                    r = evaluate(c, a, axis, z_tcp, slab, sa)
-                    if isinstance(r, GraspCandidate):
-                        out.append(r)
-                        break
-                    reasons.append(r)
-                else:
-                    reject(reasons[0] if reasons else "empty")
+                reject(first)
         out.sort(key=lambda gc: -gc.score)
         kept: list[GraspCandidate] = []
         for gc in out:
@@ -633,7 +752,7 @@ class GraspDetector:
                 kept.append(gc)
             if len(kept) >= cfg.max_candidates:
                 break
-        return kept
+        return [replace(gc, orientation=grasp_quaternion(gc.closing)) for gc in kept]
 
     # ---------------------------------------------------------------------- all
     def detect(self, frame: Frame, task: str | None = None, hand=None,
@@ -653,7 +772,7 @@ class GraspDetector:
             Only these objects (default: all of :attr:`objects`).
         """
         hsv = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2HSV)
-        scene, _ = frame.points()
+        scene, scene_px = frame.points()
         gm = glove_mask(frame.rgb) > 0
         glove = None
         hand_arr = None if hand is None else np.asarray(hand, float)
@@ -674,7 +793,7 @@ class GraspDetector:
                 soft = np.zeros(frame.depth.shape, bool)
                 for m in self._part_masks(hsv, ObjectSpec(spec.name, spec.soft, ())):
                     soft |= m
-                env, _ = frame.points(~soft)
+                env = scene[~soft.reshape(-1)[scene_px]]  # the scene cloud less the soft parts' pixels
             out[spec.name] = self.candidates(frame, obj, spec, env, task, hand_arr, glove)
         return out
 
