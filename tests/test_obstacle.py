@@ -138,3 +138,71 @@ def test_box_under_the_cloth_keeps_its_size():
         w.close()
     assert m.detected and abs(m.size[1] - 0.21) <= 0.01 and abs(m.size[2] - 0.259) <= 0.01, m.size
     assert abs(m_cloth.size[1] - 0.21) > 0.01
+
+
+# ----------------------------------------------------------------- robot self-filter
+def _arm_scene(tcp, held: bool, size=(0.14, 0.185)):
+    """The scene with the TCP at ``tcp`` (gripper down), holding the screw box if ``held``;
+    returns the frame, the true box and the robot pose the filter gets."""
+    from pickassist.perception.self_filter import RobotPose
+    from pickassist.robot import down_quat
+    from pickassist.world_core.scene import SCREW_BOX_SIZE
+
+    s = WorldScene(size, renderer="tiny")
+    try:
+        r = s.arm.ik(np.asarray(tcp, float), down_quat(0.0))
+        assert r.ok, r
+        width = SCREW_BOX_SIZE[1] - 0.004 if held else 0.085
+        s.set_robot(r.q, width)
+        if held:
+            p, _ = s.arm.link_pose("tcp")
+            # grasped across its 6 cm side at mid-height, as the grasp detector's first TCP height
+            pb.resetBasePositionAndOrientation(s.objects["screw_box"], p.tolist(), [0, 0, 0, 1],
+                                               physicsClientId=s.cid)
+            s.attach_to("screw_box", "gripper")
+            s.set_robot(r.q, width)
+        frame = decode_frame(render_scene_frame(s, CAM, stamp_ns=5, seq=7))
+        box = s.obstacle
+    finally:
+        s.close()
+    return frame, box, RobotPose(5, 11, r.q, width, "screw_box" if held else None, "robot/state")
+
+
+@pytest.mark.parametrize("where", ["over", "beside"])
+def test_arm_near_the_box_filtered_out(estimator, where):
+    """The arm over the box (a hand-over of the screw box) or beside it: merged into the box
+    without the self-filter, the true box with it."""
+    top = CELL.table_top_z + 0.185
+    tcp = {"over": [0.16, 0.0, top + 0.09], "beside": [0.10, 0.13, top - 0.03]}[where]
+    frame, box, robot = _arm_scene(tcp, held=True)
+    raw = estimator.measure(frame)
+    m = estimator.measure(frame, robot)
+    err_raw = max(np.max(np.abs(raw.size - box.size)), np.linalg.norm(raw.center - box.center))
+    print(f"{where}: without {np.round(raw.size, 3)} conf {raw.confidence:.2f}; "
+          f"with {np.round(m.size, 4)} conf {m.confidence:.2f}, {m.robot_points} robot points")
+    assert not raw.detected or err_raw > 0.03, (raw.size, raw.center)  # the problem
+    assert m.detected and m.robot is robot and m.robot_points > 500
+    np.testing.assert_allclose(m.size, box.size, atol=0.01)
+    assert np.linalg.norm(m.center - box.center) <= 0.01, (m.center, box.center)
+    assert abs(m.yaw) < 0.03 and m.confidence > 0.5
+
+
+def test_arm_far_away_measurement_unchanged(estimator):
+    """The arm over the screw box's place, far from the box: the filter changes nothing."""
+    frame, box, robot = _arm_scene([-0.12, -0.32, CELL.table_top_z + 0.15], held=False)
+    raw = estimator.measure(frame)
+    m = estimator.measure(frame, robot)
+    assert raw.detected and m.detected and m.robot_points > 500
+    np.testing.assert_allclose(m.size, raw.size, atol=0.001)
+    np.testing.assert_allclose(m.center, raw.center, atol=0.001)
+    assert abs(m.confidence - raw.confidence) < 0.02 and abs(m.yaw - raw.yaw) < 0.005
+    np.testing.assert_allclose(m.size, box.size, atol=0.015)
+
+
+def test_message_names_the_robot_state_it_used(estimator):
+    frame, _, robot = _arm_scene([-0.12, -0.32, CELL.table_top_z + 0.15], held=False)
+    with_robot = estimator.message(estimator.measure(frame, robot), frame, "camera/scene/rgbd")
+    without = estimator.message(estimator.measure(frame), frame, "camera/scene/rgbd")
+    check("obstacle", dict(with_robot, seq=0, schema_version=1))
+    assert with_robot["inputs"] == [{"key": "camera/scene/rgbd", "seq": 7}, {"key": "robot/state", "seq": 11}]
+    assert without["inputs"] == [{"key": "camera/scene/rgbd", "seq": 7}]  # measured without a self-filter
