@@ -246,11 +246,12 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
     with open(run_dir / "cell.log", "w") as log:
         launcher = Launcher(list(CELL_SERVICES), opts, port=0, out=log,
                             niceness=None if niceness else {}).start()
-        probe = None
         cpu = {}
+        # Subscribed before the services come up: on a loaded machine the world's person
+        # may start (12 s after its first frame) before the slowest service is alive.
+        probe = Probe(launcher.router)
         try:
             ok, alive_s, seen = launcher.wait_alive(timeout_s=30.0)
-            probe = Probe(launcher.router)
             while time.monotonic() - t0 < 120.0:
                 launcher.poll()
                 if probe.person_end_mono is not None and time.monotonic() - probe.person_end_mono > tail_s:
@@ -260,8 +261,7 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
             by_pid = cpu_seconds([c.proc.pid for c in live])
             cpu = {c.name: by_pid[c.proc.pid] for c in live}
         finally:
-            if probe is not None:
-                probe.close()
+            probe.close()
             launcher.stop()
     wall_s = time.monotonic() - t0
     load_after = os.getloadavg()
@@ -274,7 +274,9 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
         samples.append({"seq": k[1], "latency_ms": ms, "recorder_latency_ms": rec.get(k),
                         "compute_ms": None if c is None else c["compute_ms"],
                         "codec_ms": None if c is None else c["codec_ms"]})
+    n_plans = sum(1 for _ in iter_messages(str(recording), keys=["plan/robot"], decode=False))
     return {"task": task, "seed": seed, "niceness": "on" if niceness else "off",
+            "plans_recorded": n_plans, "plans_paired": len(lat),
             "services_alive_s": alive_s if ok else None, "person_ended": probe.person_end_mono is not None,
             "wall_s": wall_s, "load_avg_before": list(load_before), "load_avg_after": list(load_after),
             "cpu_s": cpu, "replay_exact": replay_predictor(recording, model).ok,

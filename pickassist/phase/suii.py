@@ -272,6 +272,25 @@ def _backtrack(rows: list[np.ndarray]) -> tuple[np.ndarray, float]:
     return path, dist
 
 
+def _predecessors(prev: np.ndarray) -> np.ndarray:
+    """For every column ``j`` of the next DP row, the column of row ``prev`` (padded as in
+    :func:`_asymmetric_rows`) that :func:`_backtrack` steps back to from ``j``.
+
+    The same rule, vectorised: the smallest of :math:`D_{i-1,j-1}` (diagonal),
+    :math:`D_{i-1,j}` (stay) and :math:`D_{i-1,j-2}` (double step), ties preferring that
+    order; column 0 steps back to 0.
+    """
+    n = prev.shape[0] - 2
+    j = np.arange(n)
+    diag, stay, double = prev[1:-1], prev[2:], prev[:-2]
+    take = stay < diag
+    pred = np.where(take, j, j - 1)
+    best = np.where(take, stay, diag)
+    pred = np.where(double < best, j - 2, pred)
+    pred[0] = 0
+    return pred
+
+
 def _asymmetric_open_end(cost: np.ndarray) -> tuple[np.ndarray, float]:
     """Open-end DTW, asymmetric step pattern, numpy row recursion (see :func:`_asymmetric_rows`)."""
     rows: list[np.ndarray] = []
@@ -487,6 +506,8 @@ class SUIITracker:
         self._t = np.zeros(0)
         self._h = np.zeros((0, 0))
         self._rows: list[np.ndarray] = []
+        self._pred: list[list[int] | None] = []
+        self._path = np.zeros(0, dtype=np.int64)
         self._obs_t: list[np.ndarray] = []
         self._obs_h: list[np.ndarray] = []
         self._obs_a: list[np.ndarray] = []
@@ -519,9 +540,41 @@ class SUIITracker:
                 self._obs_h = [np.concatenate(self._obs_h)]
                 self._obs_a = [np.concatenate(self._obs_a)]
         self._t, self._h = t.copy(), h.copy()
-        idx, dist = _backtrack(self._rows)
+        idx, dist = self._backtrack()
         idx = np.minimum(idx, s.n_points - 1)
         obs = Resampled(t=self._obs_t[0], human=self._obs_h[0], robot=None,
                         axis_values=self._obs_a[0])
         return SUIIEstimate(index_last=int(idx[-1]), indices=idx, observation=obs,
                             n_points=s.n_points, distance=dist)
+
+    def _backtrack(self) -> tuple[np.ndarray, float]:
+        """:func:`_backtrack` of the rows so far, reusing the previous path.
+
+        Each row's step-back columns are computed once (:func:`_predecessors`), so the
+        path from any cell is fixed once its row exists.  Walking back from the new open
+        end, the walk joins the previous path as soon as it reaches one of its cells, and
+        from there on is that path: only the steps to that cell (usually one or two) are
+        taken, instead of one Python step per observed point.  Same path and distance
+        as :func:`_backtrack` (tested).
+        """
+        rows = self._rows
+        for i in range(len(self._pred), len(rows)):
+            self._pred.append(None if i == 0 else _predecessors(rows[i - 1]).tolist())
+        m = len(rows)
+        last = rows[-1][2:]
+        j = int(np.argmin(last))
+        dist = float(last[j])
+        old = self._path
+        n_old = old.shape[0]
+        path = np.empty(m, dtype=np.int64)
+        path[-1] = j
+        pred = self._pred
+        for i in range(m - 1, 0, -1):
+            j = pred[i][j]
+            r = i - 1
+            if r < n_old and old[r] == j:
+                path[:i] = old[:i]
+                break
+            path[r] = j
+        self._path = path
+        return path, dist  # the caller clips it into a new array

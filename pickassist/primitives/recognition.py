@@ -15,11 +15,39 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
-from scipy.special import logsumexp
 
 from pickassist.errors import UserError
 
 from .interaction import IProMP
+
+
+def _logsumexp(a: np.ndarray) -> float:
+    """``log(sum(exp(a)))`` of a 1-D float array, the same floats as
+    ``scipy.special.logsumexp(a)`` (SciPy 1.15+) without its array-API dispatch.
+
+    SciPy's algorithm (Blanchard, Higham and Higham 2021): with ``a* = max(a)`` taken by
+    the ``m`` entries equal to it and the others' shifted sum
+    ``s = sum_{a_i < a*} exp(a_i - a*) / m``,
+
+        logsumexp(a) = log1p(s) + log(m) + a*,
+
+    falling back to ``log(sum(exp(a)))`` when that is not finite (every entry ``-inf``).
+    The same numpy ufuncs on the same shapes and in the same order as SciPy's code, so
+    every result is bit-identical (``tests/test_recognition_fast.py``); SciPy's generic
+    path cost ~0.1 ms per call, a noticeable share of the predictor's per-sample budget.
+    """
+    a = a.reshape(-1)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        out_inf = np.log(np.sum(np.exp(a), keepdims=True))
+        a_max = np.max(a, keepdims=True)
+        i_max = a == a_max
+        m = np.sum(i_max.astype(a.dtype), keepdims=True, dtype=a.dtype)
+        rest = a.copy()
+        rest[i_max] = -np.inf
+        s = np.sum(np.exp(rest - a_max), keepdims=True, dtype=a.dtype)
+        s = np.where(s == 0, s, s / m)
+        out = np.log1p(s) + np.log(m) + a_max
+    return float(out[0] if np.isfinite(out[0]) else out_inf[0])
 
 
 def _log_priors(names: list[str], priors: Mapping[str, float] | None) -> np.ndarray:
@@ -81,7 +109,7 @@ def task_probabilities(
     if np.all(np.isneginf(ll)):
         raise UserError("task_probabilities: every task has log-likelihood -inf")
     logp = ll + _log_priors(names, priors)
-    logp = logp - logsumexp(logp)
+    logp = logp - _logsumexp(logp)
     p = np.exp(logp)
     p /= p.sum()
     return {n: float(v) for n, v in zip(names, p)}
