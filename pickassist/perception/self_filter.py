@@ -273,6 +273,10 @@ def link_capsules(urdf_path: str | None = None, fit_tol: float = 0.01, max_per_l
     key = (urdf_path, fit_tol, max_per_link, density, seed)
     if key in _CAPSULES:
         return _CAPSULES[key]
+    cached = _read_cache(urdf_path, key[1:])
+    if cached is not None:
+        _CAPSULES[key] = cached
+        return cached
     rng = np.random.default_rng(seed)
     caps: list[Capsule] = []
     over: dict[str, float] = {}
@@ -296,7 +300,50 @@ def link_capsules(urdf_path: str | None = None, fit_tol: float = 0.01, max_per_l
         over[link] = o
         caps.extend(Capsule(link, a, b, r, rd) for a, b, r, rd in fit)
     _CAPSULES[key] = (caps, over)
+    _write_cache(urdf_path, key[1:], caps, over)
     return caps, over
+
+
+def _cache_path(urdf_path: str, params: tuple):
+    """JSON file of a fit, named by the digest of the URDF's text and the fit's parameters."""
+    import hashlib
+    import os
+    import tempfile
+    from pathlib import Path
+
+    text = Path(urdf_path).read_bytes() + repr(params).encode()
+    d = Path(tempfile.gettempdir()) / f"pickassist-urdf-{os.getuid()}"
+    return d / f"capsules_{hashlib.sha256(text).hexdigest()[:16]}.json"
+
+
+def _read_cache(urdf_path: str, params: tuple):
+    """A fit stored by an earlier process (the fit takes 3-5 s), or None."""
+    import json
+
+    path = _cache_path(urdf_path, params)
+    try:
+        doc = json.loads(path.read_text())
+        caps = [Capsule(c["link"], np.array(c["a"]), np.array(c["b"]), float(c["radius"]), bool(c["rounded"]))
+                for c in doc["capsules"]]
+        return caps, {k: float(v) for k, v in doc["overshoot"].items()}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _write_cache(urdf_path: str, params: tuple, caps: list, over: dict) -> None:
+    import json
+    import os
+
+    path = _cache_path(urdf_path, params)
+    doc = {"capsules": [{"link": c.link, "a": c.a.tolist(), "b": c.b.tolist(), "radius": c.radius,
+                         "rounded": c.rounded} for c in caps], "overshoot": over}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass  # no cache: the next process fits again
 
 
 # ------------------------------------------------------------------------ held object

@@ -5,6 +5,13 @@ Subscribes ``camera/<camera>/rgbd`` (default ``scene``), measures the box with
 ``period`` seconds of frame time, and publishes ``env/obstacle`` when the measurement
 changes and at least once a second (:class:`~pickassist.perception.obstacle.PublishGate`,
 on frame stamps).  Bad frames are reported on ``diag/obstacle`` and skipped.
+
+It also subscribes ``robot/state`` (50-100 Hz) into a short history
+(:class:`~pickassist.perception.self_filter.RobotStateHistory`, by message stamps): each
+frame is measured with the robot's points left out, at the state nearest the frame's
+stamp (robot self-filter).  The state used is named in the message's ``inputs``; before
+any robot state arrives the box is measured without the filter and ``inputs`` names the
+frame alone.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
 from pickassist.perception.obstacle import ObstacleConfig, ObstacleEstimator, PublishGate
+from pickassist.perception.self_filter import RobotSelfFilter, RobotStateHistory
 
 __all__ = ["ObstacleService", "main"]
 
@@ -33,10 +41,12 @@ class ObstacleService:
         measurement takes ~60-100 ms; the world sends 25 frames/s).
     seed : int
         RANSAC seed.
+    self_filter : bool
+        Leave the robot's points out (at the ``robot/state`` nearest each frame's stamp).
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "scene",
-                 period_s: float = 0.2, seed: int = 0):
+                 period_s: float = 0.2, seed: int = 0, self_filter: bool = True):
         if not 0.0 <= period_s <= 10.0:
             raise UserError(f"--period-s {period_s} outside 0..10")
         self.core = ObstacleEstimator(ObstacleConfig(seed=seed))
@@ -46,13 +56,25 @@ class ObstacleService:
         self.bad = BadFrameReporter(svc.report)
         self.frames = ThrottledFrames(period_s, self.bad)
         self.measured = 0
+        self.robots = RobotStateHistory()
+        if self_filter:
+            # the robot model and its capsules now, not at the first frame with a robot state
+            self.core.self_filter = RobotSelfFilter(margin=self.core.config.self_filter_margin)
+            # Declared before the camera: the service thread dispatches its subscriptions in
+            # order, so the states that came in while a frame was measured are in the history
+            # before the next frame is.  A ring of 64 (0.6-1.3 s at 50-100 Hz) never blocks
+            # the bus and outlasts a measurement (~50-150 ms).
+            svc.subscribe("robot_state", self._on_robot_state, latest=True, depth=64)
         svc.subscribe("camera_frame", self._on_frame, name=camera)
+
+    def _on_robot_state(self, msg: dict, key: str) -> None:
+        self.robots.add(msg, key)
 
     def _on_frame(self, msg: dict, key: str) -> None:
         frame = self.frames(msg, key)
         if frame is None:
             return
-        m = self.core.measure(frame)
+        m = self.core.measure(frame, self.robots.nearest(frame.stamp_ns))
         self.measured += 1
         if self.gate.should_publish(m, frame.stamp_ns):
             self.pub.publish(self.core.message(m, frame, key))
@@ -66,9 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera", default="scene", help="camera name (camera/<name>/rgbd), default scene")
     ap.add_argument("--period-s", type=float, default=0.2, help="measure at most one frame per period (s)")
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    ap.add_argument("--no-self-filter", action="store_true",
+                    help="measure the robot's points too (do not subscribe robot/state)")
     add_bus_arguments(ap)
     args = ap.parse_args(argv)
     return start("obstacle", lambda: ObstacleService(args.config, args.namespace, args.connect,
                                                      camera=args.camera, period_s=args.period_s,
-                                                     seed=args.seed),
+                                                     seed=args.seed, self_filter=not args.no_self_filter),
                  {"camera": args.camera})
