@@ -323,20 +323,49 @@ def test_first_plan_is_reached_on_a_checked_connecting_move(arm):
     assert core.follower.lag < 0.05  # it tracked the checked path closely
 
 
-def test_connecting_move_through_the_box_is_rejected(arm):
-    box = obstacle_box(0.14, 0.185)
+def _parked_beside_the_box(arm, box, depth):
     core = ExecutorCore(arm=arm, obstacle=box)
     t = _enter(core, "OHTR_screwdriver", "FO", T0)
-    # park the arm low on one side of the box, then offer a plan starting low on the other
-    side = [box.center[0], box.center[1] - 0.25, box.top_z - 0.05]
+    side = [box.center[0], box.center[1] - 0.25, box.top_z - depth]
     r = arm.ik(side, down_quat(), seed=core.follower.q)
     assert r.ok
     core.follower.q = r.q.copy()
-    other = [box.center[0], box.center[1] + 0.25, box.top_z - 0.05]
+    core._kinematics()
+    other = [box.center[0], box.center[1] + 0.25, box.top_z - depth]
     tt, pp, oo, _ = segment(other, np.array(other) + [0, 0.05, 0.1], down_quat(), down_quat(), t, 2.0)
-    v = core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t)
+    return core, t, plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver")
+
+
+def test_connecting_move_through_the_box_is_rejected(arm):
+    box = obstacle_box(0.14, 0.185)
+    # parked low on one side of the box, a plan starting low on the other: neither the
+    # direct move nor one lifted by 6 or 12 cm first clears the box
+    core, t, plan = _parked_beside_the_box(arm, box, 0.14)
+    v = core.on_plan(plan, t)
     assert not v.ok and v.reason == "clearance" and "start" in v.details.get("segment", "")
     assert core.follower.traj is None
+
+
+def test_connecting_move_lifts_first_when_the_direct_one_is_not_clear(arm):
+    from pickassist.executor_core.safety import sweep_clearance
+
+    box = obstacle_box(0.14, 0.185)
+    core, t, plan = _parked_beside_the_box(arm, box, 0.0)
+    q0 = core.follower.q.copy()
+    # the direct joint-space move cuts through the box ...
+    assert sweep_clearance(core.scene, np.array([q0, core.arm.ik(plan["positions"][0], down_quat(),
+                                                                  seed=q0).q]), core.cfg.safety) is not None
+    core.arm.set_joints(q0)
+    v = core.on_plan(plan, t)
+    assert v.ok
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "connect_lifted" for d in diags), diags
+    # ... the route taken goes up first, and every step of it keeps the clearance
+    traj = core.follower.traj
+    z = [core.arm.fk(q)[0][2] for q in traj.q[:40]]
+    assert max(z) > core.arm.fk(q0)[0][2] + 0.05
+    assert sweep_clearance(core.scene, traj.q, core.cfg.safety) is None
+    core.arm.set_joints(core.follower.q)
 
 
 def test_outdated_plan_is_caught_up_when_the_subtask_starts(arm):
@@ -537,3 +566,26 @@ def test_a_late_control_step_is_made_up_in_sub_steps(arm):
     assert moved < 0.02, moved  # sub-steps of 20 ms against steps of 10 ms
     diags = [m for k, m in late.drain() if k == "diagnostic"]
     assert any(d["code"] == "control_late" and "made up in sub-steps" in d["message"] for d in diags), [(d["code"], d["message"]) for d in diags]
+
+
+def test_slowed_plan_is_finished_after_the_plans_stop_at_its_own_end(arm):
+    """A plan too fast for the joint limits is followed slowed down, so it outlasts the
+    person's predicted motion; once its own (unslowed) end has passed, no newer plan is
+    coming and the watchdog keeps watching the hand only."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    target = HO_POINT
+    tt, pp, oo, _ = segment(core.tcp_position, target, down_quat(), down_quat(), t, 0.8)
+    v = core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t)
+    assert v.ok and v.times_ns[-1] > tt[-1] + 100_000_000  # slowed
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "plan_slowed" for d in diags), diags
+    for k in range(300):  # the same plan re-sent every 100 ms until its own end, then none
+        if k % 10 == 9 and t < tt[-1]:
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=2 + k, task="OHTR_screwdriver"), t)
+        core.on_hand(_hand_msg(t, target + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert not any(d["code"] == "watchdog" for d in diags), diags
+    assert np.linalg.norm(core.tcp_position - target) < 0.005

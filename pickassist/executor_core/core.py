@@ -51,7 +51,7 @@ import numpy as np
 
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
-from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan
+from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan, plan_arrays
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 from pickassist.geometry import CELL, Box
@@ -125,6 +125,9 @@ class ExecutorConfig:
     together when the person starts covering; a later PUO of that object is then done)."""
     prepare_lift: float = 0.03
     """How far the prepared object is lifted (m): the cloth's edge just off the table."""
+    connect_lifts: tuple[float, ...] = (0.06, 0.12)
+    """Heights (m) the TCP may rise first on the move onto a plan's start when the direct
+    move is not clear (see ``ExecutorCore._connected``)."""
     max_step_ns: int = 20_000_000
     """Longest single control step; a longer gap between calls is made up in sub-steps."""
     late_report_ns: int = 100_000_000
@@ -223,6 +226,10 @@ class _FollowPlans(_Stage):
             core._try_plan(core._pending_plan, now)
 
     def update(self, core, now):
+        if (core._connecting_until is not None and now >= core._connecting_until
+                and core._pending_plan is not None and core._plan_fits(core._pending_plan)):
+            core._connecting_until = None  # on the plan now: the newest one blends in
+            core._try_plan(core._pending_plan, now)
         if self.accepted == 0:
             if now - self.t0 > core.cfg.plan_wait_timeout_ns:
                 raise _Failed(f"{self.label}: no acceptable plan within "
@@ -342,11 +349,14 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
+        self._connecting_until: int | None = None
+        """End of the connecting move onto the plan being followed (None: on the plan)."""
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
         self._hand_history: collections.deque = collections.deque()
         self._live_plan = True
+        self._live_plan_until = 0
         self._last_decided: str | None = None
         self._stages: list[_Stage] = []
         self._stage_i = 0
@@ -385,6 +395,14 @@ class ExecutorCore:
         """plan/robot: follow it if a plan-following subtask of its task is running."""
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
+            if (self._connecting_until is not None and now_ns < self._connecting_until
+                    and not self.paused and self.follower.traj is not None):
+                # on the checked move onto a plan: a newer plan waits for its end, because
+                # blending from the connecting move into a plan whose start lies elsewhere
+                # cuts an unchecked corner (a covering run: 4 mm from the box, protective stop)
+                self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
+                self._pending_plan = msg
+                return None
             return self._try_plan(msg, now_ns)
         self._pending_plan = msg
         return None
@@ -594,7 +612,11 @@ class ExecutorCore:
             # only while the reference still runs: converging onto the last point of an ended
             # plan is that plan's own motion, not a stale one
             # a re-timed (caught-up) plan is the executor's own: no newer plan is coming for it
-            stale = self.watchdog.stale(now, ("plan", "hand") if self._live_plan else ("hand",))
+            # and a slowed plan outlasts the person's predicted motion: past its own end no
+            # newer plan is coming either (a covering run: stopped mid-cloth 0.5 s after the
+            # person's motion ended)
+            live = self._live_plan and now < self._live_plan_until
+            stale = self.watchdog.stale(now, ("plan", "hand") if live else ("hand",))
             if stale:
                 self.paused = True
                 self.follower.stop()
@@ -670,6 +692,7 @@ class ExecutorCore:
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
         self.paused = False
         self._pending_plan = None
+        self._connecting_until = None
 
     def _fail(self, reason: str, now: int) -> None:
         self._diag("error", "subtask_failed", f"{self.task}/{self.subtask}: {reason}", now)
@@ -736,6 +759,7 @@ class ExecutorCore:
                 return v
         self._pending_plan = None
         self._live_plan = live
+        self._live_plan_until = int(plan_arrays(msg)[0][-1])  # the plan's own end, before any slowing
         self.follower.follow(traj, now)
         self.paused = False
         stage = self._stage()
@@ -746,36 +770,73 @@ class ExecutorCore:
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.
 
-        The move is a minimum-jerk joint-space segment, q(s) = q0 + s (q1 - q0), of duration
+        The move is one or two minimum-jerk joint-space segments, q(s) = q0 + s (q1 - q0),
+        each of duration
 
             T = max(0.3 s, 1.875 |dq| / (0.8 v_max), sqrt(5.77 |dq| / (0.8 a_max)))
 
-        (peak speed and acceleration of the min-jerk profile within 80 % of the limits); its
-        straight joint path is swept against the table and the box like any plan.  The
-        plan is delayed by whatever the move needs beyond the plan's own start time.
-        Returns (None, details) when the move is not clear.
+        (peak speed and acceleration of the min-jerk profile within 80 % of the limits),
+        each straight joint path swept against the table and the box like any plan.  The
+        direct segment is tried first; if it is not clear, the TCP goes up first (by
+        ``connect_lifts``, as a pick-and-place cell leaves a surface), then to the plan's
+        start: a covering robot that holds the cloth beside the box and starts late would
+        otherwise cut the box's corner on its way onto the plan (a covering run: every plan
+        rejected, 10-20 mm from the box).  The plan is delayed by whatever the move needs
+        beyond the plan's own start time.  Returns (None, details) when no move is clear.
         """
         from pickassist.executor_core.plans import min_jerk
         from pickassist.executor_core.safety import sweep_clearance
 
         q0, q1 = self.follower.q, traj.q[0]
-        dq = float(np.max(np.abs(q1 - q0)))
-        if dq < 0.02:
+        self._connecting_until = None
+        if float(np.max(np.abs(q1 - q0))) < 0.02:
             return traj, {}
         vmax, amax = self._limits()
-        dur = max(0.3, 1.875 * dq / (0.8 * vmax), float(np.sqrt(5.77 * dq / (0.8 * amax))))
-        bad = sweep_clearance(self.scene, np.array([q0, q1]), self.cfg.safety)
+
+        def duration(a, b):
+            dq = float(np.max(np.abs(b - a)))
+            return max(0.3, 1.875 * dq / (0.8 * vmax), float(np.sqrt(5.77 * dq / (0.8 * amax))))
+
+        routes = [[q0, q1]]
+        for lift in self.cfg.connect_lifts:
+            r = self.arm.ik(self._tcp + [0.0, 0.0, lift], self._tcp_o, seed=q0)
+            if r.ok:
+                routes.append([q0, r.q, q1])
+        bad = None
+        for route in routes:
+            bad = None
+            for a, b in zip(route[:-1], route[1:]):
+                bad = sweep_clearance(self.scene, np.array([a, b]), self.cfg.safety)
+                if bad is not None:
+                    break
+            if bad is None:
+                break
         self.arm.set_joints(self.follower.q)
         if bad is not None:
             return None, dict(bad.details, segment="move to the plan's start")
-        n = max(2, int(np.ceil(dur / 0.02)) + 1)
-        u = np.linspace(0.0, 1.0, n)
-        t_c = now + 20_000_000 + np.round(u * dur * 1e9).astype(np.int64)
-        q_c = q0 + min_jerk(u)[:, None] * (q1 - q0)
+        t_prev = now + 20_000_000
+        t_parts, q_parts = [], []
+        for i, (a, b) in enumerate(zip(route[:-1], route[1:])):
+            dur = duration(a, b)
+            n = max(2, int(np.ceil(dur / 0.02)) + 1)
+            u = np.linspace(0.0, 1.0, n)
+            t_c = t_prev + np.round(u * dur * 1e9).astype(np.int64)
+            q_c = a + min_jerk(u)[:, None] * (b - a)
+            if i:  # the via point is the previous segment's last sample
+                t_c, q_c = t_c[1:], q_c[1:]
+            t_parts.append(t_c)
+            q_parts.append(q_c)
+            t_prev = int(t_c[-1])
+        t_c, q_c = np.concatenate(t_parts), np.vstack(q_parts)
+        n = len(t_c)
         shift = max(0, int(t_c[-1]) - int(traj.times_ns[0]))
         t_p = traj.times_ns[1:] + shift
         times = np.concatenate([t_c, t_p])  # t_p[0] > t_c[-1]: plan times strictly increase
         g = None if traj.gripper is None else np.concatenate([np.full(n, traj.gripper[0]), traj.gripper[1:]])
+        self._connecting_until = int(t_c[-1])
+        if len(routes[0]) != len(route):
+            self._diag("info", "connect_lifted", "the direct move to the plan's start was not clear: "
+                       f"lifted {float(self.arm.fk(route[1])[0][2] - self._tcp[2]) * 100:.0f} cm first", now)
         return JointTrajectory(times, np.vstack([q_c, traj.q[1:]]), g), {}
 
     def _slowed(self, msg: dict, now: int, first: Verdict) -> Verdict | None:
