@@ -148,3 +148,118 @@ def test_grasp_orientation_convention_matches_the_robot():
     assert quat_angle(grasp_quaternion(HOME_CLOSING), down_quat(0.0)) < 1e-6
     # and a grasp closing along world x is the home orientation turned by 90 degrees
     assert quat_angle(grasp_quaternion(np.array([1.0, 0.0, 0.0])), down_quat(np.pi / 2)) < 1e-6
+
+
+def test_clearance_is_the_capped_distance(detector):
+    """The survivors' collision check (``clearance``) agrees with the full ``distance`` under its cap."""
+    g = detector.gripper
+    rng = np.random.default_rng(3)
+    for opening in (0.0, 0.03, 0.07, 0.09):
+        # points around the fingers and the palm, and far ones
+        pts = rng.uniform([-0.09, -0.06, -0.15], [0.09, 0.06, 0.04], (600, 3))
+        full = g.distance(pts, opening)
+        for cap in (0.005, 0.01, 0.04):
+            for sub in (pts, pts[full > 0.0], pts[full > 0.012], pts[:0]):
+                want = min(cap, float(g.distance(sub, opening).min())) if len(sub) else cap
+                assert g.clearance(sub, opening, cap) == pytest.approx(want, abs=1e-12)
+    assert g.reach < 0.10  # the fingers at full opening and the wrist column
+
+
+def test_masked_quantile_matches_numpy():
+    from pickassist.perception.grasp import _masked_quantile
+
+    rng = np.random.default_rng(4)
+    vals = rng.normal(size=(40, 30))
+    mask = rng.random((40, 30)) < rng.uniform(0.02, 0.9, (40, 1))
+    mask[0] = False
+    mask[1] = False
+    mask[1, 7] = True  # one value
+    got = _masked_quantile(vals, mask, 0.75)
+    assert np.isnan(got[0]) and got[1] == vals[1, 7]
+    for r in range(2, 40):
+        if mask[r].any():
+            assert got[r] == pytest.approx(np.quantile(vals[r][mask[r]], 0.75), abs=1e-12)
+
+
+def _moved(scene, name, dxy):
+    body = scene.objects[name]
+    p, o = scene.object_pose(name)
+    pb.resetBasePositionAndOrientation(body, (p + [dxy[0], dxy[1], 0.0]).tolist(), o.tolist(),
+                                       physicsClientId=scene.cid)
+    return p, o
+
+
+def test_scene_gate_detects_only_on_change(scene):
+    from pickassist.perception.grasp import SceneGate
+
+    gate = SceneGate(refresh_s=5.0)
+    s = 1_000_000_000
+    rng = np.random.default_rng(5)
+    f0 = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s, seq=0))
+    assert gate(f0, "OHTH_screwdriver") == "first"
+    # the same scene, with depth noise (1.5 mm, as the lift trials): nothing to do
+    for k in range(1, 4):
+        f = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s + k * 400_000_000, seq=k, depth_noise_m=0.0015,
+                                            rng=rng))
+        assert gate(f, "OHTH_screwdriver") is None
+    # 1 cm of the screw box
+    p, o = _moved(scene, "screw_box", (0.0, 0.01))
+    try:
+        f = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s + 2_000_000_000, seq=5))
+    finally:
+        pb.resetBasePositionAndOrientation(scene.objects["screw_box"], p.tolist(), o.tolist(),
+                                           physicsClientId=scene.cid)
+    assert gate(f, "OHTH_screwdriver") == "moved:screw_box"
+    assert gate(f, "OHTH_screwdriver") is None  # that frame is the reference now
+    f = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s + 2_500_000_000, seq=6))
+    assert gate(f, "OHTH_screwdriver") == "moved:screw_box"  # and back
+    assert gate(f, "OHTR_screwdriver") == "task"
+    assert gate(f, "OHTR_screwdriver", hand=[0.3, 0.1, 0.9]) == "hand"  # a fetch minds the hand
+    assert gate(f, "OHTR_screwdriver", hand=[0.31, 0.1, 0.9]) is None  # 1 cm
+    late = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s + 8_000_000_000, seq=7))
+    assert gate(late, "OHTR_screwdriver", hand=[0.31, 0.1, 0.9]) == "refresh"
+
+
+def test_service_publishes_at_once_then_only_on_change(scene, detector, monkeypatch):
+    """The grasp service's frame path (no router: the publisher is replaced by a list)."""
+    import pickassist.perception.grasp as grasp_mod
+    from services.grasp.service import GraspService
+
+    monkeypatch.setattr(grasp_mod.GraspDetector, "__post_init__", lambda self: setattr(self, "gripper",
+                                                                                      detector.gripper))
+    svc = GraspService(period_s=0.2, min_interval_s=0.5, refresh_s=5.0)
+    sent = []
+    monkeypatch.setattr(svc.pub, "publish", lambda msg: sent.append(msg))
+    key = "camera/scene/rgbd"
+    s = 1_000_000_000
+    msg = render_scene_frame(scene, CAM, stamp_ns=s, seq=0)
+    svc._on_frame(msg, key)
+    assert len(sent) == 1 and sent[0]["stamp_ns"] == s  # the first frame at once
+    check("grasp_set", dict(sent[0], seq=0, schema_version=1))
+    # 25 frames/s of an unchanged scene for 3 s: looked at 5 times a second, never detected on
+    for k in range(1, 75):
+        svc._on_frame(dict(msg, stamp_ns=s + k * 40_000_000, seq=k), key)
+    assert len(sent) == 1
+    # the screw box moves: the next frame looked at is detected on
+    p, o = _moved(scene, "screw_box", (0.01, 0.0))
+    try:
+        moved = render_scene_frame(scene, CAM, stamp_ns=s + 3_200_000_000, seq=75)
+    finally:
+        pb.resetBasePositionAndOrientation(scene.objects["screw_box"], p.tolist(), o.tolist(),
+                                           physicsClientId=scene.cid)
+    svc._on_frame(moved, key)
+    assert len(sent) == 2 and svc.reasons == {"first": 1, "moved": 1}
+    def box(m):
+        return [o_ for o_ in m["objects"] if o_["object"] == "screw_box"][0]["candidates"]
+
+    assert sent[1]["stamp_ns"] == moved["stamp_ns"] and box(sent[1]) != box(sent[0])
+    # back at once, but within min_interval_s of the last detection: waits for it
+    svc._on_frame(dict(msg, stamp_ns=s + 3_500_000_000, seq=76), key)
+    assert len(sent) == 2
+    svc._on_frame(dict(msg, stamp_ns=s + 3_800_000_000, seq=77), key)
+    assert len(sent) == 3
+    # a decided task is a new constraint
+    svc._on_intent({"seq": 1, "decided": "OHTH_screwdriver"}, "task/intent")
+    svc._on_frame(dict(msg, stamp_ns=s + 4_400_000_000, seq=78), key)
+    assert len(sent) == 4 and all(c["part"] == "screw" for o_ in sent[3]["objects"] if o_["object"] == "screwdriver"
+                                  for c in o_["candidates"])

@@ -68,7 +68,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import cv2
 import numpy as np
@@ -77,7 +77,8 @@ from pickassist.geometry import CELL
 from pickassist.perception.frames import Frame
 from pickassist.perception.tracker import glove_mask
 
-__all__ = ["GraspCandidate", "GraspConfig", "GraspDetector", "GripperModel", "OBJECTS", "ObjectSpec",
+__all__ = ["GraspCandidate", "GraspConfig", "GraspDetector", "GripperModel", "OBJECTS", "ObjectSpec", "ObjectStats",
+           "SceneGate",
            "PartSpec", "grasp_quaternion"]
 
 
@@ -150,6 +151,20 @@ OBJECTS: tuple[ObjectSpec, ...] = (
 """The objects of the cell (:mod:`pickassist.world_core.scene` paints them these colours)."""
 
 
+def search_regions(spec: ObjectSpec, table_z: float, hand=None) -> list[tuple]:
+    """Where ``spec`` is looked for: (centre (3,), horizontal radius, (z_lo, z_hi)) per region.
+
+    Its table places (cylinders of ``region_radius`` from just under the table top to
+    25 cm above it) and, for an object a person may hold, 20 cm around the hand.
+    """
+    regions = [(np.array([x, y, table_z + 0.10]), spec.region_radius, (table_z - 0.01, table_z + 0.25))
+               for x, y in spec.places]
+    if spec.in_hand and hand is not None:
+        h = np.asarray(hand, float)
+        regions.append((h, 0.20, (h[2] - 0.20, h[2] + 0.20)))
+    return regions
+
+
 # ----------------------------------------------------------------------------- gripper
 _DOP_DIRS = np.array([d for d in ((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1))
                       if any(d)], float)
@@ -175,7 +190,8 @@ def _masked_quantile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarr
     j1 = np.minimum(j + 1, np.maximum(k - 1, 0))
     rows = np.arange(len(v))
     lo, hi = v[rows, j], v[rows, j1]
-    out = lo + (pos - j) * np.where(j1 > j, hi - lo, 0.0)
+    with np.errstate(invalid="ignore"):  # inf - inf in rows with nothing selected
+        out = lo + (pos - j) * np.where(j1 > j, hi - lo, 0.0)
     out[k == 0] = np.nan
     return out
 
@@ -363,6 +379,12 @@ class GripperModel:
         return float(min(cap, val.min()))
 
 
+@lru_cache(maxsize=4)
+def _gripper_model(approach: float) -> GripperModel:
+    """:meth:`GripperModel.from_robot`, built once per process (0.5 s: pybullet, the URDF's meshes, hulls)."""
+    return GripperModel.from_robot(approach)
+
+
 # --------------------------------------------------------------------------- detection
 @dataclass(frozen=True)
 class GraspConfig:
@@ -428,7 +450,27 @@ class GraspDetector:
 
     def __post_init__(self):
         if self.gripper is None:
-            self.gripper = GripperModel.from_robot(self.config.approach_height)
+            self.gripper = _gripper_model(self.config.approach_height)
+
+    def warm_up(self) -> None:
+        """Import and run once what the first detection would otherwise pay for.
+
+        open3d's import (0.9 s), scipy.spatial's (0.25 s) and their first calls; the
+        grasp service calls this before it subscribes, so its first frame is detected on
+        at the detector's own speed (in a cell run, the first ``grasp/pose`` came 3.7 s
+        after the first frame, most of it this and contention at start-up).
+        """
+        from scipy.spatial import cKDTree
+
+        o3d = _o3d()
+        rng = np.random.default_rng(0)
+        pts = rng.uniform(-0.02, 0.02, (64, 3))
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pc.cluster_dbscan(eps=self.config.dbscan_eps, min_points=4, print_progress=False)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=self.config.normal_knn))
+        cKDTree(pts[:, :2]).query_ball_point(pts[0, :2], 0.01)
+        grasp_quaternion(HOME_CLOSING)
+        self.gripper.clearance(pts, 0.05, _CLEAR_SAT)
 
     # ------------------------------------------------------------- segmentation
     def _part_masks(self, hsv: np.ndarray, spec: ObjectSpec) -> list[np.ndarray]:
@@ -456,13 +498,8 @@ class GraspDetector:
         if len(pts) < cfg.min_points:
             return None
         labels = lab.reshape(-1)[idx]
-        regions = [(np.array([x, y, cfg.table_z + 0.10]), spec.region_radius, (cfg.table_z - 0.01, cfg.table_z + 0.25))
-                   for x, y in spec.places]
-        if spec.in_hand and hand is not None:
-            h = np.asarray(hand, float)
-            regions.append((h, 0.20, (h[2] - 0.20, h[2] + 0.20)))
         best = None
-        for centre, radius, (z0, z1) in regions:
+        for centre, radius, (z0, z1) in search_regions(spec, cfg.table_z, hand):
             sel = (np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= radius) & (pts[:, 2] >= z0) & (pts[:, 2] <= z1)
             if sel.sum() < cfg.min_points:
                 continue
@@ -809,3 +846,143 @@ class GraspDetector:
                  "width": float(gc.width), "score": float(gc.score), "part": gc.part} for gc in cands]}
                 for name, cands in result.items()],
         }
+
+
+# --------------------------------------------------------------------------- scheduling
+@dataclass(frozen=True)
+class ObjectStats:
+    """Cheap statistics of one object's cloud in a frame, compared between frames by :class:`SceneGate`.
+
+    Attributes
+    ----------
+    points : int
+        Points of the object's part colours (soft parts included) in its search regions
+        (:func:`search_regions`).
+    centroid : ndarray (3,)
+        Their mean (m); NaN without points.
+    roi : (int, int, int, int) or None
+        Their image bounding box grown by :attr:`SceneGate.roi_margin_px` (u0, v0, u1, v1).
+    roi_depth : float
+        Mean depth (m) of all pixels with a reading in the reference's ``roi`` (anything
+        reaching in over the object - a hand, the arm - changes it).
+    """
+
+    points: int
+    centroid: np.ndarray
+    roi: tuple | None
+    roi_depth: float
+
+
+def _roi_depth(depth: np.ndarray, roi: tuple | None) -> float:
+    if roi is None:
+        return float("nan")
+    u0, v0, u1, v1 = roi
+    d = depth[v0:v1, u0:u1]
+    d = d[d > 0]
+    return float(d.mean()) if d.size else float("nan")
+
+
+@dataclass
+class SceneGate:
+    """Decides, on frame stamps, whether a frame needs a new grasp detection.
+
+    A detection costs 100-300 ms of CPU; these statistics a few ms (the objects' paint
+    masks, their pixels back-projected and kept in the search regions, one depth mean
+    per object).  A frame is detected on when
+
+    * it is the first (``first``), or the decided task changed (``task``: the
+      constraint changes);
+    * an object changed since the last detected frame (``moved:<object>``): it appeared
+      or vanished, its point count changed by more than ``count_frac`` (at least
+      ``count_min`` points), its centroid moved more than ``move_m``, or the mean depth
+      over its image region changed by more than ``depth_m``;
+    * for a fetch (``OHTR_*``), the tracked hand moved more than ``hand_m`` (``hand``);
+    * ``refresh_s`` of frame time passed since the last detection (``refresh``).
+
+    Calibration (a recorded ``OHTH_screwdriver`` cell run, the world's JPEG colour and
+    mm depth): over the 12 s before anything moves, every statistic of every object
+    stayed exactly the same from frame to frame (the renderer is deterministic); a
+    1 cm shift of the screw box moves its centroid by about 1 cm.  The thresholds are
+    under a few millimetres of motion and above the 1.5 mm depth noise of the lift
+    trials' frames.
+    """
+
+    refresh_s: float = 5.0
+    count_frac: float = 0.15
+    count_min: int = 6
+    move_m: float = 0.004
+    depth_m: float = 0.006
+    hand_m: float = 0.03
+    roi_margin_px: int = 12
+    table_z: float = CELL.table_top_z
+    objects: tuple = OBJECTS
+    _ref: dict | None = field(default=None, repr=False)
+    _ref_ns: int | None = field(default=None, repr=False)
+    _ref_task: str | None = field(default=None, repr=False)
+    _ref_hand: np.ndarray | None = field(default=None, repr=False)
+
+    def stats(self, frame: Frame, hand=None) -> dict[str, ObjectStats]:
+        """:class:`ObjectStats` of every object; ``roi_depth`` over the reference's regions where there is one."""
+        hsv = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2HSV)
+        valid = frame.depth > 0
+        w = frame.width
+        out = {}
+        for spec in self.objects:
+            m = np.zeros(valid.shape, bool)
+            for part in spec.parts + tuple(spec.soft):
+                for lo, hi in part.hue:
+                    m |= cv2.inRange(hsv, (lo, part.s[0], part.v[0]), (hi, part.s[1], part.v[1])) > 0
+            pts, idx = frame.points(m & valid)
+            keep = np.zeros(len(pts), bool)
+            for centre, radius, (z0, z1) in search_regions(spec, self.table_z, hand):
+                keep |= (np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) <= radius) & \
+                        (pts[:, 2] >= z0) & (pts[:, 2] <= z1)
+            pts, idx = pts[keep], idx[keep]
+            roi = None
+            if len(idx):
+                v, u = np.divmod(idx, w)
+                r = self.roi_margin_px
+                roi = (max(0, int(u.min()) - r), max(0, int(v.min()) - r),
+                       min(w, int(u.max()) + r + 1), min(frame.height, int(v.max()) + r + 1))
+            ref = None if self._ref is None else self._ref.get(spec.name)
+            at = roi if ref is None or ref.roi is None else ref.roi  # the same pixels as the reference's
+            out[spec.name] = ObjectStats(int(len(pts)), pts.mean(axis=0) if len(pts) else np.full(3, np.nan),
+                                         roi, _roi_depth(frame.depth, at))
+        return out
+
+    def moved(self, a: ObjectStats, b: ObjectStats) -> bool:
+        """Whether ``b`` differs from the reference ``a`` by more than the thresholds."""
+        if (a.points == 0) != (b.points == 0):
+            return True  # appeared or vanished
+        if a.points == 0:
+            return False
+        if abs(a.points - b.points) > max(self.count_min, self.count_frac * a.points):
+            return True
+        if float(np.linalg.norm(a.centroid - b.centroid)) > self.move_m:
+            return True
+        da, db = a.roi_depth, b.roi_depth
+        return bool(np.isfinite(da) and np.isfinite(db) and abs(da - db) > self.depth_m)
+
+    def __call__(self, frame: Frame, task: str | None = None, hand=None) -> str | None:
+        """The reason to detect on ``frame``, or None; a frame given a reason becomes the new reference."""
+        hand = None if hand is None else np.asarray(hand, float)
+        st = self.stats(frame, hand)
+        fetch = bool(task) and task.startswith("OHTR")
+        reason = None
+        if self._ref is None:
+            reason = "first"
+        elif task != self._ref_task:
+            reason = "task"
+        else:
+            reason = next((f"moved:{n}" for n, s in st.items()
+                           if n in self._ref and self.moved(self._ref[n], s)), None)
+            if reason is None and fetch and ((hand is None) != (self._ref_hand is None) or (
+                    hand is not None and float(np.linalg.norm(hand - self._ref_hand)) > self.hand_m)):
+                reason = "hand"
+            if reason is None and not 0 <= frame.stamp_ns - self._ref_ns < self.refresh_s * 1e9:
+                reason = "refresh"
+        if reason is not None:
+            # the reference keeps the mean depth over its own regions
+            st = {n: replace(s, roi_depth=_roi_depth(frame.depth, s.roi)) for n, s in st.items()}
+            self._ref, self._ref_ns, self._ref_task, self._ref_hand = st, int(frame.stamp_ns), task, hand
+        return reason

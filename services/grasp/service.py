@@ -2,10 +2,23 @@
 
 Subscribes ``camera/<camera>/rgbd`` (default ``scene``), ``task/intent`` (the decided
 task sets the constraint: a handover keeps the person's part free, a fetch keeps clear
-of the hand) and ``hands/right`` (the hand to keep clear of); on at most one frame per
-``period`` seconds of frame time runs :class:`~pickassist.perception.grasp.GraspDetector`
-and publishes ``grasp/pose``: ranked candidates per object seen.  Bad frames are
-reported on ``diag/grasp`` and skipped.
+of the hand) and ``hands/right`` (the hand to keep clear of) and publishes ``grasp/pose``:
+ranked candidates per object seen, from
+:class:`~pickassist.perception.grasp.GraspDetector`.
+
+When it detects (all on frame stamps, DESIGN section 3):
+
+* the detector is built and warmed up (imports, the gripper model, one detection on a
+  blank frame) before the service subscribes, so the first frame is detected on at once;
+* then at most one frame per ``period_s`` is decoded and given to
+  :class:`~pickassist.perception.grasp.SceneGate` (a few ms of per-object cloud
+  statistics); it is detected on only if an object moved or appeared, the decided task
+  changed, the hand moved during a fetch, or ``refresh_s`` passed - an unchanged scene
+  costs the statistics, not a detection (the executor latches the grasp when its
+  approach starts: stable results are what it needs);
+* while things move, detections are at least ``min_interval_s`` apart.
+
+Bad frames are reported on ``diag/grasp`` and skipped.
 """
 
 from __future__ import annotations
@@ -16,7 +29,7 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
-from pickassist.perception.grasp import GraspConfig, GraspDetector
+from pickassist.perception.grasp import GraspConfig, GraspDetector, SceneGate
 
 __all__ = ["GraspService", "main"]
 
@@ -30,18 +43,32 @@ class GraspService:
         Passed to :class:`~pickassist.bus.runtime.Service`.
     camera : str
     period_s : float
-        Frames closer than this (by stamp) to the last processed one are skipped.
+        Frames closer than this (by stamp) to the last one looked at are skipped undecoded.
     seed : int
         Seed of the candidate sampling.
+    side : str
+        The tracked hand (``hands/<side>``).
+    min_interval_s : float
+        Least frame time between two detections after the first.
+    refresh_s : float
+        Most frame time between two detections of an unchanged scene.
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "scene",
-                 period_s: float = 0.5, seed: int = 0, side: str = "right"):
-        if not 0.0 <= period_s <= 10.0:
-            raise UserError(f"--period-s {period_s} outside 0..10")
+                 period_s: float = 0.2, seed: int = 0, side: str = "right", min_interval_s: float = 0.5,
+                 refresh_s: float = 5.0):
+        for name, v, hi in (("--period-s", period_s, 10.0), ("--min-interval-s", min_interval_s, 10.0),
+                            ("--refresh-s", refresh_s, 3600.0)):
+            if not 0.0 <= v <= hi:
+                raise UserError(f"{name} {v} outside 0..{hi:g}")
         self.core = GraspDetector(GraspConfig(seed=seed))
+        self.core.warm_up()
+        self.gate = SceneGate(refresh_s=refresh_s)
+        self.min_interval_ns = int(round(min_interval_s * 1e9))
         self.task: str | None = None
         self.hand = None
+        self.reasons: dict[str, int] = {}
+        self._last_ns: int | None = None
         self._inputs: dict[str, dict] = {}
         self.service = svc = Service("grasp", config, namespace, connect=connect)
         self.pub = svc.publisher("grasp_set")
@@ -60,10 +87,19 @@ class GraspService:
         self._inputs["hand"] = {"key": key, "seq": int(msg["seq"])}
 
     def _on_frame(self, msg: dict, key: str) -> None:
+        stamp = int(msg.get("stamp_ns", 0))
+        if self._last_ns is not None and 0 <= stamp - self._last_ns < self.min_interval_ns:
+            return  # too soon after the last detection: not even decoded
         frame = self.frames(msg, key)
         if frame is None:
             return
-        result = self.core.detect(frame, task=self.task, hand=self.hand)
+        task, hand = self.task, self.hand
+        reason = self.gate(frame, task, hand)
+        if reason is None:
+            return
+        self.reasons[reason.split(":")[0]] = self.reasons.get(reason.split(":")[0], 0) + 1
+        self._last_ns = frame.stamp_ns
+        result = self.core.detect(frame, task=task, hand=hand)
         inputs = [{"key": key, "seq": frame.seq}] + list(self._inputs.values())
         self.pub.publish(self.core.message(result, frame, inputs))
 
@@ -74,10 +110,15 @@ class GraspService:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.grasp", description=__doc__.splitlines()[0])
     ap.add_argument("--camera", default="scene", help="camera name (camera/<name>/rgbd), default scene")
-    ap.add_argument("--period-s", type=float, default=0.5, help="process at most one frame per period (s)")
+    ap.add_argument("--period-s", type=float, default=0.2, help="look at most at one frame per period (s)")
+    ap.add_argument("--min-interval-s", type=float, default=0.5,
+                    help="least frame time between detections while the scene changes (s)")
+    ap.add_argument("--refresh-s", type=float, default=5.0,
+                    help="detect again after this much frame time even if nothing changed (s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidate sampling")
     add_bus_arguments(ap)
     args = ap.parse_args(argv)
     return start("grasp", lambda: GraspService(args.config, args.namespace, args.connect, camera=args.camera,
-                                               period_s=args.period_s, seed=args.seed),
+                                               period_s=args.period_s, seed=args.seed,
+                                               min_interval_s=args.min_interval_s, refresh_s=args.refresh_s),
                  {"camera": args.camera})
