@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: setup run test bench scenarios clean
+.PHONY: setup run eval test bench scenarios clean
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	bash scripts/system-deps.sh
@@ -17,8 +17,14 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 
 setup: $(STAMP)
 
-# Main job: until the cell exists, the paper's evaluation on the synthetic covering set.
+# Main job: the cell on the embedded router, each task once with a held-out person;
+# prints the reports (out/scenarios/summary.md, one folder per run with its recording).
 run: $(STAMP)
+	$(BIN)/pickassist scenario all --out $(OUT)/scenarios
+	@cat $(OUT)/scenarios/summary.md
+
+# The paper's evaluation on the synthetic covering set (Figs. 8-16, Table 2).
+eval: $(STAMP)
 	$(BIN)/pickassist demos synth ocwc $(OUT)/ocwc --seed 0 --force
 	$(BIN)/pickassist demos synth ocwc-unseen $(OUT)/ocwc-unseen --seed 0 --force
 	$(BIN)/pickassist eval $(OUT)/ocwc -o $(OUT)/eval-ocwc --all --unseen $(OUT)/ocwc-unseen
@@ -28,10 +34,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# The cell end to end: each task once with a held-out person (reports in out/scenarios).
+# The cell, 10 seeded runs per task (the issue's success series; ~25 min on 2 cores).
 scenarios: $(STAMP)
-	$(BIN)/pickassist scenario all --out $(OUT)/scenarios
-	@cat $(OUT)/scenarios/summary.md
+	$(BIN)/pickassist scenario all --runs 10 --out $(OUT)/scenarios-10
+	@cat $(OUT)/scenarios-10/summary.md
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

@@ -589,3 +589,27 @@ def test_slowed_plan_is_finished_after_the_plans_stop_at_its_own_end(arm):
     diags = [m for k, m in core.drain() if k == "diagnostic"]
     assert not any(d["code"] == "watchdog" for d in diags), diags
     assert np.linalg.norm(core.tcp_position - target) < 0.005
+
+
+def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(arm):
+    """Both plans are clear on their own; the arm's real motion from one into the other
+    (the follower's blend, simulated) would cross the box: the newer plan is rejected and
+    the arm stays on the plan it follows."""
+    box = obstacle_box(0.14, 0.185)
+    core, t, _ = _parked_beside_the_box(arm, box, 0.0)
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.0, -0.05, 0.15], down_quat(), down_quat(), t + 20_000_000, 2.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    followed = core.follower.traj
+    for _ in range(20):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    other = np.array([box.center[0], box.center[1] + 0.25, box.top_z])
+    tt, pp, oo, _ = segment(other, other + [0.0, 0.05, 0.15], down_quat(), down_quat(), t, 1.5)
+    plan = plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver")
+    assert check_plan(plan, core.arm.ik(other, down_quat(), seed=core.follower.q).q, core.scene, t).ok
+    core.arm.set_joints(core.follower.q)
+    v = core.on_plan(plan, t)
+    assert not v.ok and v.reason == "clearance" and v.details["segment"] == "blend into this plan", v
+    assert core.follower.traj is followed and core.mode == "following"

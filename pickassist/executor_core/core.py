@@ -128,6 +128,13 @@ class ExecutorConfig:
     connect_lifts: tuple[float, ...] = (0.06, 0.12)
     """Heights (m) the TCP may rise first on the move onto a plan's start when the direct
     move is not clear (see ``ExecutorCore._connected``)."""
+    blend_min_clearance: float = 0.015
+    """Clearance (m) the simulated motion into a newer plan keeps: between the plans' own
+    2 cm (``SafetyConfig.min_clearance``, on their reference paths) and the live check's
+    protective stop at ``live_min_clearance``, because the arm's real path leaves the
+    reference by a few mm wherever it lags (measured: 14-19 mm where plans had 20)."""
+    blend_sim_step_ns: int = 20_000_000
+    """Step of the follower simulation that checks the motion into a newer plan."""
     max_step_ns: int = 20_000_000
     """Longest single control step; a longer gap between calls is made up in sub-steps."""
     late_report_ns: int = 100_000_000
@@ -226,10 +233,6 @@ class _FollowPlans(_Stage):
             core._try_plan(core._pending_plan, now)
 
     def update(self, core, now):
-        if (core._connecting_until is not None and now >= core._connecting_until
-                and core._pending_plan is not None and core._plan_fits(core._pending_plan)):
-            core._connecting_until = None  # on the plan now: the newest one blends in
-            core._try_plan(core._pending_plan, now)
         if self.accepted == 0:
             if now - self.t0 > core.cfg.plan_wait_timeout_ns:
                 raise _Failed(f"{self.label}: no acceptable plan within "
@@ -349,8 +352,6 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
-        self._connecting_until: int | None = None
-        """End of the connecting move onto the plan being followed (None: on the plan)."""
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
@@ -395,14 +396,6 @@ class ExecutorCore:
         """plan/robot: follow it if a plan-following subtask of its task is running."""
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
-            if (self._connecting_until is not None and now_ns < self._connecting_until
-                    and not self.paused and self.follower.traj is not None):
-                # on the checked move onto a plan: a newer plan waits for its end, because
-                # blending from the connecting move into a plan whose start lies elsewhere
-                # cuts an unchecked corner (a covering run: 4 mm from the box, protective stop)
-                self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
-                self._pending_plan = msg
-                return None
             return self._try_plan(msg, now_ns)
         self._pending_plan = msg
         return None
@@ -692,7 +685,6 @@ class ExecutorCore:
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
         self.paused = False
         self._pending_plan = None
-        self._connecting_until = None
 
     def _fail(self, reason: str, now: int) -> None:
         self._diag("error", "subtask_failed", f"{self.task}/{self.subtask}: {reason}", now)
@@ -748,7 +740,19 @@ class ExecutorCore:
                 self.paused = True
             return v
         traj = JointTrajectory(v.times_ns, v.joints, v.gripper)
-        if self.paused or self.follower.traj is None or (isinstance(stage, _FollowPlans) and stage.accepted == 0):
+        blending = not (self.paused or self.follower.traj is None
+                        or (isinstance(stage, _FollowPlans) and stage.accepted == 0))
+        if blending:
+            bad = self._blend_clearance(traj, now)
+            if bad is not None:
+                # the checked plan is fine, the way into it is not: keep following the plan
+                # being followed (checked the same way when it came)
+                v = Verdict(False, "clearance", dict(bad.details, segment="blend into this plan"),
+                            v.times_ns, v.joints, v.gripper)
+                self.last_verdict = v
+                self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
+                return v
+        if not blending:
             # starting to follow (not blending between plans): reach the plan's start on a
             # checked joint path first, so the arm never cuts an unchecked corner to it
             traj, why = self._connected(traj, now)
@@ -766,6 +770,37 @@ class ExecutorCore:
         if isinstance(stage, _FollowPlans):
             stage.accepted += 1
         return v
+
+    def _blend_clearance(self, traj: JointTrajectory, now: int) -> Verdict | None:
+        """The motion the arm would really make into ``traj``, swept for clearance.
+
+        Blending (``JointFollower.follow``) mixes the old and new references over
+        ``blend_s``, and the follower's speed and acceleration limits and its catch-up
+        feedback make the arm leave both checked paths when they differ at the same
+        instant (two plans slowed by different factors, or a plan that starts elsewhere
+        than the connecting move being followed): covering runs cut the box's corner and
+        came 4-8 mm from it.  A copy of the follower is stepped, at ``blend_sim_step_ns``,
+        from now to the new plan's end plus ``blend_s``; its joint path is swept like any
+        plan's (``sweep_clearance``).  None if clear.
+        """
+        import copy
+
+        from pickassist.executor_core.safety import sweep_clearance
+
+        sim = copy.deepcopy(self.follower)
+        sim.follow(traj, now)
+        step = self.cfg.blend_sim_step_ns
+        end = traj.end_ns + int(sim.cfg.blend_s * 1e9)
+        t, qs = now, [sim.q.copy()]
+        while t < end:
+            t += step
+            qs.append(sim.step(t))
+        from dataclasses import replace
+
+        cfg = replace(self.cfg.safety, min_clearance=self.cfg.blend_min_clearance)
+        bad = sweep_clearance(self.scene, np.array(qs), cfg)
+        self.arm.set_joints(self.follower.q)
+        return bad
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.
@@ -788,7 +823,6 @@ class ExecutorCore:
         from pickassist.executor_core.safety import sweep_clearance
 
         q0, q1 = self.follower.q, traj.q[0]
-        self._connecting_until = None
         if float(np.max(np.abs(q1 - q0))) < 0.02:
             return traj, {}
         vmax, amax = self._limits()
@@ -833,7 +867,6 @@ class ExecutorCore:
         t_p = traj.times_ns[1:] + shift
         times = np.concatenate([t_c, t_p])  # t_p[0] > t_c[-1]: plan times strictly increase
         g = None if traj.gripper is None else np.concatenate([np.full(n, traj.gripper[0]), traj.gripper[1:]])
-        self._connecting_until = int(t_c[-1])
         if len(routes[0]) != len(route):
             self._diag("info", "connect_lifted", "the direct move to the plan's start was not clear: "
                        f"lifted {float(self.arm.fk(route[1])[0][2] - self._tcp[2]) * 100:.0f} cm first", now)
