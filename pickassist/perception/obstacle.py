@@ -260,7 +260,8 @@ class ObstacleEstimator:
         robot in the image (a point projects within ``join_pixels`` pixels of a removed
         robot pixel) and its top (``height_quantile`` of its heights above the plane) is
         the box's to within ``join_height_tol``: a box top is flat, and nothing else in the
-        cell stands that high beside it (tools <= 7 cm, boxes >= 11.7 cm).
+        cell stands that high beside it (tools <= 7 cm, boxes >= 11.7 cm).  Slivers too thin
+        for a cluster of their own (DBSCAN noise) are joined point by point on the same test.
         """
         cfg = self.config
         robot_px = np.zeros(frame.depth.size, np.uint8)
@@ -279,6 +280,9 @@ class ObstacleEstimator:
             piece = labels == j
             if abs(float(np.quantile(heights[piece], cfg.height_quantile)) - top) <= cfg.join_height_tol:
                 out |= piece
+        # slivers too thin for a DBSCAN cluster (noise) between the robot's pixels and the
+        # top's edge: each point at the top's height that borders the robot
+        out |= (labels < 0) & touches & (np.abs(heights - top) <= cfg.join_height_tol)
         return out
 
     def _hidden_cells(self, frame: Frame, own_px: np.ndarray, cells: np.ndarray, rc, cs, length: float,

@@ -477,6 +477,29 @@ class RobotStateHistory:
 
 
 # ------------------------------------------------------------------------- the filter
+def _within(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray, rounded: np.ndarray,
+            margin: float) -> np.ndarray:
+    """True for each point (M, 3) within ``margin`` of any of K capsules / cylinders (broadcast M x K).
+
+    With ``d = p - a``, axial ``s = d . u`` (``u`` the unit axis, ``L`` the length) and
+    ``|d|^2``: capsule distance ``sqrt(|d|^2 - 2 t s + t^2) - r`` with ``t = clip(s, 0, L)``;
+    cylinder distance ``sqrt(max(rho - r, 0)^2 + max(-s, s - L, 0)^2)``, ``rho^2 = |d|^2 - s^2``
+    (as :func:`_capsule_distance`, for many capsules in one pass).
+    """
+    ab = b - a
+    length = np.linalg.norm(ab, axis=1)
+    u = ab / np.where(length > 1e-9, length, 1.0)[:, None]  # a sphere (L = 0): u = 0, s = 0
+    d = p[:, None, :] - a[None, :, :]
+    s = np.einsum("mkj,kj->mk", d, u)
+    dd = np.einsum("mkj,mkj->mk", d, d)
+    t = np.clip(s, 0.0, length)
+    cap = np.sqrt(np.maximum(dd - 2.0 * t * s + t * t, 0.0)) - r
+    er = np.maximum(np.sqrt(np.maximum(dd - s * s, 0.0)) - r, 0.0)
+    es = np.maximum(np.maximum(-s, s - length), 0.0)
+    cyl = np.sqrt(er * er + es * es)
+    return np.any(np.where(rounded, cap, cyl) <= margin, axis=1)
+
+
 def _quat_matrices(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (K, 3, 3) of unit quaternions (K, 4) in x, y, z, w order."""
     x, y, z, w = np.asarray(q, float).T
@@ -517,7 +540,12 @@ class RobotSelfFilter:
         self._a = np.array([c.a for c in caps])
         self._b = np.array([c.b for c in caps])
         self._r = np.array([c.radius for c in caps])
-        self._rounded = [c.rounded for c in caps]
+        self._rounded_arr = np.array([c.rounded for c in caps])
+        # culling groups: each arm link alone, the gripper's 20-odd small capsules together
+        by_group: dict[str, list[int]] = {}
+        for i, c in enumerate(caps):
+            by_group.setdefault("gripper" if c.link.startswith("gripper_") else c.link, []).append(i)
+        self._groups = [np.array(v) for v in by_group.values()]
 
     def close(self) -> None:
         self.arm.close()
@@ -573,14 +601,22 @@ class RobotSelfFilter:
         glo, ghi = lo.min(axis=0), hi.max(axis=0)
         cand = np.flatnonzero((x >= glo[0]) & (x <= ghi[0]) & (y >= glo[1]) & (y <= ghi[1])
                               & (z >= glo[2]) & (z <= ghi[2]))
-        cx, cy, cz = x[cand], y[cand], z[cand]
-        sub = pts[cand]
+        # float32 for the distances (0.1 um at 2 m): half the memory traffic of the M x K arrays
+        sub = pts[cand].astype(np.float32)
         hit = np.zeros(len(cand), bool)
-        for k in range(len(r)):
-            sel = np.flatnonzero((cx >= lo[k, 0]) & (cx <= hi[k, 0]) & (cy >= lo[k, 1]) & (cy <= hi[k, 1])
-                                 & (cz >= lo[k, 2]) & (cz <= hi[k, 2]))
-            if len(sel):
-                hit[sel] |= _capsule_distance(sub[sel], a[k], b[k], r[k], self._rounded[k]) <= m
+
+        def box_sel(idx, cols, lo_, hi_):
+            cx, cy, cz = cols
+            return idx[(cx >= lo_[0]) & (cx <= hi_[0]) & (cy >= lo_[1]) & (cy <= hi_[1])
+                       & (cz >= lo_[2]) & (cz <= hi_[2])]
+
+        every = np.arange(len(cand))
+        cols = (x[cand], y[cand], z[cand])
+        for g in self._groups:  # cull to each group's box, then all its capsules at once
+            gsel = box_sel(every, cols, lo[g].min(axis=0), hi[g].max(axis=0))
+            if len(gsel):
+                hit[gsel] |= _within(sub[gsel], a[g].astype(np.float32), b[g].astype(np.float32),
+                                     r[g].astype(np.float32), self._rounded_arr[g], m)
         out[cand[hit]] = True
         if held_object is not None:
             try:
