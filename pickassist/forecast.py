@@ -19,7 +19,7 @@ the robot can execute it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -106,9 +106,20 @@ class Forecast:
     human_mean: np.ndarray
     human_cov: np.ndarray
     robot_mean: np.ndarray
-    robot_cov: np.ndarray
+    robot_cov_source: "np.ndarray | Callable[[], np.ndarray]" = field(repr=False)
+    """The robot covariance, or a function computing it on first use of :attr:`robot_cov`
+    (the predictor executes the robot's mean only: ~0.15 ms per sample not spent)."""
     env_used: bool
     observed_phases: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+    @property
+    def robot_cov(self) -> np.ndarray:
+        """Posterior per-point robot covariance, shape (N, Dr, Dr)."""
+        src = self.robot_cov_source
+        if callable(src):
+            src = src()
+            object.__setattr__(self, "robot_cov_source", src)  # computed once (frozen class)
+        return src
 
     @property
     def index_last(self) -> int:
@@ -226,11 +237,13 @@ class IndexForecaster:
         z_obs = indices / (self.config.n_points - 1)
         post, env_used = _condition(self.model, z_obs, est.observation.human, env,
                                     self.config.obs_noise)
-        pred = post.predict(self.z)
+        pred = post.predict(self.z, robot_cov=False)
         times = index_times(est, self.reference_t, float(t_obs[-1]))
+        z = self.z
         return Forecast(method=method, primitive=self.kind, phase_last=float(z_obs[-1]),
-                        z=self.z, t=times, human_mean=pred.human_mean, human_cov=pred.human_cov,
-                        robot_mean=pred.robot_mean, robot_cov=pred.robot_cov, env_used=env_used,
+                        z=z, t=times, human_mean=pred.human_mean, human_cov=pred.human_cov,
+                        robot_mean=pred.robot_mean, robot_cov_source=lambda: post.robot_cov(z),
+                        env_used=env_used,
                         observed_phases=z_obs)
 
     def truth(self, demo: Demo):
@@ -285,7 +298,7 @@ class TimeForecaster:
         return Forecast(method=method, primitive=self.kind, phase_last=float(z_obs[-1]),
                         z=self.z, t=t_obs[0] + self.z * duration,
                         human_mean=pred.human_mean, human_cov=pred.human_cov,
-                        robot_mean=pred.robot_mean, robot_cov=pred.robot_cov,
+                        robot_mean=pred.robot_mean, robot_cov_source=pred.robot_cov,
                         env_used=env_used, observed_phases=np.asarray(z_obs))
 
     def truth(self, demo: Demo):

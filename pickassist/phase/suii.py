@@ -278,16 +278,17 @@ def _predecessors(prev: np.ndarray) -> np.ndarray:
 
     The same rule, vectorised: the smallest of :math:`D_{i-1,j-1}` (diagonal),
     :math:`D_{i-1,j}` (stay) and :math:`D_{i-1,j-2}` (double step), ties preferring that
-    order; column 0 steps back to 0.
+    order; column 0 steps back to 0.  ``prev`` may be a stack of rows (R, N + 2): then
+    one call serves every row a sample added.
     """
-    n = prev.shape[0] - 2
+    n = prev.shape[-1] - 2
     j = np.arange(n)
-    diag, stay, double = prev[1:-1], prev[2:], prev[:-2]
+    diag, stay, double = prev[..., 1:-1], prev[..., 2:], prev[..., :-2]
     take = stay < diag
     pred = np.where(take, j, j - 1)
     best = np.where(take, stay, diag)
     pred = np.where(double < best, j - 2, pred)
-    pred[0] = 0
+    pred[..., 0] = 0
     return pred
 
 
@@ -558,8 +559,13 @@ class SUIITracker:
         as :func:`_backtrack` (tested).
         """
         rows = self._rows
-        for i in range(len(self._pred), len(rows)):
-            self._pred.append(None if i == 0 else _predecessors(rows[i - 1]).tolist())
+        first = len(self._pred)
+        if first == 0 and rows:
+            self._pred.append(None)  # row 0 has no predecessor
+            first = 1
+        if first < len(rows):
+            # One vectorised call for all rows this update added (a sample adds ~5).
+            self._pred.extend(_predecessors(np.stack(rows[first - 1:-1])).tolist())
         m = len(rows)
         last = rows[-1][2:]
         j = int(np.argmin(last))

@@ -31,7 +31,8 @@ class Prediction:
     human_mean : ndarray, shape (T, Dh)
     human_cov : ndarray, shape (T, Dh, Dh)
     robot_mean : ndarray, shape (T, Dr)
-    robot_cov : ndarray, shape (T, Dr, Dr)
+    robot_cov : ndarray, shape (T, Dr, Dr), or None
+        None when :meth:`IProMP.predict` was asked not to compute it.
     """
 
     z: np.ndarray
@@ -137,18 +138,20 @@ class IProMP:
         """
         return self._replace(self.promp.condition(z_obs, human_obs, self.human_dofs, noise))
 
-    def predict(self, z) -> Prediction:
-        """Human and robot trajectory distributions at phases ``z`` (Maeda et al. 2017, §3)."""
+    def predict(self, z, robot_cov: bool = True) -> Prediction:
+        """Human and robot trajectory distributions at phases ``z`` (Maeda et al. 2017, §3).
+
+        ``robot_cov=False`` leaves ``Prediction.robot_cov`` None (a third of the cost when
+        only the robot's mean is executed; :meth:`robot_cov` gives it later, the same
+        floats).  (Addition to the agreed API.)
+        """
         z = np.atleast_1d(np.asarray(z, dtype=float))
         pm = self.promp
         k = pm.basis.n_basis
         phi = pm.basis.cached(z)  # once for the mean and both blocks; grids repeat per step
         mean = phi @ pm.mean.reshape(pm.n_dims, k).T
         hcov = _cov_blocks(phi, pm.cov, k, pm.n_dims, np.arange(self.n_human))
-        if self.n_robot:
-            rcov = _cov_blocks(phi, pm.cov, k, pm.n_dims, np.arange(self.n_human, pm.n_dims))
-        else:
-            rcov = np.zeros((z.shape[0], 0, 0))
+        rcov = self.robot_cov(z) if robot_cov else None
         return Prediction(
             z=z,
             human_mean=mean[:, : self.n_human],
@@ -156,6 +159,15 @@ class IProMP:
             robot_mean=mean[:, self.n_human:],
             robot_cov=rcov,
         )
+
+    def robot_cov(self, z) -> np.ndarray:
+        """Per-phase robot covariance ``Psi_t^T Sigma_w[robot] Psi_t`` at ``z``, (T, Dr, Dr)."""
+        z = np.atleast_1d(np.asarray(z, dtype=float))
+        pm = self.promp
+        if not self.n_robot:
+            return np.zeros((z.shape[0], 0, 0))
+        k = pm.basis.n_basis
+        return _cov_blocks(pm.basis.cached(z), pm.cov, k, pm.n_dims, np.arange(self.n_human, pm.n_dims))
 
     def log_likelihood(self, z_obs, human_obs, noise=1e-4) -> float:
         """``log p(human_obs | model)`` marginalising the weights (Maeda et al. 2017, §5)."""

@@ -374,9 +374,25 @@ class ProMP:
         return z, y, dofs, var, var_row
 
     def _compress(self, z_obs, y_obs, dofs, noise) -> _Compressed:
-        """Whitened, QR-compressed observation (see module docstring)."""
+        """Whitened, QR-compressed observation (see module docstring).
+
+        The last result is kept, keyed by the exact bytes of the validated phases, points,
+        DoFs and noise: the predictor scores an observation under each task
+        (:meth:`log_likelihood`) and then conditions the decided task on the very same
+        points (:meth:`condition`), so one basis evaluation and QR serve both.  The kept
+        arrays are read-only.
+        """
         z, y, dofs, var, var_row = self._check_obs(z_obs, y_obs, dofs, noise)
-        return self._compress_checked(self._phi(z), y, dofs, var, var_row)
+        key = (z.tobytes(), y.shape, y.tobytes(), dofs.tobytes(), var_row.tobytes(),
+               None if var is None else var.tobytes())
+        hit = getattr(self, "_last_compressed", None)  # absent on instances made by _with
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        obs = self._compress_checked(self._phi(z), y, dofs, var, var_row)
+        obs.blocks.flags.writeable = False
+        obs.y.flags.writeable = False
+        self._last_compressed = (key, obs)
+        return obs
 
     def _compress_checked(self, phi, y, dofs, var, var_row) -> _Compressed:
         """:meth:`_compress` on validated arrays and an evaluated basis ``phi`` (M, K)."""
