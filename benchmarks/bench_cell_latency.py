@@ -227,7 +227,7 @@ def cpu_seconds(pids: list[int]) -> dict[int, float]:
 
 
 def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, tail_s: float,
-             replays: int) -> dict:
+             replays: int, table: dict | None = None) -> dict:
     """One whole-cell run of ``task``'s scenario; its latencies and their breakdown."""
     from pickassist.cell import CELL_SERVICES, CellOptions
     from pickassist.cli.scenario_cmd import _scenario_doc
@@ -245,7 +245,7 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
     t0 = time.monotonic()
     with open(run_dir / "cell.log", "w") as log:
         launcher = Launcher(list(CELL_SERVICES), opts, port=0, out=log,
-                            niceness=None if niceness else {}).start()
+                            niceness=table if niceness else {}).start()
         cpu = {}
         # Subscribed before the services come up: on a loaded machine the world's person
         # may start (12 s after its first frame) before the slowest service is alive.
@@ -315,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=1, help="seeds per task and niceness setting")
     ap.add_argument("--seed", type=int, default=0, help="first seed (held-out person 1000 + seed)")
     ap.add_argument("--niceness", choices=["off", "on", "both"], default="both")
+    ap.add_argument("--table", type=json.loads, default=None,
+                    help='niceness table of the "on" runs as JSON (default pickassist.cell.CELL_NICENESS), '
+                         'e.g. \'{"grasp": 10, "predictor": -5}\'')
     ap.add_argument("--model", default="out/model.msgpack")
     ap.add_argument("--tail", type=float, default=2.0, help="seconds to keep running after the person stops")
     ap.add_argument("--replays", type=int, default=3, help="in-process replays for the compute time")
@@ -347,7 +350,10 @@ def main(argv: list[str] | None = None) -> int:
     for task, seed, nice in plan:
         print(f"run {len(runs) + 1}/{len(plan)}: {task} seed {seed} niceness {'on' if nice else 'off'} "
               f"(load {os.getloadavg()[0]:.2f})", file=sys.stderr, flush=True)
-        runs.append(run_cell(task, seed, nice, out_dir, model, args.tail, args.replays))
+        runs.append(run_cell(task, seed, nice, out_dir, model, args.tail, args.replays, args.table))
+    from pickassist.cell import CELL_NICENESS
+
+    result["niceness_table_on"] = args.table if args.table is not None else dict(CELL_NICENESS)
     result["out"] = str(out_dir)
     result["tasks"] = tasks
     for setting in sorted({r["niceness"] for r in runs}):

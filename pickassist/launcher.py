@@ -49,15 +49,19 @@ class Child:
 
 
 def _check_niceness(table: Mapping[str, int]) -> dict[str, int]:
-    """Validate a service → niceness table (known services, integers 0..19)."""
+    """Validate a service → niceness table (known services, integers -20..19).
+
+    A negative value (a higher priority) needs CAP_SYS_NICE or an RLIMIT_NICE allowance
+    (``/etc/security/limits.conf``, as robot controller PCs grant it); without it
+    ``nice`` says "cannot set niceness" and runs the service at the launcher's priority.
+    """
     out = {}
     for name, value in table.items():
         if name not in CELL_SERVICES:
             raise UserError(f"niceness: unknown service {name!r}; the cell's services are "
                             f"{', '.join(CELL_SERVICES)}")
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 19:
-            raise UserError(f"niceness of {name}: {value!r} is not an integer in 0..19 "
-                            "(only lowering a priority needs no privileges)")
+        if isinstance(value, bool) or not isinstance(value, int) or not -20 <= value <= 19:
+            raise UserError(f"niceness of {name}: {value!r} is not an integer in -20..19")
         out[name] = value
     return out
 
@@ -75,7 +79,7 @@ class Launcher:
         Restart a service that exits (backoff 0.5 s doubling to ``max_backoff_s``; a
         service that ran for ``stable_s`` starts again from 0.5 s).
     niceness :
-        Service name → niceness increment (0..19) for its process; default
+        Service name → niceness increment (-20..19) for its process; default
         :data:`pickassist.cell.CELL_NICENESS`; ``{}`` runs every service at the
         launcher's priority (the benchmark's "before").
     """

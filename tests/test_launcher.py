@@ -147,5 +147,7 @@ def test_default_niceness_is_the_cells_table_and_bad_values_are_refused():
     assert all(c.niceness == 0 for c in Launcher(["world", "grasp"], port=0, niceness={}).children)
     with pytest.raises(UserError, match="unknown service 'warp'"):
         Launcher(["world"], port=0, niceness={"warp": 3})
-    with pytest.raises(UserError, match="0..19"):
-        Launcher(["world"], port=0, niceness={"world": -5})
+    with pytest.raises(UserError, match="-20..19"):
+        Launcher(["world"], port=0, niceness={"world": 20})
+    with pytest.raises(UserError, match="-20..19"):
+        Launcher(["world"], port=0, niceness={"world": 2.5})
