@@ -613,3 +613,20 @@ def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(a
     v = core.on_plan(plan, t)
     assert not v.ok and v.reason == "clearance" and v.details["segment"] == "blend into this plan", v
     assert core.follower.traj is followed and core.mode == "following"
+
+
+def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
+    """Every plan/robot of the hand-over is rejected (here: out of the workspace); once the
+    person's hand rests at the hand-over point the executor brings the tool to it on its
+    own checked move, and CO-R releases there."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
+    events, diags, sim_s = run(core, "OHTH_screwdriver", "HO", plan_fn, hand)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
+    assert any(d["code"] == "plan_rejected" and "workspace" in d["message"] for d in diags)
+    assert any(e["event"] == "meet_hand" and e["subtask"] == "HO" for e in events)
+    rel = next(e for e in events if e["event"] == "released")
+    assert rel["subtask"] == "CO-R"

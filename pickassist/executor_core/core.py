@@ -91,6 +91,8 @@ class ExecutorConfig:
     """CO-R of a hand-over: a resting hand this close (m) to the TCP but not within the
     release distance is met by the TCP (see ``_WaitHand``)."""
     meet_gap: float = 0.02
+    meet_after_ns: int = 1_500_000_000
+    """HO: how long without an acceptable plan before a resting hand is met directly."""
     meet_rest: float = 0.01
     """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
     release_distance: float = 0.05
@@ -221,18 +223,39 @@ class _FollowPlans(_Stage):
 
     needs_plans = True
 
-    def __init__(self, label: str, finish_on_hand: bool = False):
+    def __init__(self, label: str, finish_on_hand: bool = False, meet_resting_hand: bool = False):
         self.label = label
         self.finish_on_hand = finish_on_hand
+        self.meet_resting_hand = meet_resting_hand
+        """Hand-over: with no acceptable plan after ``meet_after_ns``, a resting hand is met on
+        the executor's own checked move (the person is done; no newer plan is coming)."""
 
     def start(self, core, now):
         super().start(core, now)
         self.accepted = 0
         self.near_since: int | None = None
+        self.meeting = False
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
             core._try_plan(core._pending_plan, now)
 
     def update(self, core, now):
+        if self.meeting:
+            return core.follower.done(now)
+        if (self.accepted == 0 and self.meet_resting_hand and now - self.t0 > core.cfg.meet_after_ns
+                and core.follower.done(now) and core.hand_resting(now)):
+            hand = core.fresh_hand(now)
+            d = hand - core.tcp_position
+            dist = float(np.linalg.norm(d))
+            if dist > core.cfg.meet_gap:
+                try:
+                    core._move_to(hand - core.cfg.meet_gap * d / dist, core._tcp_o, now, "meet_hand")
+                    core.paused = False
+                    core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
+                                             f"{dist * 100:.0f} cm away", now)
+                    self.meeting = True
+                    return False
+                except _Failed:
+                    self.t0 = now  # reported on diag/executor; wait for plans again
         if self.accepted == 0:
             if now - self.t0 > core.cfg.plan_wait_timeout_ns:
                 raise _Failed(f"{self.label}: no acceptable plan within "
@@ -396,6 +419,9 @@ class ExecutorCore:
         """plan/robot: follow it if a plan-following subtask of its task is running."""
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
+            if getattr(stage, "meeting", False):
+                self._pending_plan = msg  # on the move to the resting hand: it finishes first
+                return None
             return self._try_plan(msg, now_ns)
         self._pending_plan = msg
         return None
@@ -1012,7 +1038,9 @@ class ExecutorCore:
                 _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
                 _Move("lift", (lambda c: lift(c, cfg.prepare_lift)) if prepare else lift),
             ]
-        if subtask in ("HO", "OC"):
+        if subtask == "HO":
+            return [_FollowPlans("follow", meet_resting_hand=True)]
+        if subtask == "OC":
             return [_FollowPlans("follow")]
         if subtask == "FO":
             return [
