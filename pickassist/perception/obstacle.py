@@ -6,7 +6,8 @@ section 3, eq. 5-6; Table 1 lists the nine sizes of the demonstrations).  From o
 ``camera/scene/rgbd`` frame:
 
 1. depth -> point cloud in the world frame (:meth:`~pickassist.perception.frames.Frame.points`),
-   glove-coloured pixels left out (a hand resting on the box is not part of it), and
+   glove-coloured pixels, grown by ``glove_dilate_px`` (the JPEG-blurred edge), left out
+   (a hand resting on the box is not part of it), and
    the cloth's (``exclude_hsv``: the cloth drawn over the box is not the box either);
 2. crop to the workspace box ``[workspace_min, workspace_max]``; with a robot state
    (:class:`~pickassist.perception.self_filter.RobotPose`, the one nearest the frame's
@@ -79,6 +80,8 @@ class ObstacleConfig:
     seed: int = 0
     exclude_hsv: tuple = (((16, 140, 60), (32, 255, 255)),)
     """HSV boxes of pixels that are not the box: the cloth (drawn over it in the covering task)."""
+    glove_dilate_px: int = 2
+    """The glove's mask grown by this many pixels (its JPEG-blurred edge)."""
     self_filter_margin: float = 0.025
     """Points within this distance (m) of the robot (or what it holds) are left out."""
     join_height_tol: float = 0.015
@@ -149,7 +152,13 @@ class ObstacleEstimator:
         """
         o3d = _o3d()
         cfg = self.config
-        keep = glove_mask(frame.rgb) == 0
+        glove = glove_mask(frame.rgb)
+        if cfg.glove_dilate_px > 0:
+            # the glove's edge pixels (JPEG blurs its colour into the box's) are the hand too:
+            # undilated they merged into the box beside it (+8 mm length, OHTH_screw seed 3)
+            k = 2 * int(cfg.glove_dilate_px) + 1
+            glove = cv2.dilate(glove, np.ones((k, k), np.uint8))
+        keep = glove == 0
         if cfg.exclude_hsv:
             hsv = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2HSV)
             for lo, hi in cfg.exclude_hsv:
