@@ -66,6 +66,7 @@ direction, z along the approach (down), y = z x x.
 
 from __future__ import annotations
 
+import itertools
 import zlib
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
@@ -304,7 +305,7 @@ class GripperModel:
         return cls(openings, tuple(hulls), np.array(lowest), pad_info[0], pad_info[1], float(m.max_opening),
                    float(approach))
 
-    @property
+    @cached_property
     def reach(self) -> float:
         """Largest horizontal distance (m) from the TCP axis of any hull's bounding box, at any opening."""
         r = 0.0
@@ -342,41 +343,55 @@ class GripperModel:
 
     @cached_property
     def boxes(self) -> tuple:
-        """Per table opening: the hulls' bounding boxes stacked ((H, 3) lows, (H, 3) highs) and their union's."""
-        out = []
-        for eqs in self.hulls:
-            lo = np.array([lo for _e, lo, _h in eqs])
-            hi = np.array([hi for _e, _l, hi in eqs])
-            out.append((lo, hi, lo.min(axis=0), hi.max(axis=0)))
-        return tuple(out)
+        """The hulls' bounding boxes stacked over the table of openings.
 
-    def clearance(self, local: np.ndarray, opening: float, cap: float) -> float:
-        """``min(cap, min distance)`` of TCP-frame points to the swept gripper (:meth:`distance`'s bound).
+        ``(lo, hi, union_lo, union_hi)``: (K, H, 3) lows and highs of each opening's H
+        hulls, (K, 3) lows and highs of their union.
+        """
+        lo = np.array([[l_ for _e, l_, _h in eqs] for eqs in self.hulls])
+        hi = np.array([[h_ for _e, _l, h_ in eqs] for eqs in self.hulls])
+        return lo, hi, lo.min(axis=1), hi.max(axis=1)
+
+    def clearances(self, local: np.ndarray, group: np.ndarray, k_open: np.ndarray, cap: float) -> np.ndarray:
+        """Per group ``g``: ``min(cap, min distance)`` of its TCP-frame points to the gripper at opening ``k_open[g]``.
 
         The same lower bound as :meth:`distance`, computed only where it can fall under
-        ``cap``: a point farther than ``cap`` outside the union of the hulls' boxes along
-        an axis is at least ``cap`` from every hull (each k-DOP has its box's faces among
-        its planes), so it is left out; the rest get all boxes at once and the planes
-        where a box is within 1 cm.  Measured on a rendered scene frame: 800 points a
-        check, 280 of them in the union box + 1 cm, 56 within 1 cm of a hull's box, 4 of
-        the 12 hulls involved; the full per-hull :meth:`distance` took 1 ms a check.
+        ``cap``, for many grasps at once (``group`` gives each point's grasp, ``k_open``
+        each grasp's index in :attr:`openings`).  A point farther than ``cap`` outside
+        the union of the hulls' boxes along an axis is at least ``cap`` from every hull
+        (each k-DOP has its box's faces among its planes), so it is left out; the rest
+        get all boxes at once and the planes where a box is within 1 cm.  Measured on a
+        rendered scene frame: 800 points a grasp, 280 of them in the union box + 1 cm, 56
+        within 1 cm of a hull's box, 4 of the 12 hulls involved; :meth:`distance` per
+        grasp took 1 ms, 60 % of a detection.
         """
+        k_open = np.asarray(k_open, np.int64)
+        out = np.full(len(k_open), float(cap))
         if len(local) == 0:
-            return float(cap)
-        k = self.index(opening)
-        lo, hi, ulo, uhi = self.boxes[k]
-        local = local[np.all((local >= ulo - cap) & (local <= uhi + cap), axis=1)]
+            return out
+        lo, hi, ulo, uhi = self.boxes
+        kp = k_open[group]
+        sel = np.all((local >= ulo[kp] - cap) & (local <= uhi[kp] + cap), axis=1)
+        local, group, kp = local[sel], group[sel], kp[sel]
         if len(local) == 0:
-            return float(cap)
+            return out
         p = local[:, None, :]
-        d = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+        d = np.maximum(np.maximum(lo[kp] - p, p - hi[kp]), 0.0)
         val = np.sqrt((d * d).sum(axis=2))
         pi, hj = np.nonzero(val < 0.01)
-        for h in np.unique(hj):
-            rows = pi[hj == h]
-            eq = self.hulls[k][h][0]
+        n_h = lo.shape[1]
+        key = kp[pi] * n_h + hj
+        for u in np.unique(key):
+            at = key == u
+            rows, h = pi[at], int(u % n_h)
+            eq = self.hulls[int(u // n_h)][h][0]
             val[rows, h] = np.maximum((local[rows] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
-        return float(min(cap, val.min()))
+        np.minimum.at(out, group, val.min(axis=1))
+        return out
+
+    def clearance(self, local: np.ndarray, opening: float, cap: float) -> float:
+        """``min(cap, min distance)`` of TCP-frame points to the gripper at ``opening`` (one grasp of :meth:`clearances`)."""
+        return float(self.clearances(local, np.zeros(len(local), np.int64), [self.index(opening)], cap)[0])
 
 
 @lru_cache(maxsize=4)
@@ -746,41 +761,62 @@ class GraspDetector:
         centre = P.mean(axis=0)  # the object's centroid: the nearer, the less torque on the grasp
         r_query = g.reach + _CLEAR_SAT
 
-        def grip(e):
-            a, tcp, op = a_e[e], tcps[e], float(opening[e])
-            # TCP frame axes in the world: x = a, y = z_g x a = (a_y, -a_x, 0), z_g = -up
-            rot = np.array([[a[0], a[1], 0.0], [a[1], -a[0], 0.0], [0.0, 0.0, -1.0]])
-            local = (others[tree.query_ball_point(tcp[:2], r_query)] - tcp) @ rot
-            inner = (np.abs(local[:, 0]) < op / 2) & (np.abs(local[:, 1]) <= phw) & \
+        def local_frame(pts, e_of):
+            # world points -> TCP frames of the grasps e_of: x = a, y = z_g x a = (a_y, -a_x, 0), z = -up
+            rel = pts - tcps[e_of]
+            ax, ay = a_e[e_of, 0], a_e[e_of, 1]
+            return np.column_stack([rel[:, 0] * ax + rel[:, 1] * ay, rel[:, 0] * ay - rel[:, 1] * ax, -rel[:, 2]])
+
+        clear = np.full(len(ec), np.nan)
+
+        def grip_checks(es):
+            # the gripper tests of the grasps ``es`` at once (one KD-tree query, one
+            # clearance call per test), as checking them one by one did (that cost 1.2 ms
+            # of NumPy call overhead per grasp, 120 grasps a frame)
+            lists = tree.query_ball_point(tcps[es, :2], r_query)
+            lens = np.fromiter(map(len, lists), np.int64, len(lists))
+            flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(lens.sum()))
+            rep = np.repeat(np.arange(len(es)), lens)
+            local = local_frame(others[flat], es[rep])
+            inner = (np.abs(local[:, 0]) < opening[es][rep] / 2) & (np.abs(local[:, 1]) <= phw) & \
                     (local[:, 2] >= pz0) & (local[:, 2] <= pz1)
-            clearance = g.clearance(local[~inner], op, _CLEAR_SAT)
-            if clearance < cfg.collision_margin:
-                return "collision"
-            if part_pts is not None and len(part_pts):
-                if g.clearance((part_pts - tcp) @ rot, op, cfg.part_margin) < cfg.part_margin:
-                    return "part"
-            if hand_pts is not None:
-                if g.clearance((hand_pts - tcp) @ rot, op, cfg.hand_clearance) < cfg.hand_clearance:
-                    return "hand"
-            part = label_names[int(np.argmax(np.bincount(L[region[e]])))]  # the part most between the pads
-            k_c = float(np.exp(-(np.hypot(tcp[0] - centre[0], tcp[1] - centre[1]) / 0.06) ** 2))
-            score = 0.4 * qn[e] + 0.2 * min(1.0, clearance / _CLEAR_SAT) + 0.4 * k_c
-            # orientation filled in for the kept candidates only (scipy's Rotation: 0.4 ms each)
-            return GraspCandidate(tcp.copy(), None, float(width[e]), float(np.clip(score, 0, 1)),
-                                  part, a.copy(), float(q_anti[e]), clearance)
+            clear[es] = g.clearances(local[~inner], rep[~inner], k_open[es], _CLEAR_SAT)
+            fail(clear < cfg.collision_margin, "collision")
+            for pts, margin, why_ in ((part_pts, cfg.part_margin, "part"), (hand_pts, cfg.hand_clearance, "hand")):
+                live = es[reason[es] == ""]
+                if pts is None or not len(pts) or not len(live):
+                    continue
+                rep = np.repeat(np.arange(len(live)), len(pts))
+                c = g.clearances(local_frame(np.tile(pts, (len(live), 1)), live[rep]), rep, k_open[live], margin)
+                reason[live[c < margin]] = why_
+
+        # in rounds: each seed's first height that passed the cheap tests, then, where
+        # that failed, its next (the cloth's corner: 168 survivors of 3 heights for 60
+        # seeds and directions, each one checked against 670 points)
+        checked = np.zeros(len(ec), bool)
+        todo = np.flatnonzero(reason == "")
+        while len(todo):
+            first = todo[np.r_[True, ec[todo[1:]] != ec[todo[:-1]]]]  # per seed, its first unchecked survivor
+            grip_checks(first)
+            checked[first] = True
+            done = set(ec[first[reason[first] == ""]])
+            todo = np.array([e for e in todo if not checked[e] and ec[e] not in done], np.int64)
 
         out: list[GraspCandidate] = []
         starts = np.flatnonzero(np.r_[True, ec[1:] != ec[:-1]])
         for lo, hi in zip(starts, np.r_[starts[1:], len(ec)]):
-            first = None
-            for e in range(lo, hi):
-                r = reason[e] or grip(e)
-                if isinstance(r, GraspCandidate):
-                    out.append(r)
-                    break
-                first = r if first is None else first
-            else:
-                reject(first)
+            passed = [e for e in range(lo, hi) if reason[e] == "" and checked[e]]
+            if not passed:
+                reject(reason[lo])
+                continue
+            e = passed[0]  # the first height that passes every test
+            tcp, clearance = tcps[e], float(clear[e])
+            part = label_names[int(np.argmax(np.bincount(L[region[e]])))]  # the part most between the pads
+            k_c = float(np.exp(-(np.hypot(tcp[0] - centre[0], tcp[1] - centre[1]) / 0.06) ** 2))
+            score = 0.4 * qn[e] + 0.2 * min(1.0, clearance / _CLEAR_SAT) + 0.4 * k_c
+            # orientation filled in for the kept candidates only (scipy's Rotation: 0.4 ms each)
+            out.append(GraspCandidate(tcp.copy(), None, float(width[e]), float(np.clip(score, 0, 1)),
+                                      part, a_e[e].copy(), float(q_anti[e]), clearance))
         out.sort(key=lambda gc: -gc.score)
         kept: list[GraspCandidate] = []
         for gc in out:
