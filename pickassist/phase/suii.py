@@ -554,9 +554,9 @@ class SUIITracker:
         Each row's step-back columns are computed once (:func:`_predecessors`), so the
         path from any cell is fixed once its row exists.  Walking back from the new open
         end, the walk joins the previous path as soon as it reaches one of its cells, and
-        from there on is that path: only the steps to that cell (usually one or two) are
-        taken, instead of one Python step per observed point.  Same path and distance
-        as :func:`_backtrack` (tested).
+        from there on is that path: only the steps to that cell are taken (in replays of
+        cell runs a median of 5, about the rows a 10 Hz sample adds, against ~65 for the
+        whole path).  Same path and distance as :func:`_backtrack` (tested).
         """
         rows = self._rows
         first = len(self._pred)
