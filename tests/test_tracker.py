@@ -1,5 +1,6 @@
 """Hand tracker on frames the world renders: accuracy along a demonstration, re-detection
-after an occlusion, the glove-model offset, the published message."""
+after an occlusion, partial occlusion (a glove split in two, a glove mostly hidden), the
+motion gate, the glove-model offset, the published message."""
 
 import numpy as np
 import pybullet as pb
@@ -15,25 +16,27 @@ from pickassist.world_core.sim import WorldSim
 N_FRAMES = 30
 
 
-def _render(task, seed, index=0, occlude=()):
+def _render(task, seed, index=0, occlude=(), half=(0.09, 0.09, 0.01), shift=0.0, upto=N_FRAMES):
     """Frames of the hand camera along a demonstration (and the truth), optionally with an
-    occluder put between the camera and the hand on the frames in ``occlude``."""
+    occluder (a box of half extents ``half`` in the camera's axes, moved ``shift`` m along
+    the camera's x) put between the camera and the hand on the frames in ``occlude``;
+    only the first ``upto`` frames of the ``N_FRAMES`` grid."""
     sc = scenario_from_dict({"task": task, "demo": {"source": "synth", "seed": seed, "index": index},
                              "start_delay_s": 0.0})
     w = WorldSim(sc, 0, renderer="tiny")
     cam = w.cameras["hand"]
-    vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.09, 0.09, 0.01], rgbaColor=[0.5, 0.5, 0.5, 1],
+    vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(half), rgbaColor=[0.5, 0.5, 0.5, 1],
                                physicsClientId=w.scene.cid)
     blocker = pb.createMultiBody(0.0, -1, vis, [0, 0, -5], physicsClientId=w.scene.cid)
     msgs, truth = [], []
     try:
-        for k, t in enumerate(np.linspace(0.0, sc.hand.duration, N_FRAMES)):
+        for k, t in enumerate(np.linspace(0.0, sc.hand.duration, N_FRAMES)[:upto]):
             now = int(t * 1e9)
             w.step(now)
             hand = np.asarray(w.truth(now)["hand"])
             if k in occlude:
                 # a grey plate a third of the way from the camera to the hand, facing the camera
-                p = cam.position + (hand - cam.position) / 3.0
+                p = cam.position + (hand - cam.position) / 3.0 + cam.rotation @ np.array([shift, 0.0, 0.0])
                 from scipy.spatial.transform import Rotation
                 q = Rotation.from_matrix(cam.rotation).as_quat()
                 pb.resetBasePositionAndOrientation(blocker, p.tolist(), q.tolist(), physicsClientId=w.scene.cid)
@@ -56,6 +59,22 @@ def handover():
 @pytest.fixture(scope="module")
 def occluded():
     return _render("OHTH_screw", seed=1, occlude=range(12, 16))
+
+
+HIDDEN = range(12, 18)
+
+
+@pytest.fixture(scope="module")
+def split():
+    """A thin bar (6 mm at a third of the way, about 2 cm at the hand) across the middle of
+    the glove: two halves, as when the robot's gripper came to the hand (cell runs)."""
+    return _render("OHTH_screwdriver", seed=3, occlude=HIDDEN, half=(0.003, 0.09, 0.005), upto=21)
+
+
+@pytest.fixture(scope="module")
+def mostly_hidden():
+    """A plate whose edge covers about 40 % of the glove."""
+    return _render("OHTH_screwdriver", seed=3, occlude=HIDDEN, shift=0.085, upto=21)
 
 
 def _run(msgs, cfg=TrackerConfig()):
@@ -130,3 +149,53 @@ def test_same_frames_same_output(handover):
     a = [e.position for e in _run(msgs[:8])[1]]
     b = [e.position for e in _run(msgs[:8])[1]]
     np.testing.assert_array_equal(np.array(a), np.array(b))
+
+
+def test_a_glove_split_by_an_occluder_is_one_glove(split):
+    """Cell runs: the gripper split the glove's image and its larger half alone moved the
+    position 4-6 cm.  Both halves together keep it within 1 cm (the largest half alone:
+    2.5 cm on these frames)."""
+    msgs, truth = split
+    _, est = _run(msgs)
+    for k in HIDDEN:
+        e = est[k]
+        assert e.detected and not e.gated, k
+        assert np.linalg.norm(e.position - truth[k]) <= 0.01, (k, e.position, truth[k])
+        assert e.confidence >= 0.3, k
+
+
+def test_a_mostly_hidden_glove_is_reported_with_low_confidence(mostly_hidden):
+    """The visible part's centroid is 2-3 cm off the palm: the tracker says so with a
+    confidence under the predictor's 0.3 instead of publishing it as a good position."""
+    msgs, truth = mostly_hidden
+    _, est = _run(msgs)
+    err = np.array([np.linalg.norm(e.position - t) for e, t in zip(est, truth)])
+    conf = np.array([e.confidence for e in est])
+    hidden = np.array(list(HIDDEN))
+    assert err[hidden].max() > 0.02  # the occlusion does bias the visible centroid
+    bad = err > 0.02
+    assert np.all(conf[bad] < 0.3), list(zip(err[bad], conf[bad]))
+    assert all(est[k].visible < 0.8 for k in HIDDEN[:2])
+    # before and after, the hand is tracked as usual
+    assert np.all(conf[:12] >= 0.3) and np.all(err[:12] <= 0.015)
+    assert conf[19] >= 0.3 and err[19] <= 0.015
+
+
+def test_a_jump_no_hand_can_make_is_gated(handover):
+    """One frame showing the hand where it will be 0.4 s later, stamped 40 ms after the
+    previous one: the filter's prediction is published with a low confidence, and the
+    next real frames are tracked again."""
+    msgs, truth = handover
+    tr = HandTracker()
+    est = [tr.step(decode_frame(m)) for m in msgs[:15]]
+    fake = dict(msgs[25], stamp_ns=msgs[15]["stamp_ns"], seq=15)
+    assert np.linalg.norm(truth[25] - truth[15]) > 0.1
+    e = tr.step(decode_frame(fake))
+    assert e.detected and e.gated and e.confidence <= TrackerConfig().gated_confidence
+    assert np.linalg.norm(e.position - truth[15]) <= 0.02  # the prediction, not the jump
+    assert np.linalg.norm(e.measured - truth[25]) <= 0.03  # what the frame showed
+    after = [tr.step(decode_frame(m)) for m in msgs[16:]]
+    assert all(a.detected and not a.gated and a.confidence >= 0.3 for a in after)
+    err = np.linalg.norm(np.array([a.position for a in after]) - truth[16:], axis=1)
+    assert np.median(err) <= 0.015, err
+    assert tr.gated_count == 1 and not any(x.gated for x in est)

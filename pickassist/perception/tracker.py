@@ -22,8 +22,41 @@ same on ``camera/hand/rgbd`` frames:
    glove's visible surface to the palm centre (what ``sim/truth`` calls the hand); it
    is calibrated with :func:`calibrate_offset` against known positions.
 
-``confidence = min(1, n / n_full) * min(1, fill / fill_full)`` with ``n`` the number of
-glove points used and ``fill`` the glove's share of the tracked box.
+``confidence = min(1, n / n_full) * min(1, fill / fill_full) * c_vis`` with ``n`` the number
+of glove points used, ``fill`` the glove's share of the tracked box and ``c_vis`` the
+visible-area factor of step 5.
+
+Partial occlusion (the robot's gripper at the hand-over).  In the cell runs the gripper
+holding the tool came to the resting hand, split the glove's image in two halves, and
+the largest half alone moved the position 4-6 cm in one frame (series final3,
+OHTH_screwdriver seed 5); those jumps started "motions" at the predictor.  Three rules
+handle it honestly:
+
+4. **Parts**: a glove split by an occluder is still one glove: every glove component of
+   at least ``part_min_area`` pixels whose centre lies in the largest one's box grown by
+   ``search_margin`` of its size, or by the glove's last fully visible box size if that is
+   more (the largest part may be a half), is part of it.
+5. **Visible area**: the glove's metric area ``A = n_px Z^2 / (fx fy)`` (``Z`` its median
+   depth, so the area does not change with the distance to the camera) is compared with
+   a reference ``A_ref = max(A, A_ref exp(-|dp| / area_len_m))``, the recent unoccluded
+   area, forgotten along the path ``|dp|`` the hand travels (a moving hand turns and shows
+   another area; a resting one does not, however long the gripper stays at it).  With
+   ``v = A / A_ref``, ``c_vis = clip((v - visible_lo) / (visible_hi - visible_lo), 0, 1)``:
+   a glove hidden by a third or more gets confidence 0 (its visible centroid was 3-5 cm
+   off in the cell runs), one 5 % hidden keeps its full confidence.
+6. **Motion gate**: a constant-velocity Kalman filter (OpenCV ``cv2.KalmanFilter``) on the
+   3-D palm position, state ``x = (p, v)``, ``x_k = F x_{k-1} + w`` with ``F = [[I, dt I],
+   [0, I]]`` and the white-acceleration noise ``Q = accel_std^2 [[dt^4/4 I, dt^3/2 I],
+   [dt^3/2 I, dt^2 I]]``; ``dt`` from the frames' stamps (never the clock).  A measurement
+   ``y`` with ``nu = y - p_pred``, ``S = P_pp + R``, is accepted when
+   ``nu^T S^-1 nu <= chi2_3(gate_quantile)``: a hand (peak accelerations 4-8.5 m/s^2 in the
+   demonstrations) cannot move further than that in ``dt``.  An accepted measurement
+   corrects the filter with ``R = meas_std^2 I / max(c_vis, 0.05)`` (a partly hidden
+   glove is a poorer measurement) and the published position is the filter's; a rejected
+   one is not used, the prediction is published instead and the confidence is capped at
+   ``gated_confidence`` (below the predictor's ``min_confidence``).  Measurements that
+   disagree with the filter for longer than ``reset_after_s`` (or a track lost that long)
+   restart it on the measurement.
 """
 
 from __future__ import annotations
@@ -32,6 +65,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.stats import chi2
 
 from pickassist.perception.frames import Frame
 
@@ -72,6 +106,26 @@ class TrackerConfig:
     offset: tuple[float, float, float] = DEFAULT_GLOVE_OFFSET
     n_full: int = 80
     fill_full: float = 0.35
+    part_min_area: int = 12
+    """Glove components smaller than this (pixels) are colour noise, not parts (rule 4)."""
+    area_len_m: float = 0.3
+    """Path length (m) over which the area reference is forgotten (rule 5)."""
+    visible_lo: float = 0.65
+    visible_hi: float = 0.95
+    """Visible-area ratios of confidence factor 0 and 1 (rule 5)."""
+    accel_std: float = 5.0
+    """White-acceleration standard deviation (m/s^2) of the motion filter (rule 6)."""
+    meas_std: float = 0.005
+    """Standard deviation (m) of a fully visible glove's measured position (rule 6)."""
+    gate_quantile: float = 0.999
+    """chi-square(3) quantile of the innovation gate (rule 6)."""
+    gated_confidence: float = 0.1
+    """Confidence cap of a gated sample, under the predictor's ``min_confidence`` 0.3."""
+    reset_after_s: float = 0.5
+    """Disagreement with the filter (or a lost track) this long restarts it (rule 6)."""
+    init_speed_std: float = 0.5
+    """Standard deviation (m/s) of the velocity when the filter starts (a hand at rest or
+    reaching at up to about 0.9 m/s)."""
 
 
 def glove_mask(rgb: np.ndarray, cfg: TrackerConfig = TrackerConfig()) -> np.ndarray:
@@ -96,6 +150,13 @@ class HandEstimate:
         ``"detect"`` (found by colour on this frame), ``"track"`` (KCF), ``"lost"``.
     raw : ndarray (3,) or None
         Centroid of the glove's visible surface, before the offset.
+    visible : float
+        Glove area relative to the recent unoccluded area (rule 5), 0 when not detected.
+    gated : bool
+        The measurement was rejected by the motion gate (rule 6): ``position`` is the
+        filter's prediction.
+    measured : ndarray (3,) or None
+        The palm position measured on this frame (``raw`` plus the offset), before the filter.
     """
 
     detected: bool
@@ -104,6 +165,9 @@ class HandEstimate:
     box: tuple | None
     mode: str
     raw: np.ndarray | None = None
+    visible: float = 0.0
+    gated: bool = False
+    measured: np.ndarray | None = None
 
 
 @dataclass
@@ -127,12 +191,28 @@ class HandTracker:
         self._kcf_size: tuple[int, int] | None = None
         self.lost_count = 0
         self.redetections = 0
+        self.gated_count = 0
         self._kernel = np.ones((3, 3), np.uint8)
+        self._gate = float(chi2.ppf(self.config.gate_quantile, df=3))
+        self._kf = None
+        self._kf_stamp: int | None = None     # stamp the filter's state describes
+        self._agree_stamp: int | None = None  # last stamp a measurement agreed with the filter
+        self._area_ref: float | None = None
+        self._area_pos: np.ndarray | None = None  # where the hand was when A_ref was last updated
+        self._full_wh: tuple[int, int] | None = None  # glove box size when last fully visible
 
     def reset(self) -> None:
-        """Forget the track (the next frame starts with a detection)."""
+        """Forget the track (the next frame starts with a detection); the motion filter
+        and the area reference are kept (a re-detected glove is gated as a tracked one)."""
         self._kcf = None
         self._kcf_size = None
+
+    def reset_filter(self) -> None:
+        """Forget the motion filter and the visible-area reference."""
+        self._kf = None
+        self._kf_stamp = self._agree_stamp = None
+        self._area_ref = self._area_pos = None
+        self._full_wh = None
 
     # ------------------------------------------------------------------ parts
     def _mask(self, frame: Frame) -> np.ndarray:
@@ -141,16 +221,30 @@ class HandTracker:
         return m
 
     def _largest(self, mask: np.ndarray, x0: int = 0, y0: int = 0):
-        """Box (x, y, w, h) in full-image pixels and area of the largest glove component."""
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        """Box (x, y, w, h) in full-image pixels, area and mask of the glove: the largest
+        glove component and the parts an occluder split from it (rule 4)."""
+        cfg = self.config
+        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             return None, 0, None
         k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         area = int(stats[k, cv2.CC_STAT_AREA])
-        if area < self.config.min_area:
+        if area < cfg.min_area:
             return None, area, None
         x, y, w, h = (int(v) for v in stats[k, :4])
-        return (x + x0, y + y0, w, h), area, (labels == k)
+        mx, my = w * cfg.search_margin, h * cfg.search_margin
+        if self._full_wh is not None:  # a half of a split glove: look as far as the whole one
+            mx, my = max(mx, self._full_wh[0]), max(my, self._full_wh[1])
+        parts = [j for j in range(1, n) if j != k and stats[j, cv2.CC_STAT_AREA] >= cfg.part_min_area
+                 and x - mx <= cents[j, 0] <= x + w + mx and y - my <= cents[j, 1] <= y + h + my]
+        if not parts:
+            return (x + x0, y + y0, w, h), area, (labels == k)
+        keep = [k] + parts
+        comp = np.isin(labels, keep)
+        xs, ys = stats[keep, 0], stats[keep, 1]
+        xe, ye = xs + stats[keep, 2], ys + stats[keep, 3]
+        bx, by = int(xs.min()), int(ys.min())
+        return (bx + x0, by + y0, int(xe.max()) - bx, int(ye.max()) - by), int(stats[keep, 4].sum()), comp
 
     def _init_kcf(self, frame: Frame, box) -> None:
         x, y, w, h = box
@@ -171,8 +265,61 @@ class HandTracker:
         med = np.median(pts, axis=0)
         keep = np.linalg.norm(pts - med, axis=1) <= self.config.outlier_m
         if keep.sum() < max(5, self.config.min_area // 3):
-            return None, 0
-        return pts[keep].mean(axis=0), int(keep.sum())
+            return None, 0, 0.0
+        # Metric area of the visible glove (rule 5): pixels times Z^2 / (fx fy).
+        zm = float(np.median(z))
+        return pts[keep].mean(axis=0), int(keep.sum()), len(z) * zm * zm / (frame.fx * frame.fy)
+
+    def _visible(self, area: float, pos: np.ndarray) -> float:
+        """``A / A_ref`` with ``A_ref = max(A, A_ref exp(-|dp| / area_len_m))`` (rule 5)."""
+        if self._area_ref is None:
+            self._area_ref = area
+        else:
+            moved = float(np.linalg.norm(pos - self._area_pos))
+            self._area_ref = max(area, self._area_ref * float(np.exp(-moved / self.config.area_len_m)))
+        self._area_pos = pos
+        return area / self._area_ref if self._area_ref > 0 else 0.0
+
+    def _new_filter(self, pos: np.ndarray, stamp: int) -> None:
+        cfg = self.config
+        kf = cv2.KalmanFilter(6, 3, 0, cv2.CV_64F)
+        kf.measurementMatrix = np.hstack([np.eye(3), np.zeros((3, 3))])
+        kf.statePost = np.concatenate([pos, np.zeros(3)]).reshape(6, 1)
+        kf.errorCovPost = np.diag([cfg.meas_std ** 2] * 3 + [cfg.init_speed_std ** 2] * 3)
+        self._kf, self._kf_stamp, self._agree_stamp = kf, stamp, stamp
+
+    def _filter(self, meas: np.ndarray, stamp: int, c_vis: float):
+        """Gate and filter one measured position (rule 6): ``(position, gated)``."""
+        cfg = self.config
+        if self._kf is None:
+            self._new_filter(meas, stamp)
+            return meas, False
+        kf = self._kf
+        dt = max(stamp - self._kf_stamp, 0) * 1e-9
+        # F = [[I, dt I], [0, I]], Q = accel_std^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]]
+        i3 = np.eye(3)
+        kf.transitionMatrix = np.block([[i3, dt * i3], [np.zeros((3, 3)), i3]])
+        kf.processNoiseCov = cfg.accel_std ** 2 * np.block([[dt ** 4 / 4 * i3, dt ** 3 / 2 * i3],
+                                                             [dt ** 3 / 2 * i3, dt ** 2 * i3]])
+        r = cfg.meas_std ** 2 / max(c_vis, 0.05)
+        kf.measurementNoiseCov = r * i3
+        pred = kf.predict()
+        self._kf_stamp = stamp
+        nu = meas - pred[:3, 0]
+        s_mat = kf.errorCovPre[:3, :3] + r * i3
+        nis = float(nu @ np.linalg.solve(s_mat, nu))  # nu^T S^-1 nu
+        if nis <= self._gate:
+            post = kf.correct(meas.reshape(3, 1))
+            self._agree_stamp = stamp
+            return post[:3, 0].copy(), False
+        # Rejected: the prediction stands (statePost = statePre after predict without correct).
+        kf.statePost = kf.statePre.copy()
+        kf.errorCovPost = kf.errorCovPre.copy()
+        if (stamp - self._agree_stamp) * 1e-9 > cfg.reset_after_s:
+            self._new_filter(meas, stamp)  # disagreeing this long: the filter is the one that is wrong
+            return meas, False
+        self.gated_count += 1
+        return pred[:3, 0].copy(), True
 
     # ------------------------------------------------------------------- step
     def step(self, frame: Frame) -> HandEstimate:
@@ -207,7 +354,7 @@ class HandTracker:
             x0 = y0 = 0
             box, _, comp = self._largest(mask)
             if box is None:
-                return HandEstimate(False, None, 0.0, None, "lost")
+                return self._lost(frame)
             if self.lost_count or self.redetections:
                 self.redetections += 1
             self._init_kcf(frame, box)
@@ -217,14 +364,30 @@ class HandTracker:
             kw, kh = self._kcf_size
             if abs(bw - kw) > cfg.reinit_scale * kw or abs(bh - kh) > cfg.reinit_scale * kh:
                 self._init_kcf(frame, box)
-        raw, n = self._locate(frame, comp, x0, y0)
+        raw, n, area = self._locate(frame, comp, x0, y0)
         if raw is None:
-            return HandEstimate(False, None, 0.0, None, "lost")
-        pos = raw + np.asarray(cfg.offset, float)
-        conf = min(1.0, n / cfg.n_full) * min(1.0, fill / cfg.fill_full)
+            return self._lost(frame)
+        measured = raw + np.asarray(cfg.offset, float)
+        # The path travelled is the filter's (a biased, partly hidden measurement is not a motion).
+        ref_pos = measured if self._kf is None else self._kf.statePost[:3, 0].copy()
+        visible = self._visible(area, ref_pos)
+        c_vis = float(np.clip((visible - cfg.visible_lo) / (cfg.visible_hi - cfg.visible_lo), 0.0, 1.0))
+        if visible >= cfg.visible_hi:
+            self._full_wh = (box[2], box[3])
+        pos, gated = self._filter(measured, frame.stamp_ns, c_vis)
+        conf = min(1.0, n / cfg.n_full) * min(1.0, fill / cfg.fill_full) * c_vis
+        if gated:
+            conf = min(conf, cfg.gated_confidence)
         x, y, w, h = box
         return HandEstimate(True, pos, float(np.clip(conf, 0.0, 1.0)), (float(x), float(y), float(x + w - 1),
-                                                                          float(y + h - 1)), mode, raw)
+                                                                          float(y + h - 1)), mode, raw,
+                            float(visible), gated, measured)
+
+    def _lost(self, frame: Frame) -> HandEstimate:
+        """No glove on this frame; a track lost for ``reset_after_s`` restarts the filter."""
+        if self._agree_stamp is not None and (frame.stamp_ns - self._agree_stamp) * 1e-9 > self.config.reset_after_s:
+            self.reset_filter()
+        return HandEstimate(False, None, 0.0, None, "lost")
 
     def message(self, est: HandEstimate, frame: Frame, key: str) -> dict:
         """The ``hand_observation`` message (``hands/<side>``) of one estimate."""

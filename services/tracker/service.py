@@ -5,7 +5,10 @@ Subscribes ``camera/<camera>/rgbd`` (default ``hand``), runs
 ``hands/<side>`` (default ``right``): the palm position in the world frame, its
 confidence and the image box.  A bad frame (corrupt JPEG or PNG, empty depth, wrong
 size, missing intrinsics) is reported on ``diag/tracker`` and skipped; so is a lost
-track (once, when the hand disappears).
+track (once, when the hand disappears), and a partly hidden hand (once per episode: the
+motion gate rejected the measurement, or the glove's visible area fell under
+``visible_lo`` of its recent area; the sample is published with its lowered confidence,
+see :mod:`pickassist.perception.tracker`).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ class TrackerService:
         self.pub = svc.publisher("hand_observation", side=side)
         self.bad = BadFrameReporter(svc.report)
         self._was_detected = False
+        self._was_hidden = False
         svc.subscribe("camera_frame", self._on_frame, name=camera)
 
     def _on_frame(self, msg: dict, key: str) -> None:
@@ -59,6 +63,14 @@ class TrackerService:
             self.service.report("warning", "lost_track", "the hand is no longer seen", key=key,
                                 stamp_ns=frame.stamp_ns)
         self._was_detected = est.detected
+        hidden = est.detected and (est.gated or est.visible < self.core.config.visible_lo)
+        if hidden and not self._was_hidden:
+            what = (f"a jump of {float(((est.measured - est.position) ** 2).sum()) ** 0.5 * 100:.1f} cm "
+                    "no hand can make was not followed") if est.gated else \
+                f"only {est.visible * 100:.0f} % of the glove's recent area is visible"
+            self.service.report("warning", "hand_occluded", f"the hand is partly hidden: {what}; "
+                                f"confidence {est.confidence:.2f}", key=key, stamp_ns=frame.stamp_ns)
+        self._was_hidden = hidden
         self.pub.publish(self.core.message(est, frame, key))
 
     def run(self) -> int:
