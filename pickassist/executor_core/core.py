@@ -908,21 +908,28 @@ class ExecutorCore:
         plan) is followed; the arm then lags the person a little, and the next plan,
         checked and slowed the same way, takes over.  None if none passes.
         """
-        from pickassist.executor_core.safety import plan_arrays
+        from pickassist.executor_core.safety import dynamics_check, sweep_clearance
 
-        t, p, o, g = plan_arrays(msg)
+        if first.joints is None or first.times_ns is None:
+            return None
+        # the path, and with it its joint solution and swept clearance, is the same at every
+        # time scale: solved once (check_plan's verdict carries it), only checks 8-9 re-run
+        t, qs = first.times_ns, first.joints
+        lim = self.arm.limits
         for c in self.cfg.slow_scales:
             times = now + np.round(c * (t - now).astype(float)).astype(np.int64)
-            m = dict(msg, times_ns=[int(x) for x in times])
-            v = check_plan(m, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
-            if v.ok:
+            bad = dynamics_check(times, qs, lim, self.cfg.safety)
+            if bad is None:
+                swept = sweep_clearance(self.scene, qs, self.cfg.safety)
+                self.arm.set_joints(self.follower.q)
+                if swept is not None:
+                    return swept  # slow enough, but not acceptable for another reason: say which
                 self._diag("info", "plan_slowed",
                            f"seq {msg.get('seq')}: {first.reason} {first.details.get('value')} over "
                            f"{first.details.get('limit')} on {first.details.get('joint')}: "
                            f"followed {c:g} times slower", now)
-                return v
-            if v.reason not in ("velocity", "acceleration"):
-                return v  # slow enough, but not acceptable for another reason: say which
+                return Verdict(True, "ok", {"waypoints": len(times), "slowed": c},
+                               times_ns=times, joints=qs, gripper=first.gripper)
         return None
 
     def _catch_up(self, msg: dict, now: int) -> Verdict | None:

@@ -37,6 +37,7 @@ from pickassist.robot.arm import UR5eArm, box_body
 
 __all__ = [
     "PlanCheck",
+    "dynamics_check",
     "ProtectiveStop",
     "SafetyConfig",
     "SafetyScene",
@@ -281,25 +282,12 @@ def check_plan(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns: int,
         if np.any(bad):
             i, j = map(int, np.argwhere(bad)[0])
             return _reject("joint_limit", index=i, joint=lim.names[j], value=float(qs[i, j]))
-        # 8. velocity
-        if n > 1:
-            dt = np.diff(t).astype(float) * 1e-9
-            v = np.diff(qs, axis=0) / dt[:, None]
-            vmax = lim.velocity * cfg.velocity_margin
-            bad = np.abs(v) > vmax
-            if np.any(bad):
-                i, j = map(int, np.argwhere(bad)[0])
-                return _reject("velocity", index=i, joint=lim.names[j],
-                               value=round(float(v[i, j]), 3), limit=float(vmax[j]))
-            # 9. acceleration (non-uniform central difference)
-            if n > 2:
-                a = 2.0 * np.diff(v, axis=0) / (dt[1:] + dt[:-1])[:, None]
-                amax = lim.acceleration * cfg.acceleration_margin
-                bad = np.abs(a) > amax
-                if np.any(bad):
-                    i, j = map(int, np.argwhere(bad)[0])
-                    return _reject("acceleration", index=i + 1, joint=lim.names[j],
-                                   value=round(float(a[i, j]), 3), limit=float(amax[j]))
+        # 8.-9. velocity and acceleration
+        bad = dynamics_check(t, qs, lim, cfg)
+        if bad is not None:
+            # with the joint solution, so that a caller may re-time the same path
+            # (ExecutorCore._slowed) without solving it again
+            return Verdict(False, bad.reason, bad.details, times_ns=t, joints=qs, gripper=g)
         # 10. swept clearance
         v = sweep_clearance(scene, qs, cfg)
         if v is not None:
@@ -307,6 +295,33 @@ def check_plan(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns: int,
     finally:
         arm.set_joints(saved_q)
     return Verdict(True, "ok", {"waypoints": n}, times_ns=t, joints=qs, gripper=g)
+
+
+def dynamics_check(t: np.ndarray, qs: np.ndarray, lim, cfg: SafetyConfig) -> Verdict | None:
+    """Checks 8 and 9 on a joint path with its times: None if within the limits.
+
+    Velocity by finite differences, acceleration by the non-uniform central difference
+    a_i = 2 (v_i - v_{i-1}) / (dt_i + dt_{i-1}).
+    """
+    if len(t) < 2:
+        return None
+    dt = np.diff(t).astype(float) * 1e-9
+    v = np.diff(qs, axis=0) / dt[:, None]
+    vmax = lim.velocity * cfg.velocity_margin
+    bad = np.abs(v) > vmax
+    if np.any(bad):
+        i, j = map(int, np.argwhere(bad)[0])
+        return _reject("velocity", index=i, joint=lim.names[j],
+                       value=round(float(v[i, j]), 3), limit=float(vmax[j]))
+    if len(t) > 2:
+        a = 2.0 * np.diff(v, axis=0) / (dt[1:] + dt[:-1])[:, None]
+        amax = lim.acceleration * cfg.acceleration_margin
+        bad = np.abs(a) > amax
+        if np.any(bad):
+            i, j = map(int, np.argwhere(bad)[0])
+            return _reject("acceleration", index=i + 1, joint=lim.names[j],
+                           value=round(float(a[i, j]), 3), limit=float(amax[j]))
+    return None
 
 
 def sweep_samples(arm: UR5eArm, qs: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
