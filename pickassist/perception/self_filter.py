@@ -6,23 +6,30 @@ is near the box merges them into it.  Every real cell removes the robot from its
 before measuring (ROS's ``robot_self_filter``, MoveIt's padded self-filter); this module
 does the same for one cloud in the world frame:
 
-1. **Link geometry** (once per process, :func:`link_capsules`): every collision element
-   of the cell's robot URDF (:func:`pickassist.robot.robot_model`; the airo-models
-   collision meshes, spheres and pad boxes) is sampled on its surface in its link's frame
-   (area-weighted, seeded).  Each link is covered by ``k`` capsules - k-means clusters of
-   its samples (``scipy.cluster.vq.kmeans2``, seeded), one capsule per cluster: axis = the
-   cluster's first principal axis, radius ``r`` = its largest distance from the axis,
-   end points pulled in as far as every sample stays covered by the hemispherical caps,
-   ``t0 = min_i (s_i + sqrt(r^2 - rho_i^2))``, ``t1 = max_i (s_i - sqrt(r^2 - rho_i^2))``
-   (``s_i``, ``rho_i`` the sample's axial and radial coordinates).  ``k`` is the smallest
-   of 1..4 whose overshoot (95th percentile of the distance from the capsules' outer
-   surface to the link's surface samples) is at most ``fit_tol``.
+1. **Link geometry** (once per process, :func:`link_capsules`; cached as JSON beside the
+   URDF cache): every collision element of the cell's robot URDF
+   (:func:`pickassist.robot.robot_model`; the airo-models collision meshes, spheres and
+   pad boxes) is sampled on its surface in its link's frame (area-weighted, seeded).  Each
+   link is covered by ``k`` primitives - k-means clusters of its samples
+   (``scipy.cluster.vq.kmeans2``, seeded), one per cluster: the smallest-volume capsule or
+   flat-ended cylinder about any of the cluster's three principal axes that covers all
+   its samples (radius ``r`` = the largest distance from the axis; a capsule's end points
+   pulled in as far as every sample stays under its caps,
+   ``t0 = min_i (s_i + sqrt(r^2 - rho_i^2))``, ``t1 = max_i (s_i - sqrt(r^2 - rho_i^2))``,
+   ``s_i``, ``rho_i`` the sample's axial and radial coordinates).  ``k`` is the smallest of
+   1..4 whose overshoot (95th percentile of the distance from the primitives' outer
+   surface to the link's surface samples) is at most ``fit_tol``, else the best of them.
+   Measured: 32 primitives; overshoot <= 10 mm on the fingers and knuckles, up to 23 mm
+   on the gripper's base and 31 mm on the arm's round link housings.
 2. **Link poses** at the robot state's joints and gripper opening: one
-   ``pybullet.getLinkStates`` call in a DIRECT client (:class:`~pickassist.robot.UR5eArm`).
-3. **Distances** with numpy: a point is the robot's if its distance to a capsule's
-   segment ``[A, B]`` is below ``r + margin``; with ``t = clip((p - A).(B - A) / |B - A|^2, 0, 1)``
-   the distance is ``|p - A - t (B - A)|``.  Points outside a capsule's bounding box (grown
-   by the margin) are never computed.
+   ``pybullet.getLinkStates`` call in a DIRECT client (:class:`~pickassist.robot.UR5eArm`),
+   ~0.3 ms.
+3. **Distances** with numpy (:func:`_within`): a point is the robot's if it lies within
+   ``margin`` of a primitive.  Capsule distance ``|p - A - t (B - A)| - r`` with
+   ``t = clip((p - A).(B - A) / |B - A|^2, 0, 1)``; cylinder distance
+   ``sqrt(max(rho - r, 0)^2 + max(-s, s - L, 0)^2)``.  Points outside the robot's bounding
+   box, then outside each culling group's (an arm link, or the whole gripper), grown by
+   the margin, are never computed.
 4. **Held object** (``robot/state`` ``held_object``): a box in the TCP frame (x across the
    fingers, y along the jaws, z the approach).  Its size is the object's
    (:func:`pickassist.perception.lift.object_shapes`, the shapes the world draws); where
@@ -32,12 +39,14 @@ does the same for one cloud in the world frame:
    union of those placements.  Along the jaws a rod (the screwdriver) may be held anywhere
    on its length: it spans its whole length to either side of the TCP.
 
-Representation chosen by measurement (``benchmarks/bench_self_filter.py``, 2 shared
-cores): capsules evaluated with numpy take ~2-4 ms per 320 x 240 cloud with the arm over
-the box, including ~0.2 ms of forward kinematics; pybullet ``getClosestPoints`` between a
-probe sphere and the robot costs ~40 us per point (~1.5 s for the ~38 000 workspace
-points; still ~0.2 s for the ~5 000 points inside the robot's bounding box), far over the
-10 ms budget.
+Representation chosen by measurement (2 cores shared with other jobs, load 4-5; the
+scene camera's 320 x 240 cloud cropped to the workspace, ~41 000 points, arm over the box
+holding the screw box): the primitives evaluated with numpy take 6-9 ms per cloud
+(``benchmarks/bench_self_filter.py`` gives p50 / p99), forward kinematics included;
+pybullet ``getClosestPoints`` between a probe sphere moved to each point and the robot
+took ~100 us per point: ~4 s per cloud, ~1.5 s even for the ~15 000 points inside the
+robot's bounding box.  A KD-tree over spheres placed on the surface samples (1-2 cm
+voxels) took 43-111 ms.
 
 :class:`RobotStateHistory` keeps the last seconds of ``robot/state`` messages and picks,
 by message stamps only (DESIGN section 3), the one nearest a frame's stamp.
