@@ -17,7 +17,7 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
 * ``collisions``: ``diag/executor`` reports of a collision or protective stop;
 * ``subtasks``: start and end of each subtask from ``task/status``;
 * ``finished_after_person``: seconds between the end of the person's motion and the
-  end of the robot's last subtask.
+  end of the robot's matching subtask (HO, FO or OC: the one planned with the person).
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from pickassist.geometry import CELL, Box
 __all__ = ["analyse_run"]
 
 MOVE_THRESHOLD_RAD = 0.01
+MATCHING_SUBTASKS = ("HO", "FO", "OC")
+"""The subtasks whose motion the predictor's plans match to the person's (DESIGN §5)."""
 
 
 def _truth_phase_at(truths: list[dict], stamp: int) -> float | None:
@@ -135,9 +137,11 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
     done = [subtasks.get(n, {}).get("state") == "done" for n in expected_subtasks]
     report["completed"] = all(done)
     last_end = subtasks.get(expected_subtasks[-1], {}).get("end_ns") if expected_subtasks else None
-    # The robot's part ends when it has done the subtask before the release (CO-R waits for
-    # the person by definition).
-    main = expected_subtasks[-2] if len(expected_subtasks) >= 2 else None
+    # The robot's part of the joint motion is its plan-following subtask (hand over, fetch,
+    # cover): the one the predictor's plans time to the person's.  Putting the fetched tool
+    # down afterwards (PD) and the release (CO-R, which waits for the person by definition)
+    # come after it.
+    main = next((n for n in expected_subtasks if n in MATCHING_SUBTASKS), None)
     main_end = subtasks.get(main, {}).get("end_ns") if main else None
     report["finished_after_person_s"] = None if not (main_end and end_ns) else (main_end - end_ns) * 1e-9
     report["released_at_ns"] = last_end

@@ -163,7 +163,7 @@ def _fmt(v, unit="", digits=3):
 
 def _markdown(reports: list[dict]) -> str:
     lines = ["| task | seed | success | recognised at phase | robot moved at phase | pred. error at start (m) "
-             "| endpoint error (m) | min dist to box (m) | robot done after person (s) |",
+             "| endpoint error (m) | min dist to box (m) | HO/FO/OC done after person (s) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in reports:
         rec = r.get("recognised") or {}

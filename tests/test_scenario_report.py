@@ -1,0 +1,73 @@
+"""The scenario report's measures, on a hand-made recording with known answers."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pickassist.scenario_report import analyse_run
+
+S = 1_000_000_000
+T0 = 1000 * S
+HAND_END = [0.3, 0.02, 0.98]
+
+
+def _m(kind, msg):
+    return SimpleNamespace(msg_type=kind, message=msg)
+
+
+def _recording(decisions=(("OHTH_screwdriver", 0.3),), diag=None, robot_moves_at=0.4):
+    msgs = []
+    # the person moves from T0 + 1 s to T0 + 2 s (phase 0 -> 1), sampled every 10 ms
+    for k in range(300):
+        t = T0 + k * 10_000_000
+        phase = float(np.clip((t - T0 - S) / S, 0.0, 1.0))
+        msgs.append(_m("sim_truth", {"stamp_ns": t, "phase": phase, "hand": HAND_END,
+                                     "obstacle": {"center": [0.1, 0.0, 0.83], "size": [0.3, 0.14, 0.185]}}))
+        moving = t >= T0 + S + robot_moves_at * S
+        q = [0.02 + 0.05 * (t - T0 - S - robot_moves_at * S) / S if moving else 0.0] + [0.0] * 5
+        tcp = [0.3, 0.02, 0.98] if t >= T0 + 2 * S + S // 2 else [-0.1, 0.3, 0.9]
+        msgs.append(_m("robot_state", {"stamp_ns": t, "joints": {"positions": q}, "ee_pose": {"position": tcp}}))
+    for task, phase in decisions:
+        msgs.append(_m("task_intent", {"stamp_ns": T0 + S + int(phase * S), "decided": task}))
+    msgs.append(_m("human_prediction", {"stamp_ns": T0 + S + S // 2, "mean": [[0, 0, 0], [0.31, 0.02, 0.98]]}))
+    for name, a, b in (("PUO", 1.35, 2.0), ("HO", 2.0, 2.5), ("CO-R", 2.5, 2.9)):
+        msgs.append(_m("task_status", {"stamp_ns": T0 + int(a * S), "task": "OHTH_screwdriver",
+                                       "subtask": name, "state": "running"}))
+        msgs.append(_m("task_status", {"stamp_ns": T0 + int(b * S), "task": "OHTH_screwdriver",
+                                       "subtask": name, "state": "done"}))
+    if diag:
+        msgs.append(_m("diagnostic", {"stamp_ns": T0 + 2 * S, "code": "protective_stop", "message": diag}))
+    return msgs
+
+
+def test_measures_of_a_successful_handover():
+    r = analyse_run(_recording(), "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
+    assert r["recognised"]["phase"] == pytest.approx(0.3, abs=0.011)
+    assert r["proactivity"]["person_phase"] == pytest.approx(0.4, abs=0.021)
+    assert r["prediction_error_at_start"] is None  # no prediction before the robot moved
+    assert r["person"]["duration_s"] == pytest.approx(1.0, abs=0.011)
+    # the matching subtask (HO) ended 0.5 s after the person; CO-R's end is not it
+    assert r["finished_after_person_s"] == pytest.approx(0.5, abs=0.011)
+    assert r["endpoint_error"] == pytest.approx(np.linalg.norm(np.subtract([-0.1, 0.3, 0.9], HAND_END)), abs=1e-9)
+    assert r["completed"] and r["success"] and not r["wrong_decisions"]
+
+
+def test_a_later_wrong_decision_or_a_protective_stop_is_a_failure():
+    r = analyse_run(_recording(decisions=(("OHTH_screwdriver", 0.3), ("OCWC", 0.9))),
+                    "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
+    assert r["wrong_decisions"] == ["OCWC"] and not r["checks"]["recognised"] and not r["success"]
+    r = analyse_run(_recording(diag="protective stop: finger 4 mm from the table"),
+                    "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
+    assert r["collisions"] and not r["checks"]["no_collision"] and not r["success"]
+
+
+def test_prediction_error_at_start_uses_the_last_prediction_before_the_robot_moved():
+    r = analyse_run(_recording(robot_moves_at=0.7), "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
+    assert r["prediction_error_at_start"] == pytest.approx(0.01, abs=1e-9)
+
+
+def test_no_truth_is_reported_not_raised():
+    r = analyse_run([_m("robot_state", {"stamp_ns": T0, "joints": {"positions": [0.0] * 6}})],
+                    "OCWC", ("PUO", "OC", "CO-R"))
+    assert "error" in r and "sim/truth" in r["error"]
