@@ -85,9 +85,9 @@ class ObstacleConfig:
     self_filter_margin: float = 0.025
     """Points within this distance (m) of the robot (or what it holds) are left out."""
     join_height_tol: float = 0.015
+    """Pieces of the box top cut apart by the robot's shadow are joined when their tops agree to this (m)..."""
     join_pixels: int = 3
     """... and when they border the robot's pixels to within this many pixels."""
-    """Pieces of the box top cut apart by the robot's shadow are joined when their tops agree to this (m)."""
 
 
 @dataclass(frozen=True)
