@@ -52,8 +52,10 @@ handle it honestly:
    ``nu^T S^-1 nu <= chi2_3(gate_quantile)``: a hand (peak accelerations 4-8.5 m/s^2 in the
    demonstrations) cannot move further than that in ``dt``.  An accepted measurement
    corrects the filter with ``R = meas_std^2 I / max(c_vis, 0.05)`` (a partly hidden
-   glove is a poorer measurement) and the published position is the filter's; a rejected
-   one is not used, the prediction is published instead and the confidence is capped at
+   glove is a poorer measurement) and is published as measured (the filter is the gate's
+   motion model: its smoothing, a fraction of a millimetre, only shifted when the
+   predictor's decision threshold was crossed); a rejected one is not used, the
+   prediction is published instead and the confidence is capped at
    ``gated_confidence`` (below the predictor's ``min_confidence``).  Measurements that
    disagree with the filter for longer than ``reset_after_s`` (or a track lost that long)
    restart it on the measurement.
@@ -309,9 +311,9 @@ class HandTracker:
         s_mat = kf.errorCovPre[:3, :3] + r * i3
         nis = float(nu @ np.linalg.solve(s_mat, nu))  # nu^T S^-1 nu
         if nis <= self._gate:
-            post = kf.correct(meas.reshape(3, 1))
+            kf.correct(meas.reshape(3, 1))
             self._agree_stamp = stamp
-            return post[:3, 0].copy(), False
+            return meas, False
         # Rejected: the prediction stands (statePost = statePre after predict without correct).
         kf.statePost = kf.statePre.copy()
         kf.errorCovPost = kf.errorCovPre.copy()
