@@ -190,7 +190,7 @@ def _moved(scene, name, dxy):
 
 
 def test_scene_gate_detects_only_on_change(scene):
-    from pickassist.perception.grasp import SceneGate
+    from pickassist.perception.grasp import OBJECTS, SceneGate
 
     gate = SceneGate(refresh_s=5.0)
     s = 1_000_000_000
@@ -209,9 +209,15 @@ def test_scene_gate_detects_only_on_change(scene):
     finally:
         pb.resetBasePositionAndOrientation(scene.objects["screw_box"], p.tolist(), o.tolist(),
                                            physicsClientId=scene.cid)
+    moved = f
     assert gate(f, "OHTH_screwdriver") == "moved:screw_box"
     assert gate(f, "OHTH_screwdriver") is None  # that frame is the reference now
     f = decode_frame(render_scene_frame(scene, CAM, stamp_ns=s + 2_500_000_000, seq=6))
+    # the box's move shows in the cloth's region too, so a gate watching the box alone:
+    box_gate = SceneGate(objects=tuple(o for o in OBJECTS if o.name == "screw_box"))
+    assert box_gate(f0) == "first"
+    assert box_gate(moved, held=("screw_box",)) is None  # moved, but in the robot's gripper
+    assert box_gate(moved) == "moved:screw_box"  # released: compared with before the pick
     assert gate(f, "OHTH_screwdriver") == "moved:screw_box"  # and back
     assert gate(f, "OHTR_screwdriver") == "task"
     assert gate(f, "OHTR_screwdriver", hand=[0.3, 0.1, 0.9]) == "hand"  # a fetch minds the hand

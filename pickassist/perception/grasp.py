@@ -999,8 +999,14 @@ class SceneGate:
         da, db = a.roi_depth, b.roi_depth
         return bool(np.isfinite(da) and np.isfinite(db) and abs(da - db) > self.depth_m)
 
-    def __call__(self, frame: Frame, task: str | None = None, hand=None) -> str | None:
-        """The reason to detect on ``frame``, or None; a frame given a reason becomes the new reference."""
+    def __call__(self, frame: Frame, task: str | None = None, hand=None, held=()) -> str | None:
+        """The reason to detect on ``frame``, or None; a frame given a reason becomes the new reference.
+
+        ``held``: objects the robot holds (``robot/state`` ``held_object``); they move with
+        the arm, which has long latched its grasp, so their motion is no reason (in a
+        recorded handover, 15 of 18 detections were of the screwdriver in the gripper).
+        Once released, an object is compared with the reference from before again.
+        """
         hand = None if hand is None else np.asarray(hand, float)
         st = self.stats(frame, hand)
         fetch = bool(task) and task.startswith("OHTR")
@@ -1011,14 +1017,16 @@ class SceneGate:
             reason = "task"
         else:
             reason = next((f"moved:{n}" for n, s in st.items()
-                           if n in self._ref and self.moved(self._ref[n], s)), None)
+                           if n in self._ref and n not in held and self.moved(self._ref[n], s)), None)
             if reason is None and fetch and ((hand is None) != (self._ref_hand is None) or (
                     hand is not None and float(np.linalg.norm(hand - self._ref_hand)) > self.hand_m)):
                 reason = "hand"
             if reason is None and not 0 <= frame.stamp_ns - self._ref_ns < self.refresh_s * 1e9:
                 reason = "refresh"
         if reason is not None:
-            # the reference keeps the mean depth over its own regions
-            st = {n: replace(s, roi_depth=_roi_depth(frame.depth, s.roi)) for n, s in st.items()}
+            # the reference keeps the mean depth over its own regions, and a held
+            # object's statistics from before it was picked up
+            st = {n: (self._ref[n] if n in held and self._ref and n in self._ref else
+                      replace(s, roi_depth=_roi_depth(frame.depth, s.roi))) for n, s in st.items()}
             self._ref, self._ref_ns, self._ref_task, self._ref_hand = st, int(frame.stamp_ns), task, hand
         return reason

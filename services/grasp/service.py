@@ -2,7 +2,8 @@
 
 Subscribes ``camera/<camera>/rgbd`` (default ``scene``), ``task/intent`` (the decided
 task sets the constraint: a handover keeps the person's part free, a fetch keeps clear
-of the hand) and ``hands/right`` (the hand to keep clear of) and publishes ``grasp/pose``:
+of the hand), ``hands/right`` (the hand to keep clear of) and ``robot/state`` (the object
+the robot holds needs no grasp while it does) and publishes ``grasp/pose``:
 ranked candidates per object seen, from
 :class:`~pickassist.perception.grasp.GraspDetector`.
 
@@ -12,7 +13,8 @@ When it detects (all on frame stamps, DESIGN section 3):
   blank frame) before the service subscribes, so the first frame is detected on at once;
 * then at most one frame per ``period_s`` is decoded and given to
   :class:`~pickassist.perception.grasp.SceneGate` (a few ms of per-object cloud
-  statistics); it is detected on only if an object moved or appeared, the decided task
+  statistics); it is detected on only if an object the robot does not hold moved or
+  appeared, the decided task
   changed, the hand moved during a fetch, or ``refresh_s`` passed - an unchanged scene
   costs the statistics, not a detection (the executor latches the grasp when its
   approach starts: stable results are what it needs);
@@ -67,6 +69,7 @@ class GraspService:
         self.min_interval_ns = int(round(min_interval_s * 1e9))
         self.task: str | None = None
         self.hand = None
+        self.held: tuple[str, ...] = ()
         self.reasons: dict[str, int] = {}
         self._last_ns: int | None = None
         self._inputs: dict[str, dict] = {}
@@ -76,6 +79,7 @@ class GraspService:
         self.frames = ThrottledFrames(period_s, self.bad)
         svc.subscribe("task_intent", self._on_intent)
         svc.subscribe("hand_observation", self._on_hand, side=side)
+        svc.subscribe("robot_state", self._on_robot)
         svc.subscribe("camera_frame", self._on_frame, name=camera)
 
     def _on_intent(self, msg: dict, key: str) -> None:
@@ -86,6 +90,10 @@ class GraspService:
         self.hand = msg["position"] if msg.get("detected") else None
         self._inputs["hand"] = {"key": key, "seq": int(msg["seq"])}
 
+    def _on_robot(self, msg: dict, key: str) -> None:
+        held = msg.get("held_object")
+        self.held = (held,) if held else ()
+
     def _on_frame(self, msg: dict, key: str) -> None:
         stamp = int(msg.get("stamp_ns", 0))
         if self._last_ns is not None and 0 <= stamp - self._last_ns < self.min_interval_ns:
@@ -94,7 +102,7 @@ class GraspService:
         if frame is None:
             return
         task, hand = self.task, self.hand
-        reason = self.gate(frame, task, hand)
+        reason = self.gate(frame, task, hand, self.held)
         if reason is None:
             return
         self.reasons[reason.split(":")[0]] = self.reasons.get(reason.split(":")[0], 0) + 1
