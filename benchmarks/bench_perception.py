@@ -11,11 +11,18 @@ to one CPU (``os.sched_setaffinity``), OpenCV and OpenMP (open3d) use one thread
   (median and max over the nine Table 1 sizes and one unseen size) and the width and
   height errors of each (targets: <= 150 ms, |error| <= 1 cm);
 * ``grasp``: ms of :meth:`~pickassist.perception.grasp.GraspDetector.detect` for all three
-  objects of the default scene, without a task and for a handover.
+  objects of the default scene, without a task and for a handover; CPU ms per frame (p50,
+  p99) over ``--grasp-frames`` frames of the scene with every object shifted by up to
+  5 mm and 1.5 mm depth noise; and the grasp service's frame path
+  (:class:`services.grasp.service.GraspService`, no router) on a 12 s scene-camera stream
+  of a handover at 5 frames/s (the person's hand moves, the objects do not): detections
+  and CPU share of the stream with the scene gate, and with a detection every 0.5 s
+  (the service before the gate).
 
 ``--lift N`` also runs N seeded lift trials per object (``pickassist.perception.lift``).
 
 Prints one JSON object.  Usage: python benchmarks/bench_perception.py [--frames N] [--lift N]
+[--grasp-frames N]
 """
 
 from __future__ import annotations
@@ -108,18 +115,72 @@ def _bench_obstacle() -> dict:
             "sizes": rows}
 
 
-def _bench_grasp(lift: int) -> dict:
+def _frames_scene_stream(duration_s: float = 12.0, fps: float = 5.0) -> list[dict]:
+    """Scene-camera messages along a handover demonstration (the hand moves, the objects stay)."""
+    from pickassist.world_core.scenario import scenario_from_dict
+    from pickassist.world_core.sim import WorldSim
+
+    sc = scenario_from_dict({"task": "OHTH_screwdriver", "demo": {"source": "synth", "seed": 3, "index": 0},
+                             "start_delay_s": 0.0})
+    w = WorldSim(sc, 0, renderer="tiny")
+    msgs = []
+    try:
+        for k, t in enumerate(np.arange(0.0, duration_s, 1.0 / fps)):
+            now = 1_000_000_000 + int(t * 1e9)
+            w.step(now)
+            msgs.append(dict(w.camera_message("scene", w.render("scene"), now), seq=k))
+    finally:
+        w.close()
+    return msgs
+
+
+def _bench_grasp_service(msgs: list[dict], detector) -> dict:
+    """CPU of the grasp service's frame path on ``msgs``: gated, and detecting every 0.5 s."""
+    import pickassist.perception.grasp as grasp_mod
+    from services.grasp.service import GraspService
+
+    span = (msgs[-1]["stamp_ns"] - msgs[0]["stamp_ns"]) / 1e9
+    out = {"stream_s": round(span, 1), "frames": len(msgs)}
+    post_init = grasp_mod.GraspDetector.__post_init__
+    grasp_mod.GraspDetector.__post_init__ = lambda self: setattr(self, "gripper", detector.gripper)
+    try:
+        # refresh_s=0: every frame looked at (at most one per min_interval_s) is detected on
+        for label, refresh in (("gated", 5.0), ("every_0.5s", 0.0)):
+            svc = GraspService(period_s=0.2, min_interval_s=0.5, refresh_s=refresh)
+            sent = []
+            svc.pub.publish = sent.append
+            svc._on_intent({"seq": 0, "decided": "OHTH_screwdriver"}, "task/intent")
+            first = None
+            c0 = time.process_time()
+            for m in msgs:
+                svc._on_frame(m, "camera/scene/rgbd")
+                if first is None and sent:
+                    first = time.process_time() - c0
+            cpu = time.process_time() - c0
+            out[label] = {"detections": len(sent), "cpu_s": round(cpu, 2), "cpu_share_pct": round(100 * cpu / span, 1),
+                          "first_result_cpu_ms": round(first * 1e3, 1), "reasons": dict(svc.reasons)}
+    finally:
+        grasp_mod.GraspDetector.__post_init__ = post_init
+    return out
+
+
+def _bench_grasp(lift: int, n_frames: int) -> dict:
+    import pybullet as pb
+
     from pickassist.perception.frames import decode_frame
     from pickassist.perception.grasp import GraspDetector
     from pickassist.perception.lift import lift_trials, render_scene_frame
     from pickassist.world_core.scene import WorldScene
     from pickassist.world_core.sim import default_cameras
 
+    msgs = _frames_scene_stream()
     det = GraspDetector()
+    det.warm_up()
     s = WorldScene(renderer="tiny")
+    cam = default_cameras()["scene"]
     out: dict = {}
     try:
-        f = decode_frame(render_scene_frame(s, default_cameras()["scene"]))
+        f = decode_frame(render_scene_frame(s, cam))
         for label, task in (("no_task", None), ("handover", "OHTH_screwdriver")):
             ts = []
             for _ in range(3):
@@ -128,6 +189,27 @@ def _bench_grasp(lift: int) -> dict:
                 ts.append((time.perf_counter() - t0) * 1e3)
             out[f"ms_{label}"] = round(float(np.median(ts)), 1)
             out[f"candidates_{label}"] = {k: len(v) for k, v in res.items()}
+        # CPU per frame over perturbed scenes (seeded shifts and depth noise)
+        rng = np.random.default_rng(0)
+        rest = {n: s.object_pose(n) for n in s.objects}
+        cpu = []
+        try:
+            for k in range(n_frames):
+                for name, (p0, o0) in rest.items():
+                    d = rng.uniform(-0.005, 0.005, 2)
+                    pb.resetBasePositionAndOrientation(s.objects[name], (p0 + [d[0], d[1], 0.0]).tolist(),
+                                                       o0.tolist(), physicsClientId=s.cid)
+                fk = decode_frame(render_scene_frame(s, cam, stamp_ns=k, seq=k, depth_noise_m=0.0015, rng=rng))
+                for task in (None, "OHTH_screwdriver"):
+                    c0 = time.process_time()
+                    det.detect(fk, task=task)
+                    cpu.append((time.process_time() - c0) * 1e3)
+        finally:
+            for name, (p0, o0) in rest.items():
+                pb.resetBasePositionAndOrientation(s.objects[name], p0.tolist(), o0.tolist(), physicsClientId=s.cid)
+        out["cpu_ms_per_frame"] = {"n": len(cpu), "p50": round(float(np.percentile(cpu, 50)), 1),
+                                   "p99": round(float(np.percentile(cpu, 99)), 1)}
+        out["service"] = _bench_grasp_service(msgs, det)
         if lift:
             out["lift"] = {}
             for name, task in (("screwdriver", "OHTH_screwdriver"), ("screw_box", "OHTH_screw"), ("cloth", "OCWC")):
@@ -142,6 +224,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60, help="tracker frames along the demonstration")
     ap.add_argument("--lift", type=int, default=0, help="seeded lift trials per object (0: none)")
+    ap.add_argument("--grasp-frames", type=int, default=10, help="perturbed scene frames for the grasp CPU figures")
     args = ap.parse_args()
     # pybullet and open3d print to the C stdout: keep it for the JSON only
     real = os.dup(1)
@@ -155,7 +238,7 @@ def main() -> int:
         os.sched_setaffinity(0, {cpu})
         result = {"benchmark": "bench_perception", "cpus": 1, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
                   "tracker": _bench_tracker(msgs, truth), "obstacle": _bench_obstacle(),
-                  "grasp": _bench_grasp(args.lift)}
+                  "grasp": _bench_grasp(args.lift, args.grasp_frames), "load1": round(os.getloadavg()[0], 2)}
     finally:
         sys.stdout.flush()
         os.dup2(real, 1)
