@@ -377,16 +377,16 @@ class GripperModel:
             return out
         p = local[:, None, :]
         d = np.maximum(np.maximum(lo[kp] - p, p - hi[kp]), 0.0)
-        val = np.sqrt((d * d).sum(axis=2))
-        pi, hj = np.nonzero(val < 0.01)
+        val = (d * d).sum(axis=2)  # squared (the square root only of each point's minimum)
+        pi, hj = np.nonzero(val < 0.01 ** 2)
         n_h = lo.shape[1]
         key = kp[pi] * n_h + hj
         for u in np.unique(key):
             at = key == u
             rows, h = pi[at], int(u % n_h)
             eq = self.hulls[int(u // n_h)][h][0]
-            val[rows, h] = np.maximum((local[rows] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
-        np.minimum.at(out, group, val.min(axis=1))
+            val[rows, h] = np.maximum((local[rows] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0) ** 2
+        np.minimum.at(out, group, np.sqrt(val.min(axis=1)))
         return out
 
     def clearance(self, local: np.ndarray, opening: float, cap: float) -> float:
@@ -861,12 +861,15 @@ class GraspDetector:
             if obj is None:
                 continue
             self.complete(frame, obj)
-            env = scene
+            # the scene cloud less the object's own observed points (candidates adds its
+            # completed cloud: a third of the points each grasp was checked against were
+            # these twice) and less the soft parts' pixels
+            drop = np.zeros(frame.depth.size, bool)
+            drop[obj.pixels] = True
             if spec.soft:
-                soft = np.zeros(frame.depth.shape, bool)
                 for m in self._part_masks(hsv, ObjectSpec(spec.name, spec.soft, ())):
-                    soft |= m
-                env = scene[~soft.reshape(-1)[scene_px]]  # the scene cloud less the soft parts' pixels
+                    drop |= m.reshape(-1)
+            env = scene[~drop[scene_px]]
             out[spec.name] = self.candidates(frame, obj, spec, env, task, hand_arr, glove)
         return out
 
