@@ -269,3 +269,27 @@ def test_service_publishes_at_once_then_only_on_change(scene, detector, monkeypa
     svc._on_frame(dict(msg, stamp_ns=s + 4_400_000_000, seq=78), key)
     assert len(sent) == 4 and all(c["part"] == "screw" for o_ in sent[3]["objects"] if o_["object"] == "screwdriver"
                                   for c in o_["candidates"])
+
+
+def test_gripper_model_cache_round_trip(detector, tmp_path, monkeypatch):
+    """The on-disk gripper model is the built one; a broken cache file is rebuilt."""
+    from pickassist.perception import grasp as grasp_mod
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    path = grasp_mod._gripper_cache_path(detector.config.approach_height)
+    assert path.parent == tmp_path / "pickassist" and not path.exists()
+    built = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    assert path.exists()
+    path_size = path.stat().st_size
+    loaded = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    ref = detector.gripper
+    for g in (built, loaded):
+        assert np.array_equal(g.openings, ref.openings) and np.array_equal(g.lowest, ref.lowest)
+        assert (g.pad_half_width, g.pad_z, g.max_opening, g.approach) == \
+            (ref.pad_half_width, ref.pad_z, ref.max_opening, ref.approach)
+        for ha, hb in zip(g.hulls, ref.hulls, strict=True):
+            for (pa, la, ua), (pb_, lb, ub) in zip(ha, hb, strict=True):
+                assert np.array_equal(pa, pb_) and np.array_equal(la, lb) and np.array_equal(ua, ub)
+    path.write_bytes(b"not an npz")
+    again = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    assert np.array_equal(again.lowest, ref.lowest) and path.stat().st_size == path_size

@@ -66,10 +66,13 @@ direction, z along the approach (down), y = z x x.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import os
 import zlib
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -394,10 +397,73 @@ class GripperModel:
         return float(self.clearances(local, np.zeros(len(local), np.int64), [self.index(opening)], cap)[0])
 
 
+def _gripper_cache_path(approach: float) -> Path:
+    """Cache file of the gripper model: named by what it is built from (URDF, meshes, the code, ``approach``)."""
+    import inspect
+
+    from airo_models import get_urdf_path
+
+    from pickassist.robot.model import robot_model
+
+    urdf = Path(get_urdf_path("robotiq_2f_85"))
+    h = hashlib.sha256()
+    h.update(repr(float(approach)).encode())
+    h.update(inspect.getsource(GripperModel.from_robot).encode())
+    h.update(repr(robot_model()).encode())
+    for f in sorted(urdf.parent.parent.rglob("*")):  # the URDF and its meshes
+        if f.is_file():
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pickassist"
+    return root / f"gripper-2f85-{h.hexdigest()[:16]}.npz"
+
+
+def _save_gripper(g: GripperModel, path: Path) -> None:
+    planes = [eq for eqs in g.hulls for eq, _l, _h in eqs]
+    lo, hi, _ul, _uh = g.boxes
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(tmp, openings=g.openings, planes=np.vstack(planes), n_planes=np.array([len(p) for p in planes]),
+             lo=lo, hi=hi, lowest=g.lowest, pad=np.array([g.pad_half_width, *g.pad_z]),
+             scalars=np.array([g.max_opening, g.approach]))
+    os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
+
+
+def _load_gripper(path: Path) -> GripperModel:
+    with np.load(path, allow_pickle=False) as z:
+        planes = np.split(z["planes"], np.cumsum(z["n_planes"])[:-1])
+        lo, hi = z["lo"], z["hi"]
+        k, n_h = lo.shape[:2]
+        hulls = tuple(tuple((planes[i * n_h + j], lo[i, j], hi[i, j]) for j in range(n_h)) for i in range(k))
+        pad = z["pad"]
+        return GripperModel(z["openings"], hulls, z["lowest"], float(pad[0]), (float(pad[1]), float(pad[2])),
+                            float(z["scalars"][0]), float(z["scalars"][1]))
+
+
 @lru_cache(maxsize=4)
 def _gripper_model(approach: float) -> GripperModel:
-    """:meth:`GripperModel.from_robot`, built once per process (0.5 s: pybullet, the URDF's meshes, hulls)."""
-    return GripperModel.from_robot(approach)
+    """:meth:`GripperModel.from_robot`, once per process and cached on disk.
+
+    Building it takes 0.57 s of CPU at every service start (pybullet, the URDF's meshes,
+    convex hulls), loading the cache (``$XDG_CACHE_HOME/pickassist``, an ``.npz`` of
+    plain arrays) 10 ms.  The file's name is a hash of everything the model is built
+    from, so a changed URDF, mesh or builder makes a new one; an unwritable or broken
+    cache only means building it.
+    """
+    try:
+        path = _gripper_cache_path(approach)
+    except OSError:
+        return GripperModel.from_robot(approach)
+    try:
+        return _load_gripper(path)
+    except (OSError, ValueError, KeyError):
+        pass
+    g = GripperModel.from_robot(approach)
+    try:
+        _save_gripper(g, path)
+    except OSError:
+        pass
+    return g
 
 
 # --------------------------------------------------------------------------- detection
