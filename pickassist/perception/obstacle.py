@@ -17,8 +17,9 @@ section 3, eq. 5-6; Table 1 lists the nine sizes of the demonstrations).  From o
    Without it the arm near the box, and the screw box it carries over it, merge into
    the box (0.44-0.60 m boxes at confidence ~0.45); voxel down-sampling (``voxel`` m)
    for the plane and the clustering;
-3. RANSAC plane (open3d ``segment_plane``, seeded with ``o3d.utility.random.seed``): the
-   table top ``n . p + d = 0`` with ``n`` turned to point up;
+3. RANSAC plane (open3d ``segment_plane``, seeded with ``o3d.utility.random.seed`` and
+   run on one thread, which makes it deterministic): the table top ``n . p + d = 0`` with
+   ``n`` turned to point up;
 4. points more than ``min_height`` above the plane, clustered with DBSCAN (open3d
    ``cluster_dbscan``, ``eps``, ``min_points``); the box is the cluster nearest the
    expected place ``expected_xy`` (the cell's obstacle position); with the robot
@@ -181,8 +182,15 @@ class ObstacleEstimator:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
         down = cloud.voxel_down_sample(cfg.voxel)
         o3d.utility.random.seed(int(cfg.seed))
-        plane, inl = down.segment_plane(distance_threshold=cfg.plane_distance, ransac_n=3,
-                                        num_iterations=cfg.ransac_iterations)
+        # one thread: open3d's parallel RANSAC draws its samples in thread order, so the same
+        # seed gave planes 1e-5 apart from run to run under load (test_seeded_and_deterministic)
+        threads = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            plane, inl = down.segment_plane(distance_threshold=cfg.plane_distance, ransac_n=3,
+                                            num_iterations=cfg.ransac_iterations)
+        finally:
+            o3d.utility.set_max_threads(threads)
         plane = np.asarray(plane, float)
         plane /= np.linalg.norm(plane[:3])
         if plane[2] < 0:
