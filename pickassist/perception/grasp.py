@@ -62,6 +62,14 @@ task to parts of the object, the parts labelled with affordances as in Myers et 
 
 Grasp poses are TCP poses (:mod:`pickassist.robot.model`): x along the closing
 direction, z along the approach (down), y = z x x.
+
+Cost.  Steps 4-6 run for all seeds, closing directions and TCP heights of an object at
+once (arrays of candidates x points), the gripper check only for the candidates the
+cheap tests leave, and only as far as its clearance matters (1 cm, where the score
+saturates); the result is the same as checking candidate after candidate.  On the
+default scene's rendered frames that took the detector from 400-500 ms to 100-140 ms of
+CPU a frame.  :class:`SceneGate` tells the grasp service when a new frame needs a
+detection at all.
 """
 
 from __future__ import annotations

@@ -9,8 +9,9 @@ ranked candidates per object seen, from
 
 When it detects (all on frame stamps, DESIGN section 3):
 
-* the detector is built and warmed up (imports, the gripper model, one detection on a
-  blank frame) before the service subscribes, so the first frame is detected on at once;
+* the detector is built and warmed up (imports, the gripper model from its disk cache,
+  a first call of each open3d and scipy routine) before the service subscribes, so the
+  first frame is detected on at once and at full speed;
 * then at most one frame per ``period_s`` is decoded and given to
   :class:`~pickassist.perception.grasp.SceneGate` (a few ms of per-object cloud
   statistics); it is detected on only if an object the robot does not hold moved or
