@@ -82,6 +82,9 @@ hand camera of :func:`pickassist.world_core.sim.default_cameras` and the glove o
 ``tests/test_tracker.py`` re-measures it on another demonstration and checks the two agree."""
 
 
+_POS, _VEL = np.arange(3), np.arange(3, 6)  # state indices of the position and velocity
+
+
 def make_kcf():
     """A new OpenCV KCF tracker (``cv2.TrackerKCF_create``, or the ``cv2.legacy`` one)."""
     if hasattr(cv2, "TrackerKCF_create"):
@@ -269,7 +272,7 @@ class HandTracker:
         if keep.sum() < max(5, self.config.min_area // 3):
             return None, 0, 0.0
         # Metric area of the visible glove (rule 5): pixels times Z^2 / (fx fy).
-        zm = float(np.median(z))
+        zm = float(z.mean())
         return pts[keep].mean(axis=0), int(keep.sum()), len(z) * zm * zm / (frame.fx * frame.fy)
 
     def _visible(self, area: float, pos: np.ndarray) -> float:
@@ -299,11 +302,16 @@ class HandTracker:
         kf = self._kf
         dt = max(stamp - self._kf_stamp, 0) * 1e-9
         # F = [[I, dt I], [0, I]], Q = accel_std^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]]
-        i3 = np.eye(3)
-        kf.transitionMatrix = np.block([[i3, dt * i3], [np.zeros((3, 3)), i3]])
-        kf.processNoiseCov = cfg.accel_std ** 2 * np.block([[dt ** 4 / 4 * i3, dt ** 3 / 2 * i3],
-                                                             [dt ** 3 / 2 * i3, dt ** 2 * i3]])
+        # (filled by index: np.block costs as much as the whole filter step)
+        i, j = _POS, _VEL
+        f = np.eye(6)
+        f[i, j] = dt
+        q = np.zeros((6, 6))
+        a2 = cfg.accel_std ** 2
+        q[i, i], q[i, j], q[j, i], q[j, j] = a2 * dt ** 4 / 4, a2 * dt ** 3 / 2, a2 * dt ** 3 / 2, a2 * dt ** 2
+        kf.transitionMatrix, kf.processNoiseCov = f, q
         r = cfg.meas_std ** 2 / max(c_vis, 0.05)
+        i3 = np.eye(3)
         kf.measurementNoiseCov = r * i3
         pred = kf.predict()
         self._kf_stamp = stamp
