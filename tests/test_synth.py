@@ -180,3 +180,19 @@ def test_assembly_all(tmp_path):
 def test_unknown_assembly_task():
     with pytest.raises(ValueError, match="unknown assembly task"):
         synth_assembly("juggle")
+
+
+@pytest.mark.parametrize("task", ASSEMBLY_TASKS)
+def test_taught_robot_paths_keep_clear_of_the_box_on_the_table(task):
+    """The scenarios' worlds keep the covering box (Table 1 env 5) on the table; a robot
+    path a person taught would not graze it: the tool centre point stays 4 cm away (the
+    gripper reaches ~3 cm around it; the generator aims at 6 cm, ASSEMBLY_BOX_CLEARANCE)."""
+    from pickassist.geometry import obstacle_box
+
+    box = obstacle_box(0.14, 0.185)
+    for seed in (0, 1000, 1002, 1008, 1009):
+        for d in synth_assembly(task, seed=seed).demos:
+            n = len(d.robot)
+            inner = d.robot[int(0.1 * n):int(0.9 * n)]
+            assert float(box.distance(inner).min()) > 0.04, (task, seed, d.name)
+            assert float(box.distance(d.robot).min()) > 0.04, (task, seed, d.name)

@@ -216,10 +216,43 @@ def _reach(start: np.ndarray, end: np.ndarray, side_bow: float, up_bow: float) -
     return start + (end - start) * u + np.array([0.0, side_bow, up_bow]) * bump
 
 
+ASSEMBLY_BOX_CLEARANCE = 0.06
+"""Tool-centre-point clearance (m) a taught robot path keeps from the box on the table
+(Table 1 env 5, in every assembly scenario's world): the gripper reaches ~3 cm around its
+tool centre point, and the plan checks want 2 cm more."""
+
+
+def _clear_of_box(path: np.ndarray, margin: float = ASSEMBLY_BOX_CLEARANCE) -> np.ndarray:
+    """``path`` raised by the smallest bow ``dz sin(pi u)`` (1 cm steps) that keeps it
+    ``margin`` from the box where it is not within ``margin`` at its ends already: the
+    person teaching the robot lifts it over the box's corner rather than past it."""
+    box = obstacle_box(*OBSTACLE_GRID[4])
+    u = np.linspace(0.0, 1.0, len(path))
+    inner = (u > 0.05) & (u < 0.95)
+    bump = np.sin(np.pi * u)[:, None] * np.array([0.0, 0.0, 1.0])
+    for k in range(31):
+        lifted = path + 0.01 * k * bump
+        if box.distance(lifted[inner]).min() >= margin:
+            return lifted
+    return lifted
+
+
+def _away_from_box(point: np.ndarray, margin: float = ASSEMBLY_BOX_CLEARANCE) -> np.ndarray:
+    """``point`` moved straight out from the box until ``margin`` from it (a hand-over
+    point is never against the box)."""
+    box = obstacle_box(*OBSTACLE_GRID[4])
+    lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
+    nearest = np.clip(point, lo, hi)
+    d = float(np.linalg.norm(point - nearest))
+    if d >= margin or d == 0.0:
+        return point
+    return nearest + (point - nearest) * (margin / d)
+
+
 def _assembly_demo(seed: int, task: str, k: int, rate_hz: float):
     rng = np.random.default_rng([seed, _FAMILY[task], 0, k])
     h_start, h_end_nominal, r_start, median_T = _assembly_layout(task)
-    h_end = h_end_nominal + rng.normal(0.0, 0.025, size=3)
+    h_end = _away_from_box(h_end_nominal + rng.normal(0.0, 0.025, size=3))
     path = _reach(h_start, h_end, rng.normal(0.0, 0.02), rng.uniform(0.02, 0.06))
     frac, _ = _arc_length_param(path)
     t = _times(np.exp(rng.normal(np.log(median_T), 0.15)), rate_hz)
@@ -228,7 +261,7 @@ def _assembly_demo(seed: int, task: str, k: int, rate_hz: float):
     true[0], true[-1] = h_start, h_end
     hand = true.copy()
     hand[:, 1:] += rng.normal(0.0, _NOISE_M, size=(t.shape[0], 2))  # x is the phase axis
-    r_path = _reach(r_start, h_end, rng.normal(0.0, 0.02), rng.uniform(0.03, 0.08))
+    r_path = _clear_of_box(_reach(r_start, h_end, rng.normal(0.0, 0.02), rng.uniform(0.03, 0.08)))
     r_frac, _ = _arc_length_param(r_path)
     robot = _along(r_path, r_frac, _min_jerk(t / t[-1]))
     robot[-1] = h_end
