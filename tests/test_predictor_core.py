@@ -1,4 +1,7 @@
-"""The predictor's pure core on streams of hand samples built from held-out demonstrations."""
+"""The predictor's pure core on streams of hand samples built from held-out demonstrations
+and on the hands of recorded cell runs (tests/recordings/cases)."""
+
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -234,3 +237,42 @@ def test_the_start_gate_admits_each_tasks_own_start_and_a_next_task(setup):
     assert decided and decided[0] == "OHTH_screwdriver" and decided[-1] == "OHTR_screwdriver"
     first_b = decided.index("OHTR_screwdriver")
     assert set(decided[:first_b]) == {"OHTH_screwdriver"} and set(decided[first_b:]) == {"OHTR_screwdriver"}
+
+
+CASES = sorted((Path(__file__).parent / "recordings" / "cases").glob("*.mcap"))
+
+
+@pytest.mark.parametrize("recording", CASES, ids=[c.stem for c in CASES])
+def test_recorded_late_wrong_decisions_are_gone(recording):
+    """The hands of cell runs that decided a wrong task after the hand-over (series final3,
+    OHTH_screwdriver seeds 5 and 9; hands, obstacle, truth and the published intents kept,
+    model ``tests/recordings/model.msgpack``): replayed through the core, only the
+    scenario's task is decided, as early as it was; with the start gate opened the
+    recorded wrong decision comes back (what the cell published)."""
+    from pickassist.models import load_model
+    from pickassist.predictor_core import PredictorConfig
+    from pickassist.recording.reader import iter_messages
+
+    models, _ = load_model(Path(__file__).parent / "recordings" / "model.msgpack")
+    msgs = list(iter_messages(recording, skip_invalid=True))
+    task = next(m.message["task"] for m in msgs if m.msg_type == "sim_truth")
+    recorded = [m.message for m in msgs if m.msg_type == "task_intent"]
+    recorded_wrong = {i["decided"] for i in recorded} - {None, task}
+    assert recorded_wrong  # the failure this test is about
+
+    def replay(cfg):
+        core = PredictorCore(models, cfg)
+        out = []
+        for m in msgs:
+            if m.msg_type == "obstacle":
+                core.on_obstacle(m.message, m.key)
+            elif m.msg_type == "hand_observation":
+                out += [o for t, o in core.on_hand(m.message, m.key) if t == "task_intent"]
+        return out
+
+    intents = replay(PredictorConfig())
+    assert {i["decided"] for i in intents} - {None} == {task}
+    first = next(i["stamp_ns"] for i in intents if i["decided"] == task)
+    assert first == next(i["stamp_ns"] for i in recorded if i["decided"] == task)
+    opened = replay(PredictorConfig(start_tolerance=10.0))
+    assert {i["decided"] for i in opened} - {None, task} == recorded_wrong
