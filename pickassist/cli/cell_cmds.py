@@ -43,25 +43,36 @@ def register(sub) -> None:
 
 
 def ensure_model(path: str, out_dir: str = "out") -> str:
-    """The model file; the default one is trained from the synthetic sets when missing."""
+    """The model file; the default one is (re)trained from the synthetic sets when missing
+    or when it was trained on other sets than the generators make now (its stored hashes
+    tell), so a changed generator never leaves a stale model behind."""
     p = Path(path)
-    if p.exists():
-        return path
     if path != DEFAULT_MODEL:
-        raise UserError(f"--model {path}: no such file (write one with `pickassist train`)")
+        if not p.exists():
+            raise UserError(f"--model {path}: no such file (write one with `pickassist train`)")
+        return path
     from pickassist.demos.format import demo_set_hash, load_demo_set, save_demo_set
     from pickassist.demos.synth import synth_assembly_all, synth_ocwc
     from pickassist.forecast import ForecastConfig
-    from pickassist.models import save_model, train
+    from pickassist.models import load_model, save_model, train
 
-    sets = {}
+    sets, hashes = {}, {}
     for name, make in (("ocwc", lambda: synth_ocwc(seed=0)), ("assembly", lambda: synth_assembly_all(seed=0))):
         folder = Path(out_dir) / name
-        if not (folder / "demos.json").exists():
-            save_demo_set(make(), folder, force=True)
-        sets[str(folder)] = load_demo_set(folder)
+        fresh = make()
+        h = demo_set_hash(fresh)
+        if not (folder / "demos.json").exists() or demo_set_hash(load_demo_set(folder)) != h:
+            save_demo_set(fresh, folder, force=True)
+        sets[str(folder)], hashes[str(folder)] = fresh, h
+    if p.exists():
+        try:
+            _, header = load_model(p)
+            if sorted(header["created_from"]["hashes"]) == sorted(hashes.values()):
+                return path
+        except UserError:
+            pass  # unreadable or of another format: trained again below
     models = train(sets, ForecastConfig())
-    save_model(p, models, ForecastConfig(), {k: demo_set_hash(v) for k, v in sets.items()})
+    save_model(p, models, ForecastConfig(), hashes)  # atomic: a starting cell reads old or new
     print(f"[launcher] trained {p} ({', '.join(sorted(models))}) from {', '.join(sets)}", flush=True)
     return path
 

@@ -1,0 +1,25 @@
+"""The cell's default model: trained when missing, kept while current, retrained when stale."""
+
+import msgpack
+
+from pickassist.cli.cell_cmds import DEFAULT_MODEL, ensure_model
+from pickassist.models import load_model
+
+
+def test_default_model_is_trained_kept_and_retrained_when_stale(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert ensure_model(DEFAULT_MODEL) == DEFAULT_MODEL
+    assert "trained" in capsys.readouterr().out
+    model = tmp_path / DEFAULT_MODEL
+    models, header = load_model(model)
+    assert {"OCWC", "OHTH_screwdriver", "OHTH_screw", "OHTR_screwdriver"} <= set(models)
+    stamp = model.stat().st_mtime_ns
+    ensure_model(DEFAULT_MODEL)  # current: kept as it is
+    assert model.stat().st_mtime_ns == stamp and "trained" not in capsys.readouterr().out
+    # a model trained on other sets (an older generator) is replaced
+    doc = msgpack.unpackb(model.read_bytes(), raw=False)
+    doc["created_from"]["hashes"] = ["0" * 64, "1" * 64]
+    model.write_bytes(msgpack.packb(doc, use_bin_type=True))
+    ensure_model(DEFAULT_MODEL)
+    assert "trained" in capsys.readouterr().out
+    assert sorted(load_model(model)[1]["created_from"]["hashes"]) != ["0" * 64, "1" * 64]
