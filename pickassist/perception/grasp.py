@@ -66,9 +66,10 @@ direction, z along the approach (down), y = z x x.
 Cost.  Steps 4-6 run for all seeds, closing directions and TCP heights of an object at
 once (arrays of candidates x points), the gripper check only for the candidates the
 cheap tests leave, and only as far as its clearance matters (1 cm, where the score
-saturates); the result is the same as checking candidate after candidate.  On the
-default scene's rendered frames that took the detector from 400-500 ms to 100-140 ms of
-CPU a frame.  :class:`SceneGate` tells the grasp service when a new frame needs a
+saturates); the result is the same as checking candidate after candidate (the same
+candidates on 60 of 60 object detections of perturbed rendered frames).  Measured back
+to back on those frames: 495 ms of CPU a frame before, 138 ms after (p50; p99 684 and
+186 ms).  :class:`SceneGate` tells the grasp service when a new frame needs a
 detection at all.
 """
 
@@ -999,9 +1000,9 @@ def _roi_depth(depth: np.ndarray, roi: tuple | None) -> float:
 class SceneGate:
     """Decides, on frame stamps, whether a frame needs a new grasp detection.
 
-    A detection costs 100-300 ms of CPU; these statistics a few ms (the objects' paint
-    masks, their pixels back-projected and kept in the search regions, one depth mean
-    per object).  A frame is detected on when
+    A detection costs 130-190 ms of CPU; these statistics 2.6 ms (p50 over a recorded
+    run's frames: the objects' paint masks, their pixels back-projected and kept in the
+    search regions, one depth mean per object).  A frame is detected on when
 
     * it is the first (``first``), or the decided task changed (``task``: the
       constraint changes);
