@@ -44,7 +44,15 @@ idle cycle (a nice process is not slowed when the machine is not full).
 * ``tracker``, ``predictor``, ``executor`` (0): the hand path and the robot controller.
 
 Lowering a priority needs no privileges.  ``compose.yaml`` runs each service in its own
-container, where the equivalent is the container's CPU shares, not this table."""
+container, where the equivalent is the container's CPU shares, not this table.
+
+Measured (``benchmarks/bench_cell_latency.py``, hand sample → plan/robot at the router,
+all four tasks, 2 seeds, runs alternating, 2 cores at load 12-18 from other work):
+every service at one priority p50 21 / p90 46 / p99 74 ms (n 116); with this table
+p50 9 / p90 24 / p99 87 ms (n 120).  The table halves the typical delay; the tail is
+set by the load from outside the cell, which only a raised priority of the router (the
+launcher) and the predictor shortens (both at -10, needs CAP_SYS_NICE: p50 4 / p99 26 ms,
+n 42), hence no negative value here."""
 
 
 @dataclass(frozen=True)
