@@ -630,3 +630,21 @@ def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     assert any(e["event"] == "meet_hand" and e["subtask"] == "HO" for e in events)
     rel = next(e for e in events if e["event"] == "released")
     assert rel["subtask"] == "CO-R"
+
+
+def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(arm):
+    """The direct approach to a hand 7 cm from the box's corner brings the fingers inside
+    the 2 cm margin (rejected, reported); the meeting point beside the hand, away from the
+    box, passes, and the hand-over completes."""
+    hand_end = np.array([0.31, -0.09, 0.955])
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
+    hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
+    events, diags, _ = run(core, "OHTH_screw", "HO", plan_fn, hand, t_max_s=25)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    rejected = [d for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
+    assert len(rejected) == 1, rejected
+    released = next(e for e in events if e["event"] == "released")
+    assert released["subtask"] == "CO-R"

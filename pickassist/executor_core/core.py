@@ -91,6 +91,8 @@ class ExecutorConfig:
     """CO-R of a hand-over: a resting hand this close (m) to the TCP but not within the
     release distance is met by the TCP (see ``_WaitHand``)."""
     meet_gap: float = 0.02
+    meet_side: float = 0.035
+    """Distance (m) from a resting hand of the meeting points beside and above it."""
     meet_after_ns: int = 1_500_000_000
     """HO: how long without an acceptable plan before a resting hand is met directly."""
     meet_rest: float = 0.01
@@ -246,16 +248,13 @@ class _FollowPlans(_Stage):
             hand = core.fresh_hand(now)
             d = hand - core.tcp_position
             dist = float(np.linalg.norm(d))
-            if dist > core.cfg.meet_gap:
-                try:
-                    core._move_to(hand - core.cfg.meet_gap * d / dist, core._tcp_o, now, "meet_hand")
-                    core.paused = False
-                    core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
-                                             f"{dist * 100:.0f} cm away", now)
-                    self.meeting = True
-                    return False
-                except _Failed:
-                    self.t0 = now  # reported on diag/executor; wait for plans again
+            if dist > core.cfg.meet_gap and core._meet(hand, now):
+                core.paused = False
+                core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
+                                         f"{dist * 100:.0f} cm away", now)
+                self.meeting = True
+                return False
+            self.t0 = now  # reported on diag/executor; wait for plans again
         if self.accepted == 0:
             if now - self.t0 > core.cfg.plan_wait_timeout_ns:
                 raise _Failed(f"{self.label}: no acceptable plan within "
@@ -312,11 +311,9 @@ class _WaitHand(_Stage):
         if not cfg.release_distance <= dist <= cfg.meet_distance:
             return
         self.met_at = hand.copy()
-        try:
-            core._move_to(hand - cfg.meet_gap * d / dist, core._tcp_o, now, "meet_hand")
+        if core._meet(hand, now):
             core._event("meet_hand", f"hand rests {dist * 100:.1f} cm from the tool: meeting it", now)
-        except _Failed:
-            pass  # reported on diag/executor; wait as before
+        # else reported on diag/executor; wait as before
 
     def update(self, core, now):
         if now - self.t0 > core.cfg.release_timeout_ns:
@@ -796,6 +793,35 @@ class ExecutorCore:
         if isinstance(stage, _FollowPlans):
             stage.accepted += 1
         return v
+
+    def _meet(self, hand: np.ndarray, now: int) -> bool:
+        """Start a checked move that brings the tool to a resting hand; False if none passes.
+
+        Tried in turn: ``meet_gap`` short of the hand on the line from the tool; then
+        ``meet_side`` from the hand on its side away from the obstacle box, and above it.
+        A hand resting beside the box (hand-overs of the screw box: 5-6 cm from its corner)
+        is reached only from there: the direct approach brings the gripper's fingers within
+        the 2 cm margin (17.9 mm in a cell run).  Any point within ``release_distance`` of
+        the hand serves CO-R's release rule.
+        """
+        cfg = self.cfg
+        d = hand - self._tcp
+        dist = float(np.linalg.norm(d))
+        targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
+        box = self.scene.obstacle
+        if box is not None:
+            lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
+            away = hand - np.clip(hand, lo, hi)
+            if np.linalg.norm(away) > 1e-6:
+                targets.append(hand + cfg.meet_side * away / np.linalg.norm(away))
+        targets.append(hand + np.array([0.0, 0.0, cfg.meet_side]))
+        for i, target in enumerate(targets):
+            try:
+                self._move_to(target, self._tcp_o, now, "meet_hand")
+                return True
+            except _Failed:
+                continue  # each rejection is on diag/executor
+        return False
 
     def _blend_clearance(self, traj: JointTrajectory, now: int) -> Verdict | None:
         """The motion the arm would really make into ``traj``, swept for clearance.
