@@ -217,6 +217,10 @@ def test_scene_gate_detects_only_on_change(scene):
     box_gate = SceneGate(objects=tuple(o for o in OBJECTS if o.name == "screw_box"))
     assert box_gate(f0) == "first"
     assert box_gate(moved, held=("screw_box",)) is None  # moved, but in the robot's gripper
+    over = np.asarray(p) + [0.02, 0.0, 0.15]
+    assert box_gate(moved, tcp=over) is None  # or with the arm coming down over it
+    assert box_gate(moved, tcp=over + [0.0, 0.0, 0.2]) == "moved:screw_box"  # high above it: no excuse
+    assert box_gate(f0) == "moved:screw_box"
     assert box_gate(moved) == "moved:screw_box"  # released: compared with before the pick
     assert gate(f, "OHTH_screwdriver") == "moved:screw_box"  # and back
     assert gate(f, "OHTR_screwdriver") == "task"

@@ -1027,6 +1027,8 @@ class SceneGate:
     move_m: float = 0.004
     depth_m: float = 0.006
     hand_m: float = 0.03
+    arm_radius_m: float = 0.10
+    arm_above_m: float = 0.25
     roi_margin_px: int = 12
     table_z: float = CELL.table_top_z
     objects: tuple = OBJECTS
@@ -1077,15 +1079,25 @@ class SceneGate:
         da, db = a.roi_depth, b.roi_depth
         return bool(np.isfinite(da) and np.isfinite(db) and abs(da - db) > self.depth_m)
 
-    def __call__(self, frame: Frame, task: str | None = None, hand=None, held=()) -> str | None:
+    def __call__(self, frame: Frame, task: str | None = None, hand=None, held=(), tcp=None) -> str | None:
         """The reason to detect on ``frame``, or None; a frame given a reason becomes the new reference.
 
         ``held``: objects the robot holds (``robot/state`` ``held_object``); they move with
-        the arm, which has long latched its grasp, so their motion is no reason (in a
-        recorded handover, 15 of 18 detections were of the screwdriver in the gripper).
-        Once released, an object is compared with the reference from before again.
+        the arm, which has latched its grasp when its approach started, so their motion
+        is no reason (in a recorded handover, 15 of 18 detections were of the screwdriver
+        in the gripper).  Likewise an object the robot's TCP (``tcp``, ``robot/state``
+        ``ee_pose``) is over - within ``arm_radius_m`` horizontally of its centroid and
+        less than ``arm_above_m`` above it - is not compared: the arm approaching it
+        is what changes its statistics (the other 6 of those 18).  Once released or
+        left, an object is compared with its reference from before again.
         """
         hand = None if hand is None else np.asarray(hand, float)
+        if tcp is not None and self._ref is not None:
+            tcp = np.asarray(tcp, float)
+            held = tuple(held) + tuple(
+                n for n, r in self._ref.items() if r.points and
+                np.hypot(tcp[0] - r.centroid[0], tcp[1] - r.centroid[1]) < self.arm_radius_m and
+                tcp[2] - r.centroid[2] < self.arm_above_m)
         st = self.stats(frame, hand)
         fetch = bool(task) and task.startswith("OHTR")
         reason = None

@@ -14,8 +14,8 @@ When it detects (all on frame stamps, DESIGN section 3):
   first frame is detected on at once and at full speed;
 * then at most one frame per ``period_s`` is decoded and given to
   :class:`~pickassist.perception.grasp.SceneGate` (a few ms of per-object cloud
-  statistics); it is detected on only if an object the robot does not hold moved or
-  appeared, the decided task
+  statistics); it is detected on only if an object the robot neither holds nor is over
+  moved or appeared, the decided task
   changed, the hand moved during a fetch, or ``refresh_s`` passed - an unchanged scene
   costs the statistics, not a detection (the executor latches the grasp when its
   approach starts: stable results are what it needs);
@@ -71,6 +71,7 @@ class GraspService:
         self.task: str | None = None
         self.hand = None
         self.held: tuple[str, ...] = ()
+        self.tcp = None
         self.reasons: dict[str, int] = {}
         self._last_ns: int | None = None
         self._inputs: dict[str, dict] = {}
@@ -94,6 +95,8 @@ class GraspService:
     def _on_robot(self, msg: dict, key: str) -> None:
         held = msg.get("held_object")
         self.held = (held,) if held else ()
+        pose = msg.get("ee_pose")
+        self.tcp = None if not pose else pose["position"]
 
     def _on_frame(self, msg: dict, key: str) -> None:
         stamp = int(msg.get("stamp_ns", 0))
@@ -103,7 +106,7 @@ class GraspService:
         if frame is None:
             return
         task, hand = self.task, self.hand
-        reason = self.gate(frame, task, hand, self.held)
+        reason = self.gate(frame, task, hand, self.held, self.tcp)
         if reason is None:
             return
         self.reasons[reason.split(":")[0]] = self.reasons.get(reason.split(":")[0], 0) + 1
