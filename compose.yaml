@@ -3,6 +3,8 @@
 # checks it); inside compose the bus options come from config/compose.json5
 # (PICKASSIST_ZENOH_CONFIG=compose in the image). The router's port is published on the
 # host's 127.0.0.1 only. Multicast scouting is off in every configuration.
+# CPU shares mirror the launcher's niceness (pickassist/cell.py CELL_NICENESS; CFS weight
+# 1024 / 1.25^nice): the hand -> plan path (tracker, predictor, executor) goes first.
 # `version` is obsolete for Compose v2 (it ignores it) but lets Debian's docker-compose 1.29 check the file.
 version: "3.8"
 
@@ -19,6 +21,7 @@ services:
   world:
     build: .
     image: pickassist:latest
+    cpu_shares: 336
     command: ["python", "-m", "services.world", "--scenario", "scenarios/ocwc_env5.json"]
     depends_on:
       - zenoh
@@ -35,6 +38,7 @@ services:
   obstacle:
     build: .
     image: pickassist:latest
+    cpu_shares: 110
     command: ["python", "-m", "services.obstacle"]
     depends_on:
       - zenoh
@@ -43,6 +47,7 @@ services:
   grasp:
     build: .
     image: pickassist:latest
+    cpu_shares: 110
     command: ["python", "-m", "services.grasp"]
     depends_on:
       - zenoh
@@ -67,6 +72,7 @@ services:
   recorder:
     build: .
     image: pickassist:latest
+    cpu_shares: 336
     command: ["python", "-m", "services.recorder", "--dir", "/app/runs", "--seed", "cell=0", "--meta", "scenario=scenarios/ocwc_env5.json", "--meta", "model=out/model.msgpack"]
     depends_on:
       - zenoh

@@ -52,3 +52,14 @@ def test_image_points_services_at_the_compose_config():
     assert "PICKASSIST_ZENOH_CONFIG=compose" in dockerfile
     for path in ("pickassist", "services", "schemas", "config", "scenarios"):
         assert f"COPY {path} " in dockerfile
+
+
+def test_cpu_shares_mirror_the_launchers_niceness(compose):
+    """Each container's CPU weight is the CFS weight of the service's niceness under the
+    launcher (1024 / 1.25^nice), so the hand -> plan path has the same precedence."""
+    from pickassist.cell import service_niceness
+
+    for name in CELL_SERVICES:
+        n = service_niceness(name)
+        want = None if n == 0 else round(1024 / 1.25 ** n)
+        assert compose["services"][name].get("cpu_shares") == want, name
