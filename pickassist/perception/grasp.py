@@ -461,7 +461,7 @@ def _gripper_model(approach: float) -> GripperModel:
     """
     try:
         path = _gripper_cache_path(approach)
-    except OSError:
+    except (OSError, RuntimeError):  # RuntimeError: no home directory to cache in
         return GripperModel.from_robot(approach)
     try:
         return _load_gripper(path)
