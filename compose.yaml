@@ -47,7 +47,7 @@ services:
   grasp:
     build: .
     image: pickassist:latest
-    cpu_shares: 110
+    cpu_shares: 336
     command: ["python", "-m", "services.grasp"]
     depends_on:
       - zenoh

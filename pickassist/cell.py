@@ -20,7 +20,7 @@ CELL_SERVICES: tuple[str, ...] = ("world", "tracker", "obstacle", "grasp", "pred
                                   "recorder")
 """Start order: sensors before their consumers, the recorder last (it records everyone)."""
 
-CELL_NICENESS: dict[str, int] = {"world": 5, "obstacle": 10, "grasp": 10, "recorder": 5}
+CELL_NICENESS: dict[str, int] = {"world": 5, "obstacle": 10, "grasp": 5, "recorder": 5}
 """Niceness (``nice(2)`` increment, 0..19) each service runs at under the local launcher;
 services not named run at the launcher's own priority (0).
 
@@ -35,9 +35,12 @@ idle cycle (a nice process is not slowed when the machine is not full).
 * ``world`` (5): stands in for physical reality and the camera drivers, which on a real
   cell run on their own hardware; it is not part of the cell's computing budget.  Only
   5: its frame rate is the cameras' rate, so it still gets a fair share.
-* ``obstacle``, ``grasp`` (10): slow perception (RGB-D point-cloud fits, ~30-40 % of a
-  core each while frames come); their results are latest-value streams used seconds
-  later, so a few ms more per frame costs nothing.
+* ``obstacle`` (10): slow perception (an RGB-D point-cloud fit every 0.2 s of frames,
+  ~30 % of a core); its result is a latest-value stream used seconds later, so a few ms
+  more per frame costs nothing.
+* ``grasp`` (5): detects only when the scene changed (~10 % of a core over a run, was
+  ~40 %), but the pick-up waits for its first result: at 10 it came up 20 s after the
+  world under load (a cell run at load 6-14), hence only 5.
 * ``recorder`` (5): writes everything to the MCAP file; its subscriptions buffer, but it
   must keep up with the camera frames on average or blocking publishers would wait for
   it, hence only 5.
