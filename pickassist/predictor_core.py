@@ -248,6 +248,16 @@ class PredictorCore:
         self._trackers = {name: SUIITracker(self._suii(self.models[name])) for name in self._candidates}
         return self._moving(stamp, p, key, msg, speed)
 
+    @property
+    def candidates(self) -> tuple[str, ...]:
+        """The tasks the start gate admits for the motion under way (empty when none is)."""
+        return self._candidates
+
+    @property
+    def motion_start(self) -> np.ndarray | None:
+        """First point of the motion under way (the last resting sample), or None."""
+        return np.asarray(self._x[0]) if self.moving and self._x else None
+
     def start_candidates(self, start) -> tuple[str, ...]:
         """Tasks whose demonstrated start admits a motion starting at ``start`` (the start
         gate of the module docstring: ``d_k^2 <= chi2_3(start_quantile)``)."""

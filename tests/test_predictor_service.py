@@ -71,3 +71,41 @@ def test_predictor_publishes_what_its_core_computes(zenoh_router, models):
     assert [strip(m) for m in got["robot_plan"]] == [strip(m) for m in plans]
     assert got["human_prediction"][-1]["model"] == "eipromp"
     assert got["task_intent"][-1]["decided"] == "OCWC"
+
+
+def test_a_motion_where_no_task_starts_is_reported_not_published(zenoh_router, models):
+    """The start gate on the bus: a hand that rests far from every task's start and moves
+    5 cm gives no task/intent and one diag/predictor ``motion_not_a_task``."""
+    cfg = zenoh_router.client_config()
+    predictor = PredictorService(models, cfg, namespace="cellQ")
+    diags, intents = [], []
+    listener = Service("listener", cfg, namespace="cellQ")
+    listener.subscribe("diagnostic", lambda msg, key: diags.append(msg), latest=False, service="predictor")
+    listener.subscribe("task_intent", lambda msg, key: intents.append(msg), latest=False)
+    source = Service("source", cfg, namespace="cellQ")
+    hand_pub = source.publisher("hand_observation", side="right")
+    far = [0.45, 0.30, 1.05]  # 60 cm and more from where the covering demonstrations start
+    assert PredictorCore(models).start_candidates(far) == ()
+    t0 = 3_000_000_000_000
+    msgs = [{"schema_version": 1, "stamp_ns": t0 + k * 33_000_000, "seq": k,
+             "inputs": [{"key": "camera/hand/rgbd", "seq": k}], "side": "right", "detected": True,
+             "position": [far[0] - (0.05 * min(max(k - 15, 0), 5) / 5), far[1], far[2]], "confidence": 0.9}
+            for k in range(40)]
+    try:
+        for s in (predictor.service, listener, source):
+            s.start()
+        hands_in = lambda: predictor.service.status()["per_key"].get(  # noqa: E731
+            "cellQ/hands/right", {}).get("accepted", 0)
+        # Zenoh needs a moment to propagate new subscriptions: resend the first rest sample.
+        assert wait_until(lambda: hand_pub.publish(dict(msgs[0])) and hands_in() > 0, timeout_s=10.0,
+                          interval_s=0.05)
+        for m in msgs[1:]:
+            hand_pub.publish(dict(m))
+            time.sleep(0.002)
+        assert wait_until(lambda: any(d["code"] == "motion_not_a_task" for d in diags), timeout_s=10.0), diags
+        time.sleep(0.3)
+    finally:
+        for s in (source, listener, predictor.service):
+            s.stop()
+    assert intents == []
+    assert [d["code"] for d in diags].count("motion_not_a_task") == 1

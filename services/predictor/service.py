@@ -3,7 +3,9 @@
 Subscribes ``hands/*`` (every sample, in order: a FIFO, not a latest-value ring, so a
 recording fed to the core reproduces what was published) and ``env/obstacle``;
 publishes ``task/intent``, ``predict/human`` and ``plan/robot`` for each hand sample of
-a motion under way.  The models come from a file written by ``pickassist train``.
+a motion under way.  A motion that starts where no task's demonstrations start (the
+core's start gate) publishes nothing and is reported once on ``diag/predictor``
+(``motion_not_a_task``).  The models come from a file written by ``pickassist train``.
 """
 
 from __future__ import annotations
@@ -36,8 +38,14 @@ class PredictorService:
         self.core.on_obstacle(msg, self._local(key))
 
     def _on_hand(self, msg: dict, key: str) -> None:
+        was_moving = self.core.moving
         for msg_type, out in self.core.on_hand(msg, self._local(key)):
             self.pubs[msg_type].publish(out)
+        if self.core.moving and not was_moving and not self.core.candidates:
+            start = ", ".join(f"{v:.3f}" for v in self.core.motion_start)
+            self.service.report("info", "motion_not_a_task",
+                                f"a motion started at ({start}) m, where no task's demonstrations start: "
+                                "no task recognised for it", key=self._local(key), stamp_ns=int(msg["stamp_ns"]))
 
     def _local(self, key: str) -> str:
         # Inputs are named without the namespace, as the recording's channels are.
