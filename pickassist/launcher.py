@@ -128,7 +128,9 @@ class Launcher:
         return self
 
     def _spawn(self, child: Child) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        from pickassist.bus.runtime import LAUNCHER_PID_ENV
+
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
         cmd = child.cmd
         if child.niceness:
             # nice(1) execs the service (same PID, so stop() signals the service itself);

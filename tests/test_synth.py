@@ -186,13 +186,14 @@ def test_unknown_assembly_task():
 def test_taught_robot_paths_keep_clear_of_the_box_on_the_table(task):
     """The scenarios' worlds keep the covering box (Table 1 env 5) on the table; a robot
     path a person taught would not graze it: the tool centre point stays 4 cm away (the
-    gripper reaches ~3 cm around it; the generator aims at 6 cm, ASSEMBLY_BOX_CLEARANCE)."""
+    gripper reaches ~3 cm around it; the generator aims at 6 cm, ASSEMBLY_BOX_CLEARANCE).
+    Its ends are the tool's place and the person's hand, where they are."""
     from pickassist.geometry import obstacle_box
 
     box = obstacle_box(0.14, 0.185)
     for seed in (0, 1000, 1002, 1008, 1009):
         for d in synth_assembly(task, seed=seed).demos:
-            n = len(d.robot)
-            inner = d.robot[int(0.1 * n):int(0.9 * n)]
-            assert float(box.distance(inner).min()) > 0.04, (task, seed, d.name)
-            assert float(box.distance(d.robot).min()) > 0.04, (task, seed, d.name)
+            r = d.robot
+            # away from its ends (the tool's place, the person's hand: where they are)
+            inner = r[(np.linalg.norm(r - r[0], axis=1) > 0.1) & (np.linalg.norm(r - r[-1], axis=1) > 0.1)]
+            assert len(inner) > 5 and float(box.distance(inner).min()) > 0.045, (task, seed, d.name)

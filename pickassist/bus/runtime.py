@@ -230,6 +230,11 @@ class Subscription:
                 on_sample(sample)
 
 
+LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
+"""Set by the launcher for its children: a service whose parent is no longer that process
+stops (see :meth:`Service.run`)."""
+
+
 class Service:
     """A bus-connected service: one session, its publishers, subscriptions, timers.
 
@@ -492,7 +497,17 @@ class Service:
             if not self._open():
                 return 0
             self._ready.set()
+            launcher = os.environ.get(LAUNCHER_PID_ENV)
+            launcher_pid = int(launcher) if launcher and launcher.isdigit() else None
+            next_parent_check = 0.0
             while not self._stop.is_set():
+                if launcher_pid is not None and time.monotonic() >= next_parent_check:
+                    next_parent_check = time.monotonic() + 1.0
+                    if os.getppid() != launcher_pid:
+                        # the launcher is gone (killed without a chance to stop us): a service
+                        # of a cell nobody supervises any more stops too
+                        self.log.warning("launcher (pid %d) is gone: stopping", launcher_pid)
+                        break
                 wait = self._run_timers()
                 self._wake.wait(wait)
                 self._wake.clear()

@@ -188,6 +188,15 @@ def run(args) -> int:
         raise UserError(f"--env {args.env}: Table 1 has env1..env9")
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
     args.out.mkdir(parents=True, exist_ok=True)
+    # SIGTERM stops the run like Ctrl-C does: the running cell's services are stopped by
+    # the launcher on the way out (by default SIGTERM would end this process alone and
+    # leave its services running).
+    import signal
+
+    def _interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _interrupt)
     reports = []
     for name in names:
         for k in range(args.runs):

@@ -237,22 +237,10 @@ def _clear_of_box(path: np.ndarray, margin: float = ASSEMBLY_BOX_CLEARANCE) -> n
     return lifted
 
 
-def _away_from_box(point: np.ndarray, margin: float = ASSEMBLY_BOX_CLEARANCE) -> np.ndarray:
-    """``point`` moved straight out from the box until ``margin`` from it (a hand-over
-    point is never against the box)."""
-    box = obstacle_box(*OBSTACLE_GRID[4])
-    lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
-    nearest = np.clip(point, lo, hi)
-    d = float(np.linalg.norm(point - nearest))
-    if d >= margin or d == 0.0:
-        return point
-    return nearest + (point - nearest) * (margin / d)
-
-
 def _assembly_demo(seed: int, task: str, k: int, rate_hz: float):
     rng = np.random.default_rng([seed, _FAMILY[task], 0, k])
     h_start, h_end_nominal, r_start, median_T = _assembly_layout(task)
-    h_end = _away_from_box(h_end_nominal + rng.normal(0.0, 0.025, size=3))
+    h_end = h_end_nominal + rng.normal(0.0, 0.025, size=3)
     path = _reach(h_start, h_end, rng.normal(0.0, 0.02), rng.uniform(0.02, 0.06))
     frac, _ = _arc_length_param(path)
     t = _times(np.exp(rng.normal(np.log(median_T), 0.15)), rate_hz)

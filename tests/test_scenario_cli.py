@@ -1,0 +1,68 @@
+"""``pickassist scenario``: stopping it stops every service it started."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from pickassist.bus.testing import REPO, wait_until
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _start(tmp_path):
+    out = tmp_path / "sc"
+    proc = subprocess.Popen([sys.executable, "-m", "pickassist.cli", "scenario", "OHTR_screwdriver",
+                             "--out", str(out)], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    log = out / "OHTR_screwdriver-s0" / "cell.log"
+    pids: list[int] = []
+
+    def started_all():
+        if not log.exists():
+            return False
+        pids[:] = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", log.read_text())]
+        return len(pids) == 7
+
+    assert wait_until(started_all, 60), log.read_text() if log.exists() else "no cell.log"
+    assert all(_alive(p) for p in pids)
+    return proc, pids
+
+
+def _cleanup(proc, pids):
+    if proc.poll() is None:
+        proc.kill()
+    for p in pids:
+        if _alive(p):
+            os.kill(p, signal.SIGKILL)
+
+
+def test_sigterm_stops_the_cell_it_started(tmp_path):
+    proc, pids = _start(tmp_path)
+    try:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        assert wait_until(lambda: not any(_alive(p) for p in pids), 10), [p for p in pids if _alive(p)]
+    finally:
+        _cleanup(proc, pids)
+
+
+def test_services_stop_when_their_launcher_is_killed(tmp_path):
+    """SIGKILL leaves the launcher no chance to stop anything: each service notices its
+    parent is gone (within about a second of its service loop; a service still starting up,
+    e.g. grasp warming up open3d at a low priority, notices once it gets there) and stops."""
+    proc, pids = _start(tmp_path)
+    try:
+        proc.kill()
+        proc.wait(timeout=10)
+        assert wait_until(lambda: not any(_alive(p) for p in pids), 45), [p for p in pids if _alive(p)]
+    finally:
+        _cleanup(proc, pids)
