@@ -67,7 +67,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.stats import chi2
 
 from pickassist.perception.frames import Frame
 
@@ -198,6 +197,9 @@ class HandTracker:
         self.redetections = 0
         self.gated_count = 0
         self._kernel = np.ones((3, 3), np.uint8)
+        from scipy.stats import chi2  # here, not at import: 1.3 s that every importer of
+        # glove_mask (the grasp and obstacle services) paid at start-up
+
         self._gate = float(chi2.ppf(self.config.gate_quantile, df=3))
         self._kf = None
         self._kf_stamp: int | None = None     # stamp the filter's state describes

@@ -11,6 +11,7 @@ core's start gate) publishes nothing and is reported once on ``diag/predictor``
 from __future__ import annotations
 
 import argparse
+import gc
 
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
@@ -65,6 +66,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def build():
         loaded.update(load_model(args.model)[0])
-        return PredictorService(loaded, args.config, args.namespace, args.connect)
+        svc = PredictorService(loaded, args.config, args.namespace, args.connect)
+        # the models are loaded for good: move them out of the collector's way, so a full
+        # collection (119 ms under load, measured by bench_cell_latency) does not land
+        # between a hand sample and its plan
+        gc.collect()
+        gc.freeze()
+        return svc
 
     return start("predictor", build, lambda: {"model": args.model, "tasks": sorted(loaded)})
