@@ -648,3 +648,19 @@ def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(ar
     assert len(rejected) == 1, rejected
     released = next(e for e in events if e["event"] == "released")
     assert released["subtask"] == "CO-R"
+
+
+def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
+    """A person's hand resting at the box's corner (cell run OHTH_screw seed 3: 6 mm past
+    its +x face, 14 mm beside it, below its top): every straight approach from the screw
+    box's place passes low over the corner; the meeting move rises over it first."""
+    hand_end = np.array([0.256, -0.084, 0.918])
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
+    hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
+    events, diags, _ = run(core, "OHTH_screw", "HO", plan_fn, hand, t_max_s=25)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    assert any(e["event"] == "meet_over" for e in events)
+    assert not any(d["code"] == "protective_stop" for d in diags)

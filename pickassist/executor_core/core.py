@@ -91,8 +91,11 @@ class ExecutorConfig:
     """CO-R of a hand-over: a resting hand this close (m) to the TCP but not within the
     release distance is met by the TCP (see ``_WaitHand``)."""
     meet_gap: float = 0.02
-    meet_side: float = 0.035
-    """Distance (m) from a resting hand of the meeting points beside and above it."""
+    meet_lift: float = 0.10
+    """Height (m) above the higher of tool and hand that a meeting move may pass through."""
+    meet_side: float = 0.04
+    """Distance (m) from a resting hand of the meeting points beside, above and diagonally
+    above-beside it (within CO-R's 5 cm release distance)."""
     meet_after_ns: int = 1_500_000_000
     """HO: how long without an acceptable plan before a resting hand is met directly."""
     meet_rest: float = 0.01
@@ -798,7 +801,8 @@ class ExecutorCore:
         """Start a checked move that brings the tool to a resting hand; False if none passes.
 
         Tried in turn: ``meet_gap`` short of the hand on the line from the tool; then
-        ``meet_side`` from the hand on its side away from the obstacle box, and above it.
+        ``meet_side`` from the hand on its side away from the obstacle box, diagonally
+        away and up, and straight above it.
         A hand resting beside the box (hand-overs of the screw box: 5-6 cm from its corner)
         is reached only from there: the direct approach brings the gripper's fingers within
         the 2 cm margin (17.9 mm in a cell run).  Any point within ``release_distance`` of
@@ -808,19 +812,30 @@ class ExecutorCore:
         d = hand - self._tcp
         dist = float(np.linalg.norm(d))
         targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
+        up = np.array([0.0, 0.0, 1.0])
         box = self.scene.obstacle
         if box is not None:
             lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
             away = hand - np.clip(hand, lo, hi)
             if np.linalg.norm(away) > 1e-6:
-                targets.append(hand + cfg.meet_side * away / np.linalg.norm(away))
-        targets.append(hand + np.array([0.0, 0.0, cfg.meet_side]))
-        for i, target in enumerate(targets):
-            try:
-                self._move_to(target, self._tcp_o, now, "meet_hand")
-                return True
-            except _Failed:
-                continue  # each rejection is on diag/executor
+                away = away / np.linalg.norm(away)
+                targets.append(hand + cfg.meet_side * away)
+                diagonal = away + up
+                targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
+        targets.append(hand + cfg.meet_side * up)
+        # straight there, else over the top: the straight line from the object's place to a
+        # hand beside the box passes low over the box's corner (fingers 17-20 mm from it)
+        lifted = [(), (np.array([self._tcp[0], self._tcp[1], max(self._tcp[2], hand[2]) + cfg.meet_lift]),)]
+        for via in lifted:
+            for target in targets:
+                try:
+                    self._move_to(target, self._tcp_o, now, "meet_hand", via=via)
+                    if via:
+                        self._event("meet_over", f"meeting the hand over the top, "
+                                                 f"{cfg.meet_lift * 100:.0f} cm above", now)
+                    return True
+                except _Failed:
+                    continue  # each rejection is on diag/executor
         return False
 
     def _blend_clearance(self, traj: JointTrajectory, now: int) -> Verdict | None:
@@ -992,21 +1007,38 @@ class ExecutorCore:
         return (float(lim.velocity.min()) * sc.velocity_margin,
                 float(lim.acceleration.min()) * sc.acceleration_margin)
 
-    def _move_to(self, pos, quat, now: int, label: str) -> None:
-        """Plan, check and start one of the executor's own moves; _Failed if rejected."""
-        p0, o0 = self._tcp, self._tcp_o
-        dist = float(np.linalg.norm(np.asarray(pos) - p0))
-        r = self.arm.ik(pos, quat, seed=self.follower.q)
-        self.arm.set_joints(self.follower.q)
-        dq = float(np.max(np.abs(r.q - self.follower.q))) if r.ok else 0.0
+    def _move_to(self, pos, quat, now: int, label: str, via=()) -> None:
+        """Plan, check and start one of the executor's own moves; _Failed if rejected.
+
+        Straight min-jerk legs from the TCP through the points ``via`` (same orientation
+        change spread over the legs' ends) to ``pos``, each leg timed as
+
+            T = max(min_move_s, D / move_speed, 1.875 dq / (f v_max), sqrt(5.77 dq / (f a_max)))
+
+        (min-jerk peaks within ``limit_fraction`` f of the joint limits), and the whole
+        checked as one plan.
+        """
+        from pickassist.executor_core.plans import concat_segments
+
+        points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
         vmax, amax = self._limits()
         f = self.cfg.limit_fraction
-        # min-jerk: peak speed 1.875 D/T, peak acceleration 5.77 D/T^2  (D in joint space)
-        dur = max(self.cfg.min_move_s, dist / self.cfg.move_speed,
-                  1.875 * dq / (f * vmax), float(np.sqrt(5.77 * dq / (f * amax))))
+        durs, q_prev, p_prev = [], self.follower.q, self._tcp
+        for k, pt in enumerate(points):
+            r = self.arm.ik(pt, quat, seed=q_prev)
+            dq = float(np.max(np.abs(r.q - q_prev))) if r.ok else 0.0
+            durs.append(max(self.cfg.min_move_s, float(np.linalg.norm(pt - p_prev)) / self.cfg.move_speed,
+                            1.875 * dq / (f * vmax), float(np.sqrt(5.77 * dq / (f * amax)))))
+            q_prev, p_prev = (r.q if r.ok else q_prev), pt
+        self.arm.set_joints(self.follower.q)
         start = now + 20_000_000  # a control step ahead
         for attempt in range(3):
-            t, p, o, _ = segment(p0, pos, o0, quat, start, dur)
+            legs, t0, a, oa = [], start, self._tcp, self._tcp_o
+            for k, (pt, dur) in enumerate(zip(points, durs)):
+                ob = quat if k == len(points) - 1 else oa  # the orientation changes on the last leg
+                legs.append(segment(a, pt, oa, ob, t0, dur))
+                t0, a, oa = int(legs[-1][0][-1]), pt, ob
+            t, p, o, _ = concat_segments(*legs)
             self._internal_seq += 1
             msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
                                subtask=self.subtask)
@@ -1020,7 +1052,7 @@ class ExecutorCore:
                 return
             if v.reason not in ("velocity", "acceleration"):
                 break
-            dur *= 1.6
+            durs = [d * 1.6 for d in durs]
         self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
         raise _Failed(f"{label}: {v.describe()}")
 
