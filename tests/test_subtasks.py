@@ -664,3 +664,59 @@ def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     assert any(e["event"] == "meet_over" for e in events)
     assert not any(d["code"] == "protective_stop" for d in diags)
+
+
+def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):
+    """After a hand-over at the box's corner the fingers were 19.7 mm from it: a move that
+    leaves is checked at the clearance the arm has now (never below the live 1 cm), any
+    other move at the full 2 cm."""
+    from pickassist.executor_core.core import _Failed
+
+    box = obstacle_box(0.14, 0.185)
+    core = ExecutorCore(arm=arm, obstacle=box)
+    for x in np.arange(0.06, 0.12, 0.002):
+        r = arm.ik([box.center[0], box.center[1] - box.size[1] / 2 - x, box.top_z - 0.02], down_quat(),
+                   seed=core.follower.q)
+        c = core.scene.clearances(r.q, core.cfg.safety)["obstacle"][0]
+        if r.ok and 0.013 < c < 0.019:
+            break
+    else:
+        pytest.fail("no pose 13-19 mm beside the box")
+    core.follower.q = r.q.copy()
+    core._kinematics()
+    away = core.tcp_position + [0.0, -0.06, 0.10]
+    with pytest.raises(_Failed):
+        core._move_to(away, down_quat(), T0, "move")
+    core._move_to(away, down_quat(), T0, "retreat", leaving=True)
+    assert core.follower.traj is not None
+    # and a leaving move towards the box is still refused
+    core2 = ExecutorCore(arm=arm, obstacle=box)
+    core2.follower.q = r.q.copy()
+    core2._kinematics()
+    with pytest.raises(_Failed):
+        core2._move_to(core2.tcp_position + [0.0, 0.012, 0.0], down_quat(), T0, "retreat", leaving=True)
+
+
+def test_box_grown_towards_the_tool_by_the_handed_over_object_is_not_taken(arm):
+    """Final series, OHTH_screw seed 8: at the box's corner the screw box in the gripper
+    (and, after the release, in the person's hand) was measured with the box, 0.14 -> 0.223
+    m wide towards the tool; the fingers were then "9 mm from the obstacle" and a protective
+    stop latched.  Holding or just having released an object, the executor keeps the
+    previous box; otherwise the grown box is a measurement like any other."""
+    old = {"detected": True, "center": [0.102, 0.0, 0.833], "size": [0.296, 0.14, 0.185], "yaw": 0.0, "seq": 1}
+    grown = {"detected": True, "center": [0.102, -0.042, 0.833], "size": [0.297, 0.223, 0.185], "yaw": 0.0,
+             "confidence": 0.89, "seq": 2}
+    tcp = np.array([0.28, -0.17, 0.95])  # beside the box's corner, on the side it grew to
+    for holding, kept in ((True, True), (False, False)):
+        core = ExecutorCore(arm=arm)
+        core.on_obstacle(old, T0)
+        r = arm.ik(tcp, down_quat(), seed=core.follower.q)
+        assert r.ok
+        core.follower.q = r.q.copy()
+        core._kinematics()
+        core.held_object = "screw_box" if holding else None
+        core.on_obstacle(grown, T0 + DT)
+        size = old["size"] if kept else grown["size"]
+        assert np.allclose(core.scene.obstacle.size, size), holding
+        codes = [m["code"] for k, m in core.drain() if k == "diagnostic"]
+        assert ("obstacle_grew_at_tool" in codes) == kept, codes

@@ -171,8 +171,9 @@ class _Move(_Stage):
     """Straight-line min-jerk move of the TCP to a target pose computed at start."""
 
     def __init__(self, label: str, target, wait_ns: int = 0, after_gripper: bool = False,
-                 on_start=None):
+                 on_start=None, leaving: bool = False):
         self.label = label
+        self.leaving = leaving  # a move away: checked at "never closer than now" (see _move_to)
         self.on_start = on_start  # callable(core) once the move has started (e.g. open)
         self.target = target  # callable(core) -> (pos, quat) or None (not yet known)
         self.wait_ns = wait_ns
@@ -192,7 +193,7 @@ class _Move(_Stage):
                 if now - self.t0 > self.wait_ns:
                     raise _Failed(f"{self.label}: target not known after {self.wait_ns / 1e9:.1f} s")
                 return False
-            core._move_to(tgt[0], tgt[1], now, self.label)
+            core._move_to(tgt[0], tgt[1], now, self.label, leaving=self.leaving)
             self.started = True
             if self.on_start is not None:
                 self.on_start(core)
@@ -220,6 +221,7 @@ class _Gripper(_Stage):
         if self.release and core.held_object is not None:
             core._event("released", f"released {core.held_object}", now)
             core.held_object = None
+            core._released_ns = now
         return True
 
 
@@ -381,6 +383,7 @@ class ExecutorCore:
         self._hand_history: collections.deque = collections.deque()
         self._live_plan = True
         self._live_plan_until = 0
+        self._released_ns = -(1 << 62)
         self._last_decided: str | None = None
         self._stages: list[_Stage] = []
         self._stage_i = 0
@@ -472,6 +475,23 @@ class ExecutorCore:
             self.arm.set_joints(self.follower.q)
             grown = old is not None and float(box.distance(old.center)[0]) == 0.0
             unsure = float(msg.get("confidence", 1.0)) < self.cfg.min_obstacle_confidence
+            # The object in the gripper, or just handed to the person at the tool, stands
+            # next to the box: a box that grew towards the tool by it (hand-overs at the
+            # box's corner: 0.14 -> 0.21-0.22 m wide, the fingers "9 mm from the obstacle",
+            # protective stop) is that object, not the box.
+            tcp = self._tcp[None]
+            at_tool = (old is not None and grown
+                       and (self.held_object is not None or now_ns - self._released_ns < 3_000_000_000)
+                       and float(box.distance(tcp)[0]) < self.cfg.meet_distance
+                       and float(old.distance(tcp)[0]) - float(box.distance(tcp)[0]) > 0.01)
+            if at_tool:
+                self.scene.set_obstacle(old)
+                self.obstacles_rejected += 1
+                self._diag("warning", "obstacle_grew_at_tool",
+                           f"env/obstacle seq {msg.get('seq')} (size {np.round(box.size, 3).tolist()}) grew "
+                           f"towards the tool by the object it holds or just handed over; kept the "
+                           f"previous box ({self.obstacles_rejected} so far)", now_ns)
+                return
             if d < 0.0 and old is not None and (grown or unsure):
                 self.scene.set_obstacle(old)
                 self.obstacles_rejected += 1
@@ -1007,7 +1027,7 @@ class ExecutorCore:
         return (float(lim.velocity.min()) * sc.velocity_margin,
                 float(lim.acceleration.min()) * sc.acceleration_margin)
 
-    def _move_to(self, pos, quat, now: int, label: str, via=()) -> None:
+    def _move_to(self, pos, quat, now: int, label: str, via=(), leaving: bool = False) -> None:
         """Plan, check and start one of the executor's own moves; _Failed if rejected.
 
         Straight min-jerk legs from the TCP through the points ``via`` (same orientation
@@ -1016,9 +1036,24 @@ class ExecutorCore:
             T = max(min_move_s, D / move_speed, 1.875 dq / (f v_max), sqrt(5.77 dq / (f a_max)))
 
         (min-jerk peaks within ``limit_fraction`` f of the joint limits), and the whole
-        checked as one plan.
+        checked as one plan.  A move ``leaving`` a place (the retreat after a release) is
+        checked against the smaller of the 2 cm clearance and the one the arm has now, but
+        never below the live check's 1 cm: a hand-over at the box's corner leaves the
+        fingers 19.7 mm from it, and a retreat that must start at 2 cm could never start.
         """
+        from dataclasses import replace
+
         from pickassist.executor_core.plans import concat_segments
+
+        safety = self.cfg.safety
+        if leaving:
+            now_clear = min((d for d, _ in self.scene.clearances(
+                self.follower.q, safety, max_distance=safety.min_clearance + 0.01).values()),
+                default=np.inf)
+            self.arm.set_joints(self.follower.q)
+            if now_clear < safety.min_clearance:
+                safety = replace(safety, min_clearance=max(self.cfg.live_min_clearance + 0.002,
+                                                           now_clear - 0.001))
 
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
         vmax, amax = self._limits()
@@ -1042,7 +1077,7 @@ class ExecutorCore:
             self._internal_seq += 1
             msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
                                subtask=self.subtask)
-            v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, validate_schema=False)
+            v = check_plan(msg, self.follower.q, self.scene, now, safety, validate_schema=False)
             self.last_verdict = v
             if v.ok:
                 # start from the current joints exactly (the first waypoint is the current pose)
@@ -1121,7 +1156,7 @@ class ExecutorCore:
             ]
         if subtask == "CO-R":
             release = [_Gripper("release", lambda c: c.arm.model.max_opening, release=True),
-                       _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back)),
+                       _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back), leaving=True),
                        _Move("home", home)]
             if task.startswith("OHTH"):
                 return [_WaitHand("wait_hand", lambda c: c._tcp, meet=True)] + release
