@@ -720,3 +720,21 @@ def test_box_grown_towards_the_tool_by_the_handed_over_object_is_not_taken(arm):
         assert np.allclose(core.scene.obstacle.size, size), holding
         codes = [m["code"] for k, m in core.drain() if k == "diagnostic"]
         assert ("obstacle_grew_at_tool" in codes) == kept, codes
+
+
+def test_covering_with_no_acceptable_plan_lays_the_edge_where_the_hand_rests(arm):
+    """Every covering plan is rejected (here: out of the workspace); once the person's hand
+    rests at the end of the sweep the robot brings its edge of the cloth to the hand
+    shifted by the cloth's width, over the box, and CO-R releases it there."""
+    box = obstacle_box(0.14, 0.185)
+    core = ExecutorCore(arm=arm, obstacle=box)
+    off = np.asarray(CELL.covering_robot_offset)
+    core.on_grasp(_grasp_msg("cloth", CELL.covering_start + off, 0.024), T0)
+    too_high = CELL.covering_end + off + [0.0, 0.0, 0.9]
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
+    hand = _hand_towards(CELL.covering_end, CELL.covering_start, 4.0, 2.0)
+    events, diags, _ = run(core, "OCWC", "OC", plan_fn, hand, t_max_s=40)
+    assert _sequence(events) == ["PUO", "OC", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
+    assert any(e["event"] == "meet_hand" and e["subtask"] == "OC" for e in events)
+    assert not any(d["code"] == "protective_stop" for d in diags)
+    assert np.linalg.norm(core.tcp_position - core.home_pose[0]) < 0.01  # back home after the release

@@ -23,14 +23,17 @@ SCENARIO_FILES = {
     "OCWC": "scenarios/ocwc_env5.json",
 }
 HELD_OUT_SEED_OFFSET = 1000
-READY_DELAY_S = 12.0
+READY_DELAY_S = 16.0
 """The person starts moving at least this long after the world's first frame.  The whole
 cell starts at once on a small machine: the world's frames stall for seconds while the
 other services load, and the grasp and obstacle services' first results come 5-8 s after
 the first frame (07:01 run: first grasp/pose 6.1 s, env/obstacle 7.0 s after its frame;
 5.4-8.0 s in a series of runs), and for covering the robot then takes its edge of the
 cloth (~3 s).  A person at a real cell starts once it is ready; with 2 s the whole reach
-could be played before the first frame was even rendered."""
+could be played before the first frame was even rendered.  16 s, not 12: in a series at
+load ~7 the services were alive only after 6.5-12.3 s, and once the tracker first saw the
+person mid-reach (OHTH_screwdriver seed 3), so the motion "started" where no task starts
+and the predictor's start gate, rightly, recognised nothing."""
 
 
 def _obstacle(text: str) -> dict:

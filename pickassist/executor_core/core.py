@@ -230,30 +230,42 @@ class _FollowPlans(_Stage):
 
     needs_plans = True
 
-    def __init__(self, label: str, finish_on_hand: bool = False, meet_resting_hand: bool = False):
+    def __init__(self, label: str, finish_on_hand: bool = False, meet_resting_hand: bool = False,
+                 partner_offset=None):
         self.label = label
         self.finish_on_hand = finish_on_hand
         self.meet_resting_hand = meet_resting_hand
-        """Hand-over: with no acceptable plan after ``meet_after_ns``, a resting hand is met on
-        the executor's own checked move (the person is done; no newer plan is coming)."""
+        """With no plan being followed for ``meet_after_ns`` (none acceptable, or stopped by
+        the watchdog and none since), a resting hand is met on the executor's own checked
+        move (the person is done; no newer plan is coming)."""
+        self.partner_offset = partner_offset
+        """Covering: the tool goes to the hand shifted by this (the cloth's far edge), not
+        to the hand itself."""
 
     def start(self, core, now):
         super().start(core, now)
         self.accepted = 0
         self.near_since: int | None = None
         self.meeting = False
+        self.stalled_since: int | None = None
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
             core._try_plan(core._pending_plan, now)
 
     def update(self, core, now):
         if self.meeting:
             return core.follower.done(now)
-        if (self.accepted == 0 and self.meet_resting_hand and now - self.t0 > core.cfg.meet_after_ns
-                and core.follower.done(now) and core.hand_resting(now)):
+        stalled = self.accepted == 0 or (core.paused and core.follower.at_rest)
+        self.stalled_since = (self.stalled_since or now) if stalled else None
+        if (stalled and self.meet_resting_hand and now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
+                and (core.follower.done(now) or core.paused) and core.hand_resting(now)):
             hand = core.fresh_hand(now)
             d = hand - core.tcp_position
             dist = float(np.linalg.norm(d))
-            if dist > core.cfg.meet_gap and core._meet(hand, now):
+            if self.partner_offset is not None:
+                met = core._meet_at(hand + np.asarray(self.partner_offset, float), now)
+            else:
+                met = dist > core.cfg.meet_gap and core._meet(hand, now)
+            if met:
                 core.paused = False
                 core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
                                          f"{dist * 100:.0f} cm away", now)
@@ -817,6 +829,22 @@ class ExecutorCore:
             stage.accepted += 1
         return v
 
+    def _meet_at(self, target: np.ndarray, now: int) -> bool:
+        """A checked move to ``target``, straight or over the top (``meet_lift``)."""
+        z = max(self._tcp[2], target[2]) + self.cfg.meet_lift
+        routes = [(), (np.array([self._tcp[0], self._tcp[1], z]),)]
+        box = self.scene.obstacle
+        if box is not None:  # up, across above the box, down: the cloth's edge laid beyond it
+            z = max(z, box.top_z + self.cfg.meet_lift + 0.05)
+            routes.append((np.array([self._tcp[0], self._tcp[1], z]), np.array([target[0], target[1], z])))
+        for via in routes:
+            try:
+                self._move_to(target, self._tcp_o, now, "meet_hand", via=via)
+                return True
+            except _Failed:
+                continue  # each rejection is on diag/executor
+        return False
+
     def _meet(self, hand: np.ndarray, now: int) -> bool:
         """Start a checked move that brings the tool to a resting hand; False if none passes.
 
@@ -1141,7 +1169,7 @@ class ExecutorCore:
         if subtask == "HO":
             return [_FollowPlans("follow", meet_resting_hand=True)]
         if subtask == "OC":
-            return [_FollowPlans("follow")]
+            return [_FollowPlans("follow", meet_resting_hand=True, partner_offset=cfg.covering_offset)]
         if subtask == "FO":
             return [
                 _Gripper("open", lambda c: c.arm.model.max_opening),
