@@ -41,6 +41,12 @@ def _recordings(folder: Path) -> list[Path]:
 def check(args) -> int:
     from pickassist.regression import replay_predictor
 
+    import threadpoolctl
+
+    # Replays are exact only on the kernels the recording was made with (pickassist/__init__).
+    kernels = sorted({i.get("architecture", "?") for i in threadpoolctl.threadpool_info()
+                      if i.get("internal_api") == "openblas"})
+    print(f"OpenBLAS kernels: {', '.join(kernels) or 'none loaded'}")
     bad = 0
     for f in _recordings(args.dir):
         r = replay_predictor(f, args.dir / "model.msgpack")
