@@ -36,6 +36,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from _cstdout import json_only_stdout, one_cpu  # noqa: E402  (this folder: run as a script)
 
 
 def _frames_tracker(n: int):
@@ -226,23 +227,11 @@ def main() -> int:
     ap.add_argument("--lift", type=int, default=0, help="seeded lift trials per object (0: none)")
     ap.add_argument("--grasp-frames", type=int, default=10, help="perturbed scene frames for the grasp CPU figures")
     args = ap.parse_args()
-    # pybullet and open3d print to the C stdout: keep it for the JSON only
-    real = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with json_only_stdout():
         msgs, truth = _frames_tracker(args.frames)
-        import cv2
-
-        cv2.setNumThreads(1)
-        cpu = sorted(os.sched_getaffinity(0))[0]
-        os.sched_setaffinity(0, {cpu})
-        result = {"benchmark": "bench_perception", "cpus": 1, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+        result = {"benchmark": "bench_perception", **one_cpu(),
                   "tracker": _bench_tracker(msgs, truth), "obstacle": _bench_obstacle(),
                   "grasp": _bench_grasp(args.lift, args.grasp_frames), "load1": round(os.getloadavg()[0], 2)}
-    finally:
-        sys.stdout.flush()
-        os.dup2(real, 1)
-        os.close(real)
     print(json.dumps(result))
     return 0
 

@@ -32,6 +32,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from _cstdout import json_only_stdout, one_cpu  # noqa: E402  (this folder: run as a script)
 
 
 def _frames(n: int):
@@ -150,22 +151,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24, help="frames rendered (3/4 along the hand-over)")
     args = ap.parse_args()
-    # pybullet and open3d print to the C stdout: keep it for the JSON only
-    real = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with json_only_stdout():
         frames, box = _frames(args.frames)
-        import cv2
-
-        cv2.setNumThreads(1)
-        cpu = sorted(os.sched_getaffinity(0))[0]
-        os.sched_setaffinity(0, {cpu})
-        result = {"benchmark": "bench_self_filter", "cpus": 1, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+        result = {"benchmark": "bench_self_filter", **one_cpu(),
                   "load_1min": round(os.getloadavg()[0], 2), **_bench(frames, box)}
-    finally:
-        sys.stdout.flush()
-        os.dup2(real, 1)
-        os.close(real)
     print(json.dumps(result))
     return 0
 

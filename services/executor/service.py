@@ -16,13 +16,12 @@ process (``kill -USR1 <pid>``), which is accepted only with the arm at rest.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
-import sys
 import threading
 import time
 
 from pickassist.bus.runtime import Service
+from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.executor_core.core import ExecutorConfig, ExecutorCore
 from pickassist.executor_core.tasks import OBJECTS
@@ -112,9 +111,7 @@ class ExecutorService:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.executor", description=__doc__.splitlines()[0])
-    ap.add_argument("--namespace", default=None, help="key prefix of this cell")
-    ap.add_argument("--config", default=None, help="Zenoh configuration name or file (default client)")
-    ap.add_argument("--connect", default=None, help="connect endpoint(s), e.g. tcp/127.0.0.1:7447")
+    add_bus_arguments(ap)
     ap.add_argument("--rate-hz", type=float, default=100.0, help="control and robot/state rate (default 100)")
     ap.add_argument("--acceleration-scale", type=float, default=DEFAULT_ACCELERATION_SCALE,
                     help="multiply the URDF's joint acceleration limits (2.5 rad/s^2) for the plan checks "
@@ -124,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pick up and hold this object before any task (covering: the cloth's edge, "
                          "so that robot and person hold it together when the person starts)")
     args = ap.parse_args(argv)
-    try:
+
+    def build():
         if not 0.1 <= args.acceleration_scale <= 10.0:
             raise UserError(f"--acceleration-scale {args.acceleration_scale} outside 0.1..10")
         from dataclasses import replace
@@ -133,11 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         core_cfg = replace(base, safety=replace(base.safety, acceleration_margin=args.acceleration_scale),
                            follower=replace(base.follower, acceleration_fraction=args.acceleration_scale),
                            prepare=args.prepare)
-        svc = ExecutorService(args.config, args.namespace, args.connect, rate_hz=args.rate_hz,
-                              core_config=core_cfg)
-    except UserError as exc:
-        print(f"executor: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    print(json.dumps({"service": "executor", "rate_hz": args.rate_hz, "prepare": args.prepare,
-                      "acceleration_scale": args.acceleration_scale}), flush=True)
-    return svc.run()
+        return ExecutorService(args.config, args.namespace, args.connect, rate_hz=args.rate_hz,
+                               core_config=core_cfg)
+
+    return start("executor", build, {"rate_hz": args.rate_hz, "prepare": args.prepare,
+                                     "acceleration_scale": args.acceleration_scale})

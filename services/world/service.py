@@ -10,12 +10,11 @@ with the wall-clock time of the world state they show.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
 from pickassist.bus.runtime import Service
+from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.world_core.scenario import load_scenario
 from pickassist.world_core.sim import WorldSim
@@ -132,16 +131,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--renderer", choices=("auto", "egl", "tiny"), default="auto")
     ap.add_argument("--no-workers", action="store_true",
                     help="render both cameras in the service process instead of two worker processes")
-    ap.add_argument("--namespace", default=None, help="key prefix of this cell")
-    ap.add_argument("--config", default=None, help="Zenoh configuration name or file (default client)")
-    ap.add_argument("--connect", default=None, help="connect endpoint(s), e.g. tcp/127.0.0.1:7447")
+    add_bus_arguments(ap)
     args = ap.parse_args(argv)
-    try:
+    svc: WorldService | None = None
+
+    def build():
+        nonlocal svc
         svc = WorldService(args.scenario, args.config, args.namespace, args.connect, fps=args.fps,
                            renderer=args.renderer, workers=not args.no_workers)
-    except UserError as exc:
-        print(f"world: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    print(json.dumps({"service": "world", "scenario": svc.scenario.name, "task": svc.scenario.task,
-                      "renderer": args.renderer}), flush=True)
-    return svc.run()
+        return svc
+
+    return start("world", build, lambda: {"scenario": svc.scenario.name, "task": svc.scenario.task,
+                                          "renderer": args.renderer})
