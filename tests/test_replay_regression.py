@@ -26,26 +26,54 @@ def test_recording_replays_exactly(recording):
 
 def test_a_changed_output_is_caught(tmp_path):
     """Tamper with one recorded plan: the replay must say which one differs."""
-    from pickassist.bus.codec import decode, encode
-    from pickassist.recording.reader import iter_messages
-    from pickassist.recording.writer import RecordingWriter
+    changed = []
 
-    src = FILES[0]
-    dst = tmp_path / "tampered.mcap"
-    w = RecordingWriter(dst)
-    changed = False
-    for m in iter_messages(src, decode=False):
-        payload = m.payload
-        if m.key == "plan/robot" and not changed:
-            msg = decode("robot_plan", payload)
+    def nudge_first_plan(msg):
+        if not changed:
             msg["positions"][-1][2] += 0.01
-            payload, changed = encode("robot_plan", msg), True
-        w.write(m.key, payload, m.log_time_ns, m.publish_time_ns, m.sequence)
-    w.close()
+            changed.append(msg["seq"])
+
+    dst = tmp_path / "tampered.mcap"
+    _rewrite(FILES[0], dst, "plan/robot", nudge_first_plan)
     r = replay_predictor(dst, RECORDINGS / "model.msgpack")
-    assert not r.ok and any("plan/robot seq 0" in x and "positions" in x for x in r.mismatches)
+    assert not r.ok and any(f"plan/robot seq {changed[0]}" in x and "positions" in x for x in r.mismatches)
 
 
 def test_regress_check_command(capsys):
     assert main(["regress", "check"]) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def _rewrite(src, dst, key, change):
+    from pickassist.bus.codec import decode, encode
+    from pickassist.recording.reader import iter_messages
+    from pickassist.recording.writer import RecordingWriter
+
+    w = RecordingWriter(dst)
+    for m in iter_messages(src, decode=False):
+        payload = m.payload
+        if m.key == key:
+            msg = decode(m.msg_type, payload)
+            change(msg)
+            payload = encode(m.msg_type, msg)
+        w.write(m.key, payload, m.log_time_ns, m.publish_time_ns, m.sequence)
+    w.close()
+
+
+def test_the_covering_recording_holds_environment_conditioned_plans(tmp_path):
+    """OCWC's outputs are EIProMP (conditioned on the measured box), so the regression
+    covers the environment path: a box measured 5 cm taller gives other plans."""
+    from pickassist.recording.reader import iter_messages
+
+    src = RECORDINGS / "OCWC.mcap"
+    humans = [m.message for m in iter_messages(src, skip_invalid=True) if m.msg_type == "human_prediction"]
+    assert humans and all(h["model"] == "eipromp" for h in humans)
+    assert all(any(i["key"].endswith("env/obstacle") for i in h["inputs"]) for h in humans)
+
+    def taller(msg):
+        msg["size"][2] += 0.05
+
+    dst = tmp_path / "taller_box.mcap"
+    _rewrite(src, dst, "env/obstacle", taller)
+    r = replay_predictor(dst, RECORDINGS / "model.msgpack", max_mismatches=10_000)
+    assert not r.ok and any(x.startswith("plan/robot") and "positions" in x for x in r.mismatches), r.mismatches

@@ -23,7 +23,10 @@ def register(sub) -> None:
     c.set_defaults(func=check)
     r = a.add_parser("regenerate", help="record the scenarios anew into --dir")
     r.add_argument("--dir", type=Path, default=RECORDINGS)
-    r.add_argument("--tasks", default="OHTH_screwdriver,OHTH_screw,OHTR_screwdriver,OCWC")
+    # One hand-over (plain IProMP: the assembly models have no environment) and the
+    # covering (EIProMP, conditioned on the measured box): ~330 KB each without frames.
+    r.add_argument("--tasks", default="OHTH_screwdriver,OCWC",
+                   help="scenarios to record (default: the kept ones, OHTH_screwdriver,OCWC)")
     r.add_argument("--model", default="out/model.msgpack")
     r.set_defaults(func=regenerate)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
