@@ -22,7 +22,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 # in the last bit.  A recording made where OpenBLAS chose its SkylakeX kernels replayed
 # 1e-16 apart on an AVX2-only machine (Haswell kernels); forcing SkylakeX there reproduced
 # it, until a later call died of an illegal instruction (exit 132).  Haswell (AVX2 + FMA) is the newest kernel AVX2 and AVX-512 machines
-# share, so it is pinned where the CPU has it; numpy's AVX-512 dispatch is off to match.
+# share, so it is pinned where the CPU has it; numpy's and OpenCV's AVX-512 dispatch is
+# off to match (the tracker replay runs OpenCV's colour and morphology kernels).
 _pin_kernels(_os.environ)
 if "numpy" in __import__("sys").modules and _os.environ["OPENBLAS_NUM_THREADS"] == "1":
     from threadpoolctl import threadpool_limits as _limits

@@ -5,8 +5,14 @@ publish exactly what the predictor published in the run.  Where two input stream
 interleave (``hands/right`` and ``env/obstacle``) the order the predictor saw is not the
 order the recorder saw; the outputs say which obstacle message each one used
 (``inputs``), so the replay hands the core that obstacle before the hand sample that
-used it.  Camera frames are left out of the kept recordings (size), so the tracker and
-obstacle cores are not replayed here.
+used it.
+
+The kept recordings hold the hand camera's frames of the tracker's first second only
+(``KEEP_FRAMES``, ~270 KB).  The tracker's core is
+stateful (its Kalman filter, the glove's recent area), so it is replayed from its first
+frame over those frames, and must reproduce its ``hands/<side>`` messages exactly.  The
+obstacle's core is not replayed (its frames come at 0.2 s periods picked by the
+service's throttle, and the self filter needs the robot's states the service had).
 
 ``pickassist regress regenerate`` re-records the scenarios into ``tests/recordings/``
 when behaviour changes on purpose and prints what changed; ``pickassist regress check``
@@ -24,12 +30,17 @@ from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
 from pickassist.recording.writer import RecordingWriter
 
-__all__ = ["ReplayResult", "replay_predictor", "trim_recording", "PREDICTOR_OUTPUTS"]
+__all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "trim_recording", "PREDICTOR_OUTPUTS"]
 
 PREDICTOR_OUTPUTS = ("task_intent", "human_prediction", "robot_plan")
 OUTPUT_KEYS = {"task_intent": "task/intent", "human_prediction": "predict/human", "robot_plan": "plan/robot"}
 KEEP_KEYS = ("hands/*", "env/obstacle", "task/intent", "predict/human", "plan/robot", "robot/state",
              "task/status", "sim/truth", "grasp/pose", "diag/*")
+TRACKER_CAMERA_KEY = "camera/hand/rgbd"
+KEEP_FRAMES = 12
+"""Hand-camera frames kept: the tracker's first 12 (about a second at the ~11 frames/s
+the loaded world renders; the first two came 2.9 s apart in a cell run, while the world
+started up, so the count is fixed, not the time)."""
 
 
 @dataclass
@@ -91,17 +102,74 @@ def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: i
     return result
 
 
-def trim_recording(src: str | Path, dst: str | Path, keys=KEEP_KEYS) -> dict[str, int]:
-    """Copy a recording without its camera frames (and any key not in ``keys``)."""
+def replay_tracker(recording: str | Path, side: str = "right", max_mismatches: int = 5) -> ReplayResult:
+    """Feed the kept hand-camera frames to a fresh tracker core; compare its hand messages.
+
+    The frames are the ones the recorded ``hands/<side>`` messages name (the service
+    tracks every frame it decodes and publishes one message for each; frames it dropped
+    unread never reached its core), in the order of those messages, from the first one
+    on, as far as the recording keeps frames.
+    """
+    from pickassist.perception.frames import decode_frame
+    from pickassist.perception.tracker import HandTracker, TrackerConfig
+
+    frames: dict[int, dict] = {}
+    recorded: list[dict] = []
+    for m in iter_messages(recording, keys=(TRACKER_CAMERA_KEY, f"hands/{side}"), skip_invalid=True):
+        if m.msg_type == "camera_frame":
+            frames[m.message["seq"]] = m.message
+        elif m.msg_type == "hand_observation":
+            recorded.append(m.message)
+    recorded.sort(key=lambda msg: msg["seq"])
+    kept = []
+    for msg in recorded:
+        if msg["inputs"][0]["seq"] not in frames:
+            break
+        kept.append(msg)
+    result = ReplayResult({"hand_observation": len(kept)}, {"hand_observation": 0})
+    if recorded and recorded[0]["seq"] != 0:
+        result.mismatches.append(f"hands/{side}: the recording starts at seq {recorded[0]['seq']}, "
+                                 "not at the tracker's first message")
+        return result
+    core = HandTracker(TrackerConfig(), side=side)
+    for msg in kept:
+        ref = msg["inputs"][0]
+        frame = decode_frame(frames[ref["seq"]])
+        out = dict(core.message(core.step(frame), frame, ref["key"]), seq=result.produced["hand_observation"])
+        result.produced["hand_observation"] += 1
+        if _strip(out) != _strip(msg):
+            diff = sorted(k for k in set(out) | set(msg) if out.get(k) != msg.get(k) and k != "schema_version")
+            result.mismatches.append(f"hands/{side} seq {msg['seq']}: fields {diff} differ")
+            if len(result.mismatches) >= max_mismatches:
+                break
+    return result
+
+
+def _tracker_frames(src: str | Path, count: int) -> set[int]:
+    """Seqs of the hand-camera frames of the tracker's first ``count`` messages."""
+    hands = sorted((m.message for m in iter_messages(src, keys=("hands/*",), skip_invalid=True)
+                    if m.msg_type == "hand_observation"), key=lambda h: h["seq"])
+    return {h["inputs"][0]["seq"] for h in hands[:count] if h["inputs"][0]["key"] == TRACKER_CAMERA_KEY}
+
+
+def trim_recording(src: str | Path, dst: str | Path, keys=KEEP_KEYS,
+                   frames: int = KEEP_FRAMES) -> dict[str, int]:
+    """Copy a recording without its camera frames, but for the hand camera's of the
+    tracker's first ``frames`` messages, and without any key not in ``keys``."""
+    from pickassist.bus.keys import key_matches
     from pickassist.recording.reader import metadata
 
     meta = metadata(src).get("pickassist.run", {})
     meta = {k: v for k, v in meta.items() if k not in ("writer", "schema_version", "started_ns", "git_revision")}
     meta["trimmed_from"] = str(src)
     writer = RecordingWriter(dst, metadata=meta)
+    frame_seqs = _tracker_frames(src, frames) if frames > 0 else set()
     try:
-        for m in iter_messages(src, keys=keys, decode=False):
-            writer.write(m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence)
+        for m in iter_messages(src, decode=False):
+            # (a recorded message's sequence is its seq: the frame's own)
+            if (any(key_matches(k, m.key) for k in keys)
+                    or (m.key == TRACKER_CAMERA_KEY and m.sequence in frame_seqs)):
+                writer.write(m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence)
     finally:
         writer.close()
     return dict(writer.counts)

@@ -18,6 +18,19 @@ def test_haswell_is_pinned_on_an_avx2_machine():
     assert env["NPY_DISABLE_CPU_FEATURES"] == NUMPY_AVX512_TARGETS
 
 
+def test_opencv_avx512_is_off_only_where_the_cpu_has_it():
+    skx = {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
+    env = {}
+    pin_kernels(env, flags=AVX2 | skx | {"avx512_vnni"})
+    assert env["OPENCV_CPU_DISABLE"] == "AVX512F,AVX512-SKX,AVX512-CLX"
+    env = {}
+    pin_kernels(env, flags=AVX2 | {"avx512f"})
+    assert env["OPENCV_CPU_DISABLE"] == "AVX512F"
+    env = {}
+    pin_kernels(env, flags=AVX2)  # naming a feature the CPU lacks makes OpenCV warn
+    assert "OPENCV_CPU_DISABLE" not in env
+
+
 def test_no_forced_kernel_where_the_cpu_lacks_avx2():
     # A forced kernel is not checked by OpenBLAS: Haswell on a pre-AVX2 CPU would stop
     # the process with an illegal instruction.
@@ -27,9 +40,9 @@ def test_no_forced_kernel_where_the_cpu_lacks_avx2():
 
 
 def test_a_users_setting_wins():
-    env = {"OPENBLAS_CORETYPE": "Zen", "NPY_DISABLE_CPU_FEATURES": ""}
-    assert pin_kernels(env, flags=AVX2) == {}
-    assert env == {"OPENBLAS_CORETYPE": "Zen", "NPY_DISABLE_CPU_FEATURES": ""}
+    env = {"OPENBLAS_CORETYPE": "Zen", "NPY_DISABLE_CPU_FEATURES": "", "OPENCV_CPU_DISABLE": ""}
+    assert pin_kernels(env, flags=AVX2 | {"avx512f"}) == {}
+    assert env == {"OPENBLAS_CORETYPE": "Zen", "NPY_DISABLE_CPU_FEATURES": "", "OPENCV_CPU_DISABLE": ""}
 
 
 def test_missing_cpuinfo_means_no_flags(tmp_path):

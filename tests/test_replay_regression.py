@@ -1,9 +1,10 @@
 """Replay regression: kept recordings of real scenario runs, replayed through the predictor's core.
 
 The recordings in tests/recordings/ were made by `pickassist regress regenerate` (the
-whole cell, `pickassist scenario`); camera frames are left out.  Fed the recorded hand
-and obstacle messages, the core must reproduce every task/intent, predict/human and
-plan/robot the predictor published, field for field.
+whole cell, `pickassist scenario`); camera frames are left out but for the hand camera's
+first 12.  Fed the recorded hand and obstacle messages, the predictor's core must
+reproduce every task/intent, predict/human and plan/robot the predictor published, field
+for field; fed those frames, the tracker's core its first 12 hands/right messages.
 """
 
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from pickassist.cli import main
-from pickassist.regression import replay_predictor
+from pickassist.regression import KEEP_FRAMES, replay_predictor, replay_tracker
 
 RECORDINGS = Path(__file__).parent / "recordings"
 FILES = sorted(RECORDINGS.glob("*.mcap"))
@@ -37,6 +38,26 @@ def test_a_changed_output_is_caught(tmp_path):
     _rewrite(FILES[0], dst, "plan/robot", nudge_first_plan)
     r = replay_predictor(dst, RECORDINGS / "model.msgpack")
     assert not r.ok and any(f"plan/robot seq {changed[0]}" in x and "positions" in x for x in r.mismatches)
+
+
+@pytest.mark.parametrize("recording", FILES, ids=[f.stem for f in FILES])
+def test_tracker_replays_its_first_frames_exactly(recording):
+    r = replay_tracker(recording)
+    assert r.recorded["hand_observation"] == KEEP_FRAMES, "the recording keeps no hand-camera frames"
+    assert r.ok, (r.recorded, r.produced, r.mismatches)
+
+
+def test_a_changed_frame_is_caught(tmp_path):
+    """The hand camera put 1 cm higher in one early frame: that hand sample (and, through
+    the tracker's filter, the ones after it) comes out different."""
+    def raise_camera(msg):
+        if msg["seq"] == 3:
+            msg["pose"]["position"][2] += 0.01
+
+    dst = tmp_path / "moved_camera.mcap"
+    _rewrite(FILES[0], dst, "camera/hand/rgbd", raise_camera)
+    r = replay_tracker(dst)
+    assert not r.ok and r.mismatches[0].startswith("hands/right seq 3: fields") and "position" in r.mismatches[0]
 
 
 def test_regress_check_command(capsys):
