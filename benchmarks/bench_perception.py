@@ -36,7 +36,9 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from _cstdout import json_only_stdout, one_cpu  # noqa: E402  (this folder: run as a script)
+from _setup import one_cpu  # noqa: E402  (this folder: run as a script)
+
+from pickassist.cstdout import c_stdout_to_stderr  # noqa: E402
 
 
 def _frames_tracker(n: int):
@@ -227,7 +229,7 @@ def main() -> int:
     ap.add_argument("--lift", type=int, default=0, help="seeded lift trials per object (0: none)")
     ap.add_argument("--grasp-frames", type=int, default=10, help="perturbed scene frames for the grasp CPU figures")
     args = ap.parse_args()
-    with json_only_stdout():
+    with c_stdout_to_stderr():  # pybullet and open3d print: stdout holds the JSON only
         msgs, truth = _frames_tracker(args.frames)
         result = {"benchmark": "bench_perception", **one_cpu(),
                   "tracker": _bench_tracker(msgs, truth), "obstacle": _bench_obstacle(),

@@ -32,7 +32,9 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from _cstdout import json_only_stdout, one_cpu  # noqa: E402  (this folder: run as a script)
+from _setup import one_cpu  # noqa: E402  (this folder: run as a script)
+
+from pickassist.cstdout import c_stdout_to_stderr  # noqa: E402
 
 
 def _frames(n: int):
@@ -151,7 +153,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24, help="frames rendered (3/4 along the hand-over)")
     args = ap.parse_args()
-    with json_only_stdout():
+    with c_stdout_to_stderr():  # pybullet and open3d print: stdout holds the JSON only
         frames, box = _frames(args.frames)
         result = {"benchmark": "bench_self_filter", **one_cpu(),
                   "load_1min": round(os.getloadavg()[0], 2), **_bench(frames, box)}

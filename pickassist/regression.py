@@ -11,8 +11,10 @@ The kept recordings hold the hand camera's frames of the tracker's first second 
 (``KEEP_FRAMES``, ~270 KB).  The tracker's core is
 stateful (its Kalman filter, the glove's recent area), so it is replayed from its first
 frame over those frames, and must reproduce its ``hands/<side>`` messages exactly.  The
-obstacle's core is not replayed (its frames come at 0.2 s periods picked by the
-service's throttle, and the self filter needs the robot's states the service had).
+obstacle's core measures each frame on its own (RANSAC seeded per frame): each kept
+``env/obstacle`` message is replayed from the scene frame and the ``robot/state`` it
+names (``KEEP_OBSTACLE_FRAMES`` of them: the first and the last ones, where the arm
+works beside the box).
 
 ``pickassist regress regenerate`` re-records the scenarios into ``tests/recordings/``
 when behaviour changes on purpose and prints what changed; ``pickassist regress check``
@@ -30,7 +32,7 @@ from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
 from pickassist.recording.writer import RecordingWriter
 
-__all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "trim_recording", "PREDICTOR_OUTPUTS"]
+__all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "replay_obstacle", "trim_recording", "PREDICTOR_OUTPUTS"]
 
 PREDICTOR_OUTPUTS = ("task_intent", "human_prediction", "robot_plan")
 OUTPUT_KEYS = {"task_intent": "task/intent", "human_prediction": "predict/human", "robot_plan": "plan/robot"}
@@ -41,6 +43,10 @@ KEEP_FRAMES = 12
 """Hand-camera frames kept: the tracker's first 12 (about a second at the ~11 frames/s
 the loaded world renders; the first two came 2.9 s apart in a cell run, while the world
 started up, so the count is fixed, not the time)."""
+OBSTACLE_CAMERA_KEY = "camera/scene/rgbd"
+KEEP_OBSTACLE_FRAMES = (2, 4)
+"""Scene frames kept: those of the first 2 and the last 4 ``env/obstacle`` messages
+(~19 KB each)."""
 
 
 @dataclass
@@ -56,6 +62,15 @@ class ReplayResult:
 
 def _strip(msg: dict) -> dict:
     return {k: v for k, v in msg.items() if k != "schema_version"}
+
+
+def _differs(result: ReplayResult, key: str, recorded: dict, produced: dict, max_mismatches: int) -> bool:
+    """Note a field difference of one output in ``result``; True once there are enough."""
+    if _strip(recorded) != _strip(produced):
+        diff = sorted(k for k in set(recorded) | set(produced)
+                      if recorded.get(k) != produced.get(k) and k != "schema_version")
+        result.mismatches.append(f"{key} seq {recorded['seq']}: fields {diff} differ")
+    return len(result.mismatches) >= max_mismatches
 
 
 def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: int = 5) -> ReplayResult:
@@ -94,11 +109,8 @@ def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: i
     result = ReplayResult({t: len(v) for t, v in recorded.items()}, {t: len(v) for t, v in produced.items()})
     for t in PREDICTOR_OUTPUTS:
         for a, b in zip(recorded[t], produced[t]):
-            if _strip(a) != _strip(b):
-                diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k != "schema_version")
-                result.mismatches.append(f"{OUTPUT_KEYS[t]} seq {a['seq']}: fields {diff} differ")
-                if len(result.mismatches) >= max_mismatches:
-                    return result
+            if _differs(result, OUTPUT_KEYS[t], a, b, max_mismatches):
+                return result
     return result
 
 
@@ -137,12 +149,57 @@ def replay_tracker(recording: str | Path, side: str = "right", max_mismatches: i
         frame = decode_frame(frames[ref["seq"]])
         out = dict(core.message(core.step(frame), frame, ref["key"]), seq=result.produced["hand_observation"])
         result.produced["hand_observation"] += 1
-        if _strip(out) != _strip(msg):
-            diff = sorted(k for k in set(out) | set(msg) if out.get(k) != msg.get(k) and k != "schema_version")
-            result.mismatches.append(f"hands/{side} seq {msg['seq']}: fields {diff} differ")
-            if len(result.mismatches) >= max_mismatches:
-                break
+        if _differs(result, f"hands/{side}", msg, out, max_mismatches):
+            break
     return result
+
+
+def replay_obstacle(recording: str | Path, max_mismatches: int = 5) -> ReplayResult:
+    """Measure each kept scene frame again, with the robot state its ``env/obstacle``
+    message names; compare with that message (the publisher's ``seq`` aside)."""
+    from pickassist.perception.frames import decode_frame
+    from pickassist.perception.obstacle import ObstacleConfig, ObstacleEstimator
+    from pickassist.perception.self_filter import RobotPose, RobotSelfFilter
+
+    frames: dict[int, dict] = {}
+    states: dict[tuple[str, int], dict] = {}
+    recorded: list[dict] = []
+    for m in iter_messages(recording, keys=(OBSTACLE_CAMERA_KEY, "env/obstacle", "robot/state"),
+                           skip_invalid=True):
+        if m.msg_type == "camera_frame":
+            frames[m.message["seq"]] = m.message
+        elif m.msg_type == "obstacle":
+            recorded.append(m.message)
+        elif m.msg_type == "robot_state":
+            states[(m.key, m.message["seq"])] = m.message
+    kept = [msg for msg in sorted(recorded, key=lambda msg: msg["seq"]) if msg["inputs"][0]["seq"] in frames]
+    result = ReplayResult({"obstacle": len(kept)}, {"obstacle": 0})
+    core = ObstacleEstimator(ObstacleConfig())  # the service's: seed 0, the robot filtered out
+    core.self_filter = RobotSelfFilter(margin=core.config.self_filter_margin)
+    for msg in kept:
+        ref, *robot_ref = msg["inputs"]
+        robot = None
+        if robot_ref:
+            key, seq = robot_ref[0]["key"], robot_ref[0]["seq"]
+            if (key, seq) not in states:
+                result.mismatches.append(f"env/obstacle seq {msg['seq']}: {key} seq {seq} is not in the recording")
+                continue
+            robot = RobotPose.from_message(states[(key, seq)], key)
+        frame = decode_frame(frames[ref["seq"]])
+        out = dict(core.message(core.measure(frame, robot), frame, ref["key"]), seq=msg["seq"])
+        result.produced["obstacle"] += 1
+        if _differs(result, "env/obstacle", msg, out, max_mismatches):
+            break
+    return result
+
+
+def _obstacle_frames(src: str | Path, first_last: tuple[int, int]) -> set[int]:
+    """Seqs of the scene frames of the first and last ``env/obstacle`` messages."""
+    obs = sorted((m.message for m in iter_messages(src, keys=("env/obstacle",), skip_invalid=True)
+                  if m.msg_type == "obstacle"), key=lambda o: o["seq"])
+    first, last = first_last
+    chosen = obs[:first] + (obs[-last:] if last else [])
+    return {o["inputs"][0]["seq"] for o in chosen if o["inputs"][0]["key"] == OBSTACLE_CAMERA_KEY}
 
 
 def _tracker_frames(src: str | Path, count: int) -> set[int]:
@@ -153,9 +210,11 @@ def _tracker_frames(src: str | Path, count: int) -> set[int]:
 
 
 def trim_recording(src: str | Path, dst: str | Path, keys=KEEP_KEYS,
-                   frames: int = KEEP_FRAMES) -> dict[str, int]:
+                   frames: int = KEEP_FRAMES,
+                   obstacle_frames: tuple[int, int] = KEEP_OBSTACLE_FRAMES) -> dict[str, int]:
     """Copy a recording without its camera frames, but for the hand camera's of the
-    tracker's first ``frames`` messages, and without any key not in ``keys``."""
+    tracker's first ``frames`` messages and the scene camera's of the first and last
+    ``obstacle_frames`` obstacle messages, and without any key not in ``keys``."""
     from pickassist.bus.keys import key_matches
     from pickassist.recording.reader import metadata
 
@@ -163,12 +222,12 @@ def trim_recording(src: str | Path, dst: str | Path, keys=KEEP_KEYS,
     meta = {k: v for k, v in meta.items() if k not in ("writer", "schema_version", "started_ns", "git_revision")}
     meta["trimmed_from"] = str(src)
     writer = RecordingWriter(dst, metadata=meta)
-    frame_seqs = _tracker_frames(src, frames) if frames > 0 else set()
+    frame_seqs = {TRACKER_CAMERA_KEY: _tracker_frames(src, frames) if frames > 0 else set(),
+                  OBSTACLE_CAMERA_KEY: _obstacle_frames(src, obstacle_frames)}
     try:
         for m in iter_messages(src, decode=False):
             # (a recorded message's sequence is its seq: the frame's own)
-            if (any(key_matches(k, m.key) for k in keys)
-                    or (m.key == TRACKER_CAMERA_KEY and m.sequence in frame_seqs)):
+            if any(key_matches(k, m.key) for k in keys) or m.sequence in frame_seqs.get(m.key, ()):
                 writer.write(m.key, m.payload, m.log_time_ns, m.publish_time_ns, m.sequence)
     finally:
         writer.close()

@@ -2,9 +2,10 @@
 
 The recordings in tests/recordings/ were made by `pickassist regress regenerate` (the
 whole cell, `pickassist scenario`); camera frames are left out but for the hand camera's
-first 12.  Fed the recorded hand and obstacle messages, the predictor's core must
-reproduce every task/intent, predict/human and plan/robot the predictor published, field
-for field; fed those frames, the tracker's core its first 12 hands/right messages.
+first 12 and the scene frames of 6 obstacle measurements.  Fed the recorded hand and
+obstacle messages, the predictor's core must reproduce every task/intent, predict/human
+and plan/robot the predictor published, field for field; fed those frames, the tracker's
+core its first 12 hands/right messages and the obstacle's core those 6 env/obstacle ones.
 """
 
 from pathlib import Path
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from pickassist.cli import main
-from pickassist.regression import KEEP_FRAMES, replay_predictor, replay_tracker
+from pickassist.regression import KEEP_FRAMES, KEEP_OBSTACLE_FRAMES, replay_obstacle, replay_predictor, replay_tracker
 
 RECORDINGS = Path(__file__).parent / "recordings"
 FILES = sorted(RECORDINGS.glob("*.mcap"))
@@ -58,6 +59,33 @@ def test_a_changed_frame_is_caught(tmp_path):
     _rewrite(FILES[0], dst, "camera/hand/rgbd", raise_camera)
     r = replay_tracker(dst)
     assert not r.ok and r.mismatches[0].startswith("hands/right seq 3: fields") and "position" in r.mismatches[0]
+
+
+@pytest.mark.parametrize("recording", FILES, ids=[f.stem for f in FILES])
+def test_obstacle_measures_its_kept_frames_exactly(recording):
+    r = replay_obstacle(recording)
+    assert r.recorded["obstacle"] == sum(KEEP_OBSTACLE_FRAMES), "the recording keeps no scene frames"
+    assert r.ok, (r.recorded, r.produced, r.mismatches)
+
+
+def test_obstacle_replay_uses_the_named_robot_state(tmp_path):
+    """The arm's joints of the robot/state an obstacle message names go into its self
+    filter: with them changed the last (arm beside the box) measurements differ."""
+    from pickassist.recording.reader import iter_messages
+
+    src = RECORDINGS / "OCWC.mcap"
+    obs = sorted((m.message for m in iter_messages(src, keys=("env/obstacle",))), key=lambda o: o["seq"])
+    named = {o["inputs"][1]["seq"] for o in obs[-KEEP_OBSTACLE_FRAMES[1]:] if len(o["inputs"]) > 1}
+    assert named, "the covering's last obstacle messages name no robot state"
+
+    def swing_base(msg):
+        if msg["seq"] in named:
+            msg["joints"]["positions"][0] += 1.0
+
+    dst = tmp_path / "swung.mcap"
+    _rewrite(src, dst, "robot/state", swing_base)
+    r = replay_obstacle(dst, max_mismatches=100)
+    assert not r.ok and any(x.startswith("env/obstacle seq") for x in r.mismatches), r.mismatches
 
 
 def test_regress_check_command(capsys):

@@ -14,10 +14,11 @@ RECORDINGS = Path(__file__).resolve().parents[2] / "tests" / "recordings"
 
 def register(sub) -> None:
     p = sub.add_parser("regress", help="replay regression recordings: check them, or record them anew",
-                       description="check: feed each kept recording's inputs to the predictor's core (and "
-                                   "its first hand-camera frames to the tracker's) and compare with what they "
-                                   "published. regenerate: run the scenarios again, keep their recordings "
-                                   "(camera frames left out but the hand camera's first 12) and say what changed.")
+                       description="check: feed each kept recording's inputs to the predictor's core (its "
+                                   "first hand-camera frames to the tracker's, its kept scene frames to the "
+                                   "obstacle's) and compare with what they published. regenerate: run the "
+                                   "scenarios again, keep their recordings (camera frames left out but the hand "
+                                   "camera's first 12 and 6 scene ones) and say what changed.")
     a = p.add_subparsers(dest="regress_command", metavar="ACTION")
     c = a.add_parser("check", help="replay every kept recording through the predictor's core")
     c.add_argument("--dir", type=Path, default=RECORDINGS)
@@ -45,7 +46,8 @@ def _recordings(folder: Path) -> list[Path]:
 def check(args) -> int:
     import threadpoolctl
 
-    from pickassist.regression import replay_predictor, replay_tracker
+    from pickassist.cstdout import c_stdout_to_stderr
+    from pickassist.regression import replay_obstacle, replay_predictor, replay_tracker
 
     # Replays are exact only on the kernels the recording was made with (pickassist/__init__).
     kernels = sorted({i.get("architecture", "?") for i in threadpoolctl.threadpool_info()
@@ -53,8 +55,10 @@ def check(args) -> int:
     print(f"OpenBLAS kernels: {', '.join(kernels) or 'none loaded'}")
     bad = 0
     for f in _recordings(args.dir):
-        for core, r in (("predictor", replay_predictor(f, args.dir / "model.msgpack")),
-                        ("tracker", replay_tracker(f))):
+        with c_stdout_to_stderr():  # pybullet's warnings as the self filter loads the arm
+            results = (("predictor", replay_predictor(f, args.dir / "model.msgpack")),
+                       ("tracker", replay_tracker(f)), ("obstacle", replay_obstacle(f)))
+        for core, r in results:
             status = "ok" if r.ok else "DIFFERS"
             bad += not r.ok
             print(f"{f.name} {core}: {status} recorded {r.recorded} replayed {r.produced}")
@@ -72,7 +76,8 @@ def _counts(path: Path) -> dict:
 def regenerate(args) -> int:
     from pickassist.cli.cell_cmds import ensure_model
     from pickassist.cli.scenario_cmd import SCENARIO_FILES, run_once
-    from pickassist.regression import replay_predictor, replay_tracker, trim_recording
+    from pickassist.cstdout import c_stdout_to_stderr
+    from pickassist.regression import replay_obstacle, replay_predictor, replay_tracker, trim_recording
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     unknown = [t for t in tasks if t not in SCENARIO_FILES]
@@ -93,8 +98,10 @@ def regenerate(args) -> int:
             new = trim_recording(report["recording"], dst)
             r = replay_predictor(dst, args.dir / "model.msgpack")
             print(f"{task}: {'reproduces' if r.ok else 'DOES NOT reproduce'}; outputs {r.recorded}")
-            rt = replay_tracker(dst)
-            print(f"{task} tracker: {'reproduces' if rt.ok else 'DOES NOT reproduce'}; outputs {rt.recorded}")
+            with c_stdout_to_stderr():
+                perception = (("tracker", replay_tracker(dst)), ("obstacle", replay_obstacle(dst)))
+            for core, rc in perception:
+                print(f"{task} {core}: {'reproduces' if rc.ok else 'DOES NOT reproduce'}; outputs {rc.recorded}")
             for key in sorted(set(old) | set(new)):
                 if old.get(key) != new.get(key):
                     print(f"  {key}: {old.get(key, 0)} -> {new.get(key, 0)} messages")

@@ -2,23 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import sys
-
-
-@contextlib.contextmanager
-def json_only_stdout():
-    """pybullet and open3d print to the C stdout: send it to stderr meanwhile, so the
-    benchmark's stdout holds its JSON only."""
-    real = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(real, 1)
-        os.close(real)
 
 
 def one_cpu() -> dict:
