@@ -738,3 +738,66 @@ def test_covering_with_no_acceptable_plan_lays_the_edge_where_the_hand_rests(arm
     assert any(e["event"] == "meet_hand" and e["subtask"] == "OC" for e in events)
     assert not any(d["code"] == "protective_stop" for d in diags)
     assert np.linalg.norm(core.tcp_position - core.home_pose[0]) < 0.01  # back home after the release
+
+
+def _slow_handover(arm, hand, t_max_s=40.0):
+    """OHTH_screwdriver whose every plan is a 4 s min-jerk to HO_POINT from where HO began
+    (its last 5 mm take ~0.5 s); returns (events, diags, when HO began)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    starts = []
+
+    def plan_fn(t0, p0):
+        starts.append(t0)
+        return _waypoint_plan([p0, HO_POINT], t0, [4.0])
+
+    events, diags, _ = run(core, "OHTH_screwdriver", "HO", plan_fn, hand, t_max_s=t_max_s)
+    return core, events, diags, starts[0]
+
+
+def _ho_done(events):
+    return next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["state"] == "done")
+
+
+def test_handover_ends_at_the_goal_tolerance_once_the_hand_rests(arm):
+    """With the person's hand resting, HO ends as soon as the TCP is within
+    ``goal_tolerance`` of the plan's end, not when the arm has settled there; CO-R releases."""
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
+    core, events, diags, began = _slow_handover(arm, hand)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
+    plan_end = began + 4_000_000_000
+    assert plan_end - _ho_done(events) > 200_000_000, (plan_end - _ho_done(events)) / 1e9
+    assert np.linalg.norm(core.tcp_position - HO_POINT) > 0.05  # CO-R has retreated since
+
+
+def test_a_handover_whose_hand_still_moves_ends_when_the_arm_has_settled(arm):
+    """The same plan with the hand never resting (1.5 cm back and forth): HO ends only at
+    the plan's end, settled."""
+    def hand(t, core):
+        return HO_POINT + [0.0, 0.015 * ((t // 100_000_000) % 2), 0.0]
+
+    _, events, _, began = _slow_handover(arm, hand, t_max_s=15.0)
+    assert _ho_done(events) >= began + 4_000_000_000
+
+
+def test_a_box_that_shrinks_during_a_task_is_not_taken(arm):
+    """Covering run OCWC seed 3: under the cloth the 0.30 m box was measured as a 0.034 m
+    sliver at its far end (confidence 0.79), taken, and the plans checked against it passed
+    4 mm over the real box.  During a task a box inside the one in use with under half its
+    volume is kept out; between tasks it is a measurement like any other; a box that
+    shrank to somewhere else (its centre outside the old box) is taken."""
+    old = {"detected": True, "center": [0.102, 0.0, 0.833], "size": [0.296, 0.14, 0.185], "yaw": 0.0, "seq": 1}
+    sliver = {"detected": True, "center": [0.236, -0.001, 0.833], "size": [0.034, 0.168, 0.185], "yaw": 0.0,
+              "confidence": 0.79, "seq": 2}
+    moved = dict(sliver, center=[0.40, 0.25, 0.833], seq=3)
+    for task, msg, kept in (("OCWC", sliver, True), (None, sliver, False), ("OCWC", moved, False)):
+        core = ExecutorCore(arm=arm)
+        core.on_obstacle(old, T0)
+        if task:
+            core.on_intent({"decided": task}, T0)
+        core.drain()
+        core.on_obstacle(msg, T0 + DT)
+        size = old["size"] if kept else msg["size"]
+        assert np.allclose(core.scene.obstacle.size, size), (task, msg["seq"])
+        codes = [m["code"] for k, m in core.drain() if k == "diagnostic"]
+        assert ("obstacle_shrank" in codes) == kept, codes

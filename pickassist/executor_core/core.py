@@ -100,6 +100,12 @@ class ExecutorConfig:
     """HO: how long without an acceptable plan before a resting hand is met directly."""
     meet_rest: float = 0.01
     """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
+    goal_tolerance: float = 0.005
+    """HO and OC end once the person's hand rests and the TCP is this close (m) to the end
+    of the plan being followed (a goal tolerance, as ROS's FollowJointTrajectory has one):
+    a plan's last stretch is the primitive's slow convergence, slowed further to the joint
+    limits (a covering run: 1.9 cm from its end when the person stopped, 5 mm 0.30 s
+    later, settled 0.69 s later).  The arm goes on to settle on the plan's end."""
     release_distance: float = 0.05
     release_hold_ns: int = 300_000_000
     release_timeout_ns: int = 30_000_000_000
@@ -126,6 +132,12 @@ class ExecutorConfig:
     min_obstacle_confidence: float = 0.5
     """An env/obstacle box below this confidence with the arm inside it is taken for the
     arm measured as an obstacle (see ``ExecutorCore.on_obstacle``)."""
+    obstacle_shrink_ratio: float = 0.5
+    """During a task a box is not taken if it lies inside the one the checks use (its centre
+    does) with less than this fraction of its volume: a box does not shrink while it is
+    being covered or worked beside; the camera's view of it does (a covering run: the
+    cloth over a 0.30 m box measured as 0.034 m and 0.005 m slivers at its far end, taken,
+    and the arm passed 4 mm over the real box's corner)."""
     prepare: str | None = None
     """An object to pick up and hold before any task (``"cloth"``: the robot takes its edge
     of the cloth as soon as grasp/pose shows it, so that robot and person hold the cloth
@@ -284,6 +296,8 @@ class _FollowPlans(_Stage):
             if near and now - self.near_since >= core.cfg.release_hold_ns:
                 core.follower.stop()
                 return core.follower.at_rest
+        if not self.finish_on_hand and not core.paused and core.at_plan_goal(now):
+            return True  # (FO grasps the tool at the hand: it ends on the hand or settled)
         return not core.paused and core.follower.done(now)
 
 
@@ -376,6 +390,8 @@ class ExecutorCore:
         self.arm.set_joints(q0)
         self.watchdog = Watchdog({"plan": self.cfg.plan_timeout_ns, "hand": self.cfg.hand_timeout_ns})
         self.pstop = ProtectiveStop()
+        self._goal_of: JointTrajectory | None = None  # the trajectory whose end _goal is
+        self._goal = np.zeros(3)
         self.gripper_width = self.arm.model.max_opening
         self.gripper_target = self.gripper_width
         self.held_object: str | None = None
@@ -496,24 +512,33 @@ class ExecutorCore:
                        and (self.held_object is not None or now_ns - self._released_ns < 3_000_000_000)
                        and float(box.distance(tcp)[0]) < self.cfg.meet_distance
                        and float(old.distance(tcp)[0]) - float(box.distance(tcp)[0]) > 0.01)
-            if at_tool:
-                self.scene.set_obstacle(old)
-                self.obstacles_rejected += 1
-                self._diag("warning", "obstacle_grew_at_tool",
-                           f"env/obstacle seq {msg.get('seq')} (size {np.round(box.size, 3).tolist()}) grew "
-                           f"towards the tool by the object it holds or just handed over; kept the "
-                           f"previous box ({self.obstacles_rejected} so far)", now_ns)
-                return
-            if d < 0.0 and old is not None and (grown or unsure):
-                self.scene.set_obstacle(old)
-                self.obstacles_rejected += 1
-                if self.obstacles_rejected == 1 or self.obstacles_rejected % 20 == 0:
-                    self._diag("warning", "obstacle_self_overlap",
-                               f"env/obstacle seq {msg.get('seq')} (center "
-                               f"{np.round(box.center, 3).tolist()}, size {np.round(box.size, 3).tolist()}) "
-                               f"confidence {float(msg.get('confidence', 1.0)):.2f}, "
-                               f"contains the robot's {link} ({d * 1000:.0f} mm): measured with the arm; "
-                               f"kept the previous box ({self.obstacles_rejected} so far)", now_ns)
+            shrunk = (old is not None and self.task is not None
+                      and float(old.distance(box.center[None])[0]) == 0.0
+                      and float(np.prod(box.size)) < self.cfg.obstacle_shrink_ratio * float(np.prod(old.size)))
+            seq, size = msg.get("seq"), np.round(box.size, 3).tolist()
+            if shrunk:
+                share = float(np.prod(box.size)) / float(np.prod(old.size))
+                self._keep_obstacle(old, "obstacle_shrank", now_ns,
+                                    f"env/obstacle seq {seq} (size {size}) lies inside the box in use (size "
+                                    f"{np.round(old.size, 3).tolist()}) with {share * 100:.0f} % of its volume "
+                                    f"during {self.task}: part of it hidden; kept the box in use")
+            elif at_tool:
+                self._keep_obstacle(old, "obstacle_grew_at_tool", now_ns,
+                                    f"env/obstacle seq {seq} (size {size}) grew towards the tool by the object "
+                                    f"it holds or just handed over; kept the previous box")
+            elif d < 0.0 and old is not None and (grown or unsure):
+                self._keep_obstacle(old, "obstacle_self_overlap", now_ns,
+                                    f"env/obstacle seq {seq} (center {np.round(box.center, 3).tolist()}, size "
+                                    f"{size}) confidence {float(msg.get('confidence', 1.0)):.2f}, contains the "
+                                    f"robot's {link} ({d * 1000:.0f} mm): measured with the arm; kept the "
+                                    f"previous box", every=20)
+
+    def _keep_obstacle(self, old: Box, code: str, now_ns: int, why: str, every: int = 1) -> None:
+        """Go back to the box in use; report it (the first time and then every ``every``)."""
+        self.scene.set_obstacle(old)
+        self.obstacles_rejected += 1
+        if self.obstacles_rejected == 1 or self.obstacles_rejected % every == 0:
+            self._diag("warning", code, f"{why} ({self.obstacles_rejected} so far)", now_ns)
 
     def _joints_at(self, stamp_ns: int) -> np.ndarray | None:
         """The arm's joints at ``stamp_ns`` from the last 2 s of control steps (None if older)."""
@@ -569,6 +594,18 @@ class ExecutorCore:
         if self.task is not None or not self.follower.at_rest:
             return "following"
         return "idle"
+
+    def at_plan_goal(self, now_ns: int) -> bool:
+        """The person's hand rests and the TCP is within ``goal_tolerance`` of the followed
+        trajectory's last point."""
+        traj = self.follower.traj
+        if traj is None or not self.hand_resting(now_ns):
+            return False
+        if self._goal_of is not traj:
+            self._goal = self.arm.fk(traj.q[-1])[0]
+            self.arm.set_joints(self.follower.q)  # fk moved the model arm: back to the real one
+            self._goal_of = traj
+        return float(np.linalg.norm(self._tcp - self._goal)) < self.cfg.goal_tolerance
 
     def hand_resting(self, now_ns: int) -> bool:
         """The hand has been observed for ``release_hold_ns`` and moved under ``meet_rest``."""
@@ -1138,7 +1175,6 @@ class ExecutorCore:
         prepare = task.startswith(PREPARE_PREFIX)
         obj = task[len(PREPARE_PREFIX):] if prepare else TASK_OBJECT[task]
         up = np.array([0.0, 0.0, 1.0])
-        top = self.cell.table_top_z
 
         def above_grasp(core, h=cfg.approach_height):
             core._latch_grasp(obj)
