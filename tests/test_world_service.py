@@ -49,6 +49,8 @@ def test_world_publishes_frames_and_truth(zenoh_router):
     tester.subscribe("camera_frame", c.cb("scene"), name="scene", latest=False)
     tester.subscribe("sim_truth", c.cb("truth"))
     state_pub = tester.publisher("robot_state")
+    # the simulated world never waits for a slow subscriber (it stands in for reality)
+    assert not world.pub_truth._block and not any(p._block for p in world.pubs.values())
     world.service.start()
     tester.start()
     try:

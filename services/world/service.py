@@ -62,7 +62,11 @@ class WorldService:
             from pickassist.world_core.render_pool import RenderPool
 
             self.pool = RenderPool(self.scenario.obstacle, cams, renderer=renderer)
-        self.pub_truth = svc.publisher("sim_truth")
+        # Ground truth is for evaluation only: under congestion it is dropped, never waited
+        # for.  A blocking publisher here lets a slow recorder hold up the simulated world
+        # itself (a covering run: no frame and no truth for 9.3 s, the whole reach unseen;
+        # the truth publisher was the world's only blocking one).
+        self.pub_truth = svc.publisher("sim_truth", block=False)
         svc.subscribe("robot_state", self._on_state)
         # The runtime's timers restart their period after a late call; the world keeps its
         # own schedule so a slow frame is made up for by the next one (no drift).
