@@ -12,7 +12,8 @@ Per hand sample, while a motion is under way (Qian et al., §4):
 3. task recognition: ``p(task | obs) ∝ p(obs | task, phase) p(task)`` with the
    (E)IProMP marginal likelihood at that phase (:func:`task_probabilities`);
 4. the decided task (the last one whose probability passed ``decide_probability`` on
-   ``decide_samples`` samples in a row, at an estimated phase of ``decide_min_phase`` or more;
+   ``decide_samples`` samples in a row - ``revise_samples`` to replace a decided one - at an
+   estimated phase of ``decide_min_phase`` or more;
    the most likely one until then) is conditioned on the observation and, if an obstacle
    has been measured and the model has an environment regression, on ``e* = (w, h)``
    (EIProMP); otherwise plain IProMP, and the output says so (``model``);
@@ -104,6 +105,12 @@ class PredictorConfig:
     """… on this many hand samples in a row.  One sample is not enough: when the robot's
     gripper came to the resting hand and hid part of the glove, the tracker jumped 5 cm
     and back, and that single jump decided another task at once (cell run, OHTH_screw)."""
+    revise_samples: int = 4
+    """A decided task is replaced only by one that passed ``decide_probability`` on this
+    many samples in a row (hysteresis): the screw and screwdriver posteriors flipped from
+    0.99 to 0.001 and back on consecutive samples (cell run OHTH_screw seed 1: two samples
+    of the screwdriver mid-reach were a wrong decision; the executor, already picking up
+    the screw box, ignored it)."""
     decide_min_phase: float = 0.05
     """… and once the task's estimated phase has reached this: a 3 cm tracker drift of the
     resting hand (the robot's gripper hiding part of the glove) started a "motion" that
@@ -346,7 +353,8 @@ class PredictorCore:
             self._leading = (best, self._leading[1] + 1 if self._leading[0] == best else 1)
         else:
             self._leading = (None, 0)
-        if self._leading[0] is not None and self._leading[1] >= self.config.decide_samples:
+        need = self.config.decide_samples if self._decided in (None, best) else self.config.revise_samples
+        if self._leading[0] is not None and self._leading[1] >= need:
             self._decided = best
         task = self._decided or best
         if task not in estimates:  # the decided task no longer fits: fall back to the best

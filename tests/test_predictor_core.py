@@ -276,3 +276,31 @@ def test_recorded_late_wrong_decisions_are_gone(recording):
     assert first == next(i["stamp_ns"] for i in recorded if i["decided"] == task)
     opened = replay(PredictorConfig(start_tolerance=10.0))
     assert {i["decided"] for i in opened} - {None, task} == recorded_wrong
+
+
+def test_a_decision_is_revised_only_on_revise_samples_in_a_row(setup, monkeypatch):
+    """Cell run OHTH_screw seed 1: the posterior flipped to the screwdriver for two samples
+    mid-reach and back.  Decided on ``decide_samples`` (2) samples, a task is replaced only
+    after ``revise_samples`` (4) in a row of another one.  The likelihoods are scripted
+    here; the motion is a real held-out reach."""
+    import pickassist.predictor_core as pc
+
+    models, held = setup
+    msgs, start, end = stream(held["handover_screw"], rest_s=0.3)
+    # per sample while moving: which task gets 0.99 (screw decided, a 2-sample flip that
+    # must not revise it, then 4 samples of the screwdriver that must)
+    script = ["OHTH_screw"] * 4 + ["OHTH_screwdriver"] * 2 + ["OHTH_screw"] * 3 + ["OHTH_screwdriver"] * 4
+    calls = []
+
+    def scripted(loglik, priors=None):
+        best = script[min(len(calls), len(script) - 1)]
+        calls.append(best)
+        rest = (1.0 - 0.99) / (len(loglik) - 1)
+        return {k: 0.99 if k == best else rest for k in loglik}
+
+    monkeypatch.setattr(pc, "task_probabilities", scripted)
+    outs = run(PredictorCore(models), msgs)
+    decided = [o["decided"] for out in outs for t, o in out if t == "task_intent"][:len(script)]
+    assert len(decided) == len(script)
+    assert decided[:9] == [None] + ["OHTH_screw"] * 8  # the 2-sample flip did not revise it
+    assert decided[9:12] == ["OHTH_screw"] * 3 and decided[12] == "OHTH_screwdriver"
