@@ -31,6 +31,17 @@ def register(sub) -> None:
                    help="scenarios to record (default: the kept ones, OHTH_screwdriver,OCWC)")
     r.add_argument("--model", default="out/model.msgpack")
     r.set_defaults(func=regenerate)
+    e = a.add_parser("executor", help="feed a recording's inputs to a fresh executor core and report what it does",
+                     description="The recorded task/intent, plan/robot, grasp/pose, env/obstacle and hands "
+                                 "messages, each at its log time, into the executor's core on simulated "
+                                 "control ticks: its subtasks, its diagnostics and the TCP's least distance "
+                                 "to the true box. Not an exact replay (the executor runs on the clock): "
+                                 "what today's executor would do with that run's inputs.")
+    e.add_argument("recording", type=Path)
+    e.add_argument("--acceleration-scale", type=float, default=2.0,
+                   help="the executor service's --acceleration-scale (default 2, the cell's)")
+    e.add_argument("--all-diagnostics", action="store_true", help="also plan_slowed and control_late")
+    e.set_defaults(func=executor)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -65,6 +76,37 @@ def check(args) -> int:
             for line in r.mismatches:
                 print(f"  {line}")
     return 1 if bad else 0
+
+
+def executor(args) -> int:
+    from pickassist.cstdout import c_stdout_to_stderr
+    from pickassist.recording.reader import scan
+
+    if not args.recording.is_file():
+        raise UserError(f"{args.recording}: no such recording")
+    if not 0.1 <= args.acceleration_scale <= 10.0:
+        raise UserError(f"--acceleration-scale {args.acceleration_scale} outside 0.1..10")
+    res = scan(args.recording)
+    if not res.messages:
+        raise UserError(f"{args.recording}: no messages to replay ({res.problem or 'empty recording'})")
+    with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
+        from pickassist.executor_replay import replay_executor
+
+        r = replay_executor(args.recording, acceleration_scale=args.acceleration_scale)
+    t0 = min([s["stamp_ns"] for s in r.statuses + r.diagnostics], default=0)
+    quiet = set() if args.all_diagnostics else {"plan_slowed", "control_late"}
+    events = sorted([(s["stamp_ns"], f"{s['task']} {s['subtask']} {s['state']} {s.get('event', '')}".rstrip())
+                     for s in r.statuses]
+                    + [(d["stamp_ns"], f"diag {d['code']}: {d['message']}") for d in r.diagnostics
+                       if d["code"] not in quiet], key=lambda e: e[0])
+    for stamp, line in events:
+        print(f"{(stamp - t0) * 1e-9:8.2f} s  {line}")
+    done = r.done()
+    print(f"subtasks done: {', '.join(done) or 'none'}")
+    if r.min_box_distance is not None:
+        print(f"least TCP distance to the true box: {r.min_box_distance * 1000:.1f} mm "
+              f"at {(r.min_box_distance_at_ns - t0) * 1e-9:.2f} s")
+    return 0
 
 
 def _counts(path: Path) -> dict:
