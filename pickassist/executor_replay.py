@@ -15,12 +15,12 @@ before, 41 mm after.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pickassist.executor_core.core import ExecutorConfig, ExecutorCore
+from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, ExecutorCore, cell_config
 from pickassist.geometry import Box
 from pickassist.recording.reader import iter_messages
 
@@ -52,7 +52,7 @@ def _prepare_of(recording: str | Path) -> str | None:
     return None
 
 
-def replay_executor(recording: str | Path, acceleration_scale: float = 2.0, tick_ms: float = 10.0,
+def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_ACCELERATION_SCALE, tick_ms: float = 10.0,
                     tail_s: float = 5.0, config: ExecutorConfig | None = None) -> ExecutorReplay:
     """Run a fresh executor core (the cell's configuration) on a recording's inputs.
 
@@ -61,10 +61,7 @@ def replay_executor(recording: str | Path, acceleration_scale: float = 2.0, tick
     The core keeps stepping ``tail_s`` after the last input.
     """
     if config is None:
-        base = ExecutorConfig()
-        config = replace(base, safety=replace(base.safety, acceleration_margin=acceleration_scale),
-                         follower=replace(base.follower, acceleration_fraction=acceleration_scale),
-                         prepare=_prepare_of(recording))
+        config = cell_config(acceleration_scale, _prepare_of(recording))
     core = ExecutorCore(config=config)
     handlers = {"task_intent": core.on_intent, "robot_plan": core.on_plan, "grasp_set": core.on_grasp,
                 "obstacle": core.on_obstacle, "hand_observation": core.on_hand}

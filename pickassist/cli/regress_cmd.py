@@ -38,7 +38,7 @@ def register(sub) -> None:
                                  "to the true box. Not an exact replay (the executor runs on the clock): "
                                  "what today's executor would do with that run's inputs.")
     e.add_argument("recording", type=Path)
-    e.add_argument("--acceleration-scale", type=float, default=2.0,
+    e.add_argument("--acceleration-scale", type=float, default=2.0,  # the service's default
                    help="the executor service's --acceleration-scale (default 2, the cell's)")
     e.add_argument("--all-diagnostics", action="store_true", help="also plan_slowed and control_late")
     e.set_defaults(func=executor)

@@ -45,7 +45,7 @@ protective stop (mode ``stopped``) that only :meth:`ExecutorCore.reset` clears.
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -360,6 +360,26 @@ class _WaitHand(_Stage):
         if self.near_since is None:
             self.near_since = now
         return now - self.near_since >= core.cfg.release_hold_ns
+
+
+DEFAULT_ACCELERATION_SCALE = 2.0
+"""The URDF's joint acceleration limit is 2.5 rad/s^2, but human-speed paths need 3-5.5.
+A UR5e has no joint acceleration limit of its own, only torque limits; Universal Robots'
+ROS 2 driver gives MoveIt 5.0 rad/s^2 on every joint, "chosen conservatively to work in
+most use cases" (UniversalRobots/Universal_Robots_ROS2_Driver,
+ur_moveit_config/config/joint_limits.yaml), far below the 40 rad/s^2 the controller
+accepts for ``movej`` (ur_rtde's UR_JOINT_ACCELERATION_MAX).  The default scale 2.0
+uses that 5.0 rad/s^2."""
+
+
+def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
+                prepare: str | None = None) -> ExecutorConfig:
+    """The executor service's configuration: the URDF's acceleration limits times
+    ``acceleration_scale`` for the plan checks and the follower alike."""
+    base = ExecutorConfig()
+    return replace(base, safety=replace(base.safety, acceleration_margin=acceleration_scale),
+                   follower=replace(base.follower, acceleration_fraction=acceleration_scale),
+                   prepare=prepare)
 
 
 # ------------------------------------------------------------------------------ core

@@ -7,7 +7,7 @@ Subscribes ``task/intent``, ``plan/robot``, ``grasp/pose``, ``env/obstacle`` and
 protective stops to ``diag/executor``.
 
 Joint accelerations are limited to 5 rad/s^2 by default (``--acceleration-scale``, see
-:data:`DEFAULT_ACCELERATION_SCALE`); joint speeds to the URDF's 3.14 rad/s.
+:data:`pickassist.executor_core.core.DEFAULT_ACCELERATION_SCALE`); joint speeds to the URDF's 3.14 rad/s.
 
 The protective stop never clears itself: an operator resets it by sending SIGUSR1 to the
 process (``kill -USR1 <pid>``), which is accepted only with the arm at rest.
@@ -23,19 +23,11 @@ import time
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
-from pickassist.executor_core.core import ExecutorConfig, ExecutorCore
+from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, ExecutorCore, cell_config
 from pickassist.executor_core.tasks import OBJECTS
 
 __all__ = ["DEFAULT_ACCELERATION_SCALE", "ExecutorService", "main"]
 
-DEFAULT_ACCELERATION_SCALE = 2.0
-"""The URDF's joint acceleration limit is 2.5 rad/s^2, but human-speed paths need 3-5.5.
-A UR5e has no joint acceleration limit of its own, only torque limits; Universal Robots'
-ROS 2 driver gives MoveIt 5.0 rad/s^2 on every joint, "chosen conservatively to work in
-most use cases" (UniversalRobots/Universal_Robots_ROS2_Driver,
-ur_moveit_config/config/joint_limits.yaml), far below the 40 rad/s^2 the controller
-accepts for ``movej`` (ur_rtde's UR_JOINT_ACCELERATION_MAX).  The default scale 2.0
-uses that 5.0 rad/s^2."""
 
 
 class ExecutorService:
@@ -125,14 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     def build():
         if not 0.1 <= args.acceleration_scale <= 10.0:
             raise UserError(f"--acceleration-scale {args.acceleration_scale} outside 0.1..10")
-        from dataclasses import replace
-
-        base = ExecutorConfig()
-        core_cfg = replace(base, safety=replace(base.safety, acceleration_margin=args.acceleration_scale),
-                           follower=replace(base.follower, acceleration_fraction=args.acceleration_scale),
-                           prepare=args.prepare)
         return ExecutorService(args.config, args.namespace, args.connect, rate_hz=args.rate_hz,
-                               core_config=core_cfg)
+                               core_config=cell_config(args.acceleration_scale, args.prepare))
 
     return start("executor", build, {"rate_hz": args.rate_hz, "prepare": args.prepare,
                                      "acceleration_scale": args.acceleration_scale})
