@@ -52,8 +52,9 @@ def _prepare_of(recording: str | Path) -> str | None:
     return None
 
 
-def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_ACCELERATION_SCALE, tick_ms: float = 10.0,
-                    tail_s: float = 5.0, config: ExecutorConfig | None = None) -> ExecutorReplay:
+def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
+                    tick_ms: float = 10.0, tail_s: float = 5.0,
+                    config: ExecutorConfig | None = None) -> ExecutorReplay:
     """Run a fresh executor core (the cell's configuration) on a recording's inputs.
 
     ``acceleration_scale`` is the executor service's ``--acceleration-scale`` (the cell's

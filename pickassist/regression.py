@@ -32,7 +32,8 @@ from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
 from pickassist.recording.writer import RecordingWriter
 
-__all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "replay_obstacle", "trim_recording", "PREDICTOR_OUTPUTS"]
+__all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "replay_obstacle", "trim_recording",
+           "PREDICTOR_OUTPUTS"]
 
 PREDICTOR_OUTPUTS = ("task_intent", "human_prediction", "robot_plan")
 OUTPUT_KEYS = {"task_intent": "task/intent", "human_prediction": "predict/human", "robot_plan": "plan/robot"}
@@ -159,7 +160,7 @@ def replay_obstacle(recording: str | Path, max_mismatches: int = 5) -> ReplayRes
     message names; compare with that message (the publisher's ``seq`` aside)."""
     from pickassist.perception.frames import decode_frame
     from pickassist.perception.obstacle import ObstacleConfig, ObstacleEstimator
-    from pickassist.perception.self_filter import RobotPose, RobotSelfFilter
+    from pickassist.perception.self_filter import RobotPose
 
     frames: dict[int, dict] = {}
     states: dict[tuple[str, int], dict] = {}
@@ -174,8 +175,7 @@ def replay_obstacle(recording: str | Path, max_mismatches: int = 5) -> ReplayRes
             states[(m.key, m.message["seq"])] = m.message
     kept = [msg for msg in sorted(recorded, key=lambda msg: msg["seq"]) if msg["inputs"][0]["seq"] in frames]
     result = ReplayResult({"obstacle": len(kept)}, {"obstacle": 0})
-    core = ObstacleEstimator(ObstacleConfig())  # the service's: seed 0, the robot filtered out
-    core.self_filter = RobotSelfFilter(margin=core.config.self_filter_margin)
+    core = ObstacleEstimator(ObstacleConfig())  # the service's: seed 0 (the self filter comes with a robot)
     for msg in kept:
         ref, *robot_ref = msg["inputs"]
         robot = None

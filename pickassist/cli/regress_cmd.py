@@ -38,8 +38,9 @@ def register(sub) -> None:
                                  "to the true box. Not an exact replay (the executor runs on the clock): "
                                  "what today's executor would do with that run's inputs.")
     e.add_argument("recording", type=Path)
-    e.add_argument("--acceleration-scale", type=float, default=2.0,  # the service's default
-                   help="the executor service's --acceleration-scale (default 2, the cell's)")
+    # (default: the service's own; not imported here, the executor core loads pybullet)
+    e.add_argument("--acceleration-scale", type=float, default=None,
+                   help="the executor service's --acceleration-scale (default: the cell's)")
     e.add_argument("--all-diagnostics", action="store_true", help="also plan_slowed and control_late")
     e.set_defaults(func=executor)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -84,15 +85,15 @@ def executor(args) -> int:
 
     if not args.recording.is_file():
         raise UserError(f"{args.recording}: no such recording")
-    if not 0.1 <= args.acceleration_scale <= 10.0:
-        raise UserError(f"--acceleration-scale {args.acceleration_scale} outside 0.1..10")
     res = scan(args.recording)
     if not res.messages:
         raise UserError(f"{args.recording}: no messages to replay ({res.problem or 'empty recording'})")
     with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
+        from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE
         from pickassist.executor_replay import replay_executor
 
-        r = replay_executor(args.recording, acceleration_scale=args.acceleration_scale)
+        scale = DEFAULT_ACCELERATION_SCALE if args.acceleration_scale is None else args.acceleration_scale
+        r = replay_executor(args.recording, acceleration_scale=scale)
     t0 = min([s["stamp_ns"] for s in r.statuses + r.diagnostics], default=0)
     quiet = set() if args.all_diagnostics else {"plan_slowed", "control_late"}
     events = sorted([(s["stamp_ns"], f"{s['task']} {s['subtask']} {s['state']} {s.get('event', '')}".rstrip())

@@ -54,6 +54,7 @@ from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan, plan_arrays
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
+from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
 from pickassist.robot.model import ARM_JOINT_NAMES
@@ -375,7 +376,10 @@ uses that 5.0 rad/s^2."""
 def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
                 prepare: str | None = None) -> ExecutorConfig:
     """The executor service's configuration: the URDF's acceleration limits times
-    ``acceleration_scale`` for the plan checks and the follower alike."""
+    ``acceleration_scale`` (0.1 to 10, else UserError) for the plan checks and the
+    follower alike."""
+    if not 0.1 <= acceleration_scale <= 10.0:
+        raise UserError(f"--acceleration-scale {acceleration_scale} outside 0.1..10")
     base = ExecutorConfig()
     return replace(base, safety=replace(base.safety, acceleration_margin=acceleration_scale),
                    follower=replace(base.follower, acceleration_fraction=acceleration_scale),

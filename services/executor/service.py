@@ -115,8 +115,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     def build():
-        if not 0.1 <= args.acceleration_scale <= 10.0:
-            raise UserError(f"--acceleration-scale {args.acceleration_scale} outside 0.1..10")
         return ExecutorService(args.config, args.namespace, args.connect, rate_hz=args.rate_hz,
                                core_config=cell_config(args.acceleration_scale, args.prepare))
 
