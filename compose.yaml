@@ -5,6 +5,9 @@
 # host's 127.0.0.1 only. Multicast scouting is off in every configuration.
 # CPU shares mirror the launcher's niceness (pickassist/cell.py CELL_NICENESS; CFS weight
 # 1024 / 1.25^nice): the hand -> plan path (tracker, predictor, executor) goes first.
+# The predictor also runs its threads at SCHED_FIFO (pickassist/cell.py CELL_REALTIME,
+# pickassist/realtime.py), hence SYS_NICE; where the engine gives containers no real-time
+# budget (cgroup v1 without --cpu-rt-runtime) a service says so once and runs fair-scheduled.
 # `version` is obsolete for Compose v2 (it ignores it) but lets Debian's docker-compose 1.29 check the file.
 version: "3.8"
 
@@ -57,6 +60,10 @@ services:
     build: .
     image: pickassist:latest
     command: ["python", "-m", "services.predictor", "--model", "out/model.msgpack"]
+    environment:
+      PICKASSIST_REALTIME_PRIORITY: "20"
+    cap_add:
+      - SYS_NICE
     depends_on:
       - zenoh
     restart: unless-stopped

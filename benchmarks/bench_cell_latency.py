@@ -6,15 +6,15 @@ grasp, predictor, executor, recorder).
 
 Each run brings the whole cell up as ``pickassist scenario`` does (the launcher, its
 embedded router, one child process per service, a held-out person played by the world)
-and stops it shortly after the person's motion ends.  A probe in this process subscribes
-to ``hands/*`` and ``plan/robot`` on the launcher's router session and stamps each sample
-on arrival; the router runs in this process too, so the probe sees a sample when the
-router routes it.  A plan's latency is its arrival time minus the arrival time of the
-hand sample its ``inputs[0]`` names (key and seq): the predictor's whole path, router →
-predictor (wake-up, decode, core, encode) → router.  Both stamps come from one clock and
-one process that nothing else slows down (the recorder's receive times, the previous
-figure, are also given; under ``--niceness on`` the recorder runs at a lower priority, so
-they carry its own scheduling delay as well).
+and stops it shortly after the person's motion ends.  A probe process (:func:`probe_main`,
+at SCHED_FIFO 30 where permitted, whatever the setting under test) subscribes to
+``hands/*`` and ``plan/robot`` through the launcher's router and stamps each sample on
+arrival.  A plan's latency is its arrival time minus the arrival time of the hand
+sample its ``inputs[0]`` names (key and seq): the predictor's whole path, router →
+predictor (wake-up, decode, core, encode) → router; the router → probe hop is in both
+stamps and cancels.  The recorder's receive times, the previous figure, are also given;
+the recorder runs at a lower priority, so they carry its own scheduling delay as well
+(under real-time scheduling it is often served after both samples have arrived).
 
 Breakdown per plan: ``compute`` is the predictor core's time for that hand sample,
 measured afterwards in this process by feeding the run's recorded hand and obstacle
@@ -24,11 +24,18 @@ minimum over ``--replays`` replays (the work itself, without contention); ``code
 decode of the hand sample plus the encode of the three outputs; ``bus_sched`` =
 latency - compute - codec: routing, the predictor's wake-up and waiting for a core.
 
-``--niceness both`` (the default) alternates runs with every service at one priority
-(``off``, the "before") and with :data:`pickassist.cell.CELL_NICENESS` (``on``), in
-ABBA order, so both see the same machine load.  Prints one JSON object.
+``hand_interval`` is the time between consecutive ``hands/right`` samples at the router:
+a setting that starves the world's cameras shows there (fewer, later hand samples).
 
-    python benchmarks/bench_cell_latency.py [--tasks all|OCWC,...] [--runs 1] [--niceness both]
+``--niceness`` and ``--realtime`` (``off``, ``on`` or ``both``) choose the settings
+compared: every service at one priority or at :data:`pickassist.cell.CELL_NICENESS`, and
+the hand path fair-scheduled or at :data:`pickassist.cell.CELL_REALTIME`'s SCHED_FIFO
+priorities (:mod:`pickassist.realtime`).  The default runs the niceness table with
+real-time scheduling off (the "before") and on, alternated in ABBA order so both see
+the same machine load.  Prints one JSON object, a summary per setting
+(``nice_on_rt_off``, ...).
+
+    python benchmarks/bench_cell_latency.py [--tasks all|OCWC,...] [--runs 1] [--realtime both]
     python benchmarks/bench_cell_latency.py --recording RUN.mcap   # recorder times only
 """
 
@@ -135,44 +142,119 @@ def compute_times(recording: str, model: str, replays: int = 3) -> dict[tuple[st
     return {k: {"compute_ms": v, "codec_ms": codec[k]} for k, v in best.items()}
 
 
-class Probe:
-    """Stamps ``hands/*``, ``plan/robot`` and ``sim/truth`` samples as the router routes
-    them (callbacks on the router session's threads: stamp and keep the bytes, nothing else)."""
+PROBE_PRIORITY = 30
+"""SCHED_FIFO priority of the probe process (above every service's): the stopwatch must not
+wait for a core, whatever the setting under test."""
 
-    def __init__(self, session):
+
+def probe_main(port: int, out_path: str) -> int:
+    """The probe process: stamps ``hands/*``, ``plan/robot`` and ``sim/truth`` samples on
+    arrival (``time.monotonic_ns``) and writes them to ``out_path`` (msgpack) on SIGTERM.
+
+    A process of its own with one session to the router: both samples of a pair reach it
+    over the same link, so the link's one receive thread stamps them in the order the
+    router sent them, and no other Python thread holds the interpreter lock when they
+    come (an in-process probe on the launcher's router session competed for it with the
+    launcher's threads and, at real-time priority, stamped some plans before their hand
+    samples).  Prints ``ready``, then ``person_end <monotonic ns>`` once the person's
+    motion has ended (sim/truth phase 1).
+    """
+    import signal
+
+    import msgpack
+
+    from pickassist.bus.codec import decode
+    from pickassist.bus.session import client_config, open_session
+    from pickassist.realtime import RealtimeNotPermitted, raise_threads
+
+    session = open_session(client_config(port, name="client"), wait_s=10.0)
+    if session is None:
+        print("error: no router", flush=True)
+        return 1
+    samples: list = []
+    ended = threading.Event()
+
+    def on_sample(sample):
+        samples.append((time.monotonic_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def on_truth(sample):
+        if ended.is_set():
+            return
+        try:
+            m = decode("sim_truth", sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - a bad truth message only delays the stop
+            return
+        if m.get("phase") is not None and m["phase"] >= 1.0:
+            ended.set()
+            print(f"person_end {time.monotonic_ns()}", flush=True)
+
+    subs = [session.declare_subscriber("hands/*", on_sample),
+            session.declare_subscriber("plan/robot", on_sample),
+            session.declare_subscriber("sim/truth", on_truth)]
+    try:
+        raise_threads(PROBE_PRIORITY)
+        print(f"scheduling SCHED_FIFO {PROBE_PRIORITY}", flush=True)
+    except RealtimeNotPermitted as exc:
+        print(f"scheduling normal ({exc.strerror})", flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print("ready", flush=True)
+    while not stop.wait(0.5):
+        pass
+    for sub in subs:
+        sub.undeclare()
+    session.close()
+    with open(out_path, "wb") as f:
+        f.write(msgpack.packb(list(samples), use_bin_type=True))
+    return 0
+
+
+class Probe:
+    """The probe process (:func:`probe_main`) started against the launcher's router."""
+
+    def __init__(self, port: int, out_path: Path):
+        import subprocess
+
+        self.out_path = out_path
         self.samples: list[tuple[int, str, bytes]] = []
         self.person_end_mono: float | None = None
-        self._lock = threading.Lock()
+        self.scheduling = None
+        self._ready = threading.Event()
+        self.proc = subprocess.Popen([sys.executable, __file__, "--probe", str(port), str(out_path)],
+                                     stdout=subprocess.PIPE, text=True, bufsize=1)
+        threading.Thread(target=self._read, daemon=True, name="probe-out").start()
+        if not self._ready.wait(30.0):
+            self.close()
+            raise RuntimeError("the probe process did not come up in 30 s")
 
-        def on_sample(sample):
-            t = time.monotonic_ns()
-            item = (t, str(sample.key_expr), sample.payload.to_bytes())
-            with self._lock:
-                self.samples.append(item)
-
-        def on_truth(sample):
-            from pickassist.bus.codec import decode
-
-            if self.person_end_mono is None:
-                try:
-                    m = decode("sim_truth", sample.payload.to_bytes())
-                except Exception:  # noqa: BLE001 - a bad truth message only delays the stop
-                    return
-                if m.get("phase") is not None and m["phase"] >= 1.0:
-                    self.person_end_mono = time.monotonic()
-
-        self.subs = [session.declare_subscriber("hands/*", on_sample),
-                     session.declare_subscriber("plan/robot", on_sample),
-                     session.declare_subscriber("sim/truth", on_truth)]
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            word, _, rest = line.strip().partition(" ")
+            if word == "ready":
+                self._ready.set()
+            elif word == "scheduling":
+                self.scheduling = rest
+            elif word == "person_end":
+                self.person_end_mono = int(rest) * 1e-9  # time.monotonic() is the same clock
 
     def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
+        """Stop the probe (by its PID) and load what it stamped."""
+        import msgpack
+
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except Exception:  # noqa: BLE001 - a stuck probe is killed; its samples are lost
+            self.proc.kill()
+            self.proc.wait()
+        if self.out_path.exists():
+            self.samples = [(int(t), k, bytes(p)) for t, k, p in
+                            msgpack.unpackb(self.out_path.read_bytes(), raw=False)]
 
     def latencies(self) -> dict[tuple[str, int], float]:
         """(hand key, hand seq) → plan arrival minus that hand sample's arrival (ms)."""
-        with self._lock:
-            return match_latencies(list(self.samples))
+        return match_latencies(list(self.samples))
 
 
 def match_latencies(samples: list[tuple[int, str, bytes]]) -> dict[tuple[str, int], float]:
@@ -226,15 +308,19 @@ def cpu_seconds(pids: list[int]) -> dict[int, float]:
     return out
 
 
+def setting_label(niceness: bool, realtime: bool) -> str:
+    return f"nice_{'on' if niceness else 'off'}_rt_{'on' if realtime else 'off'}"
+
+
 def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, tail_s: float,
-             replays: int, table: dict | None = None) -> dict:
+             replays: int, table: dict | None = None, realtime: bool = False) -> dict:
     """One whole-cell run of ``task``'s scenario; its latencies and their breakdown."""
     from pickassist.cell import CELL_SERVICES, CellOptions
     from pickassist.cli.scenario_cmd import _scenario_doc
     from pickassist.launcher import Launcher
     from pickassist.regression import replay_predictor
 
-    run_dir = out_dir / f"{task}-s{seed}-nice-{'on' if niceness else 'off'}"
+    run_dir = out_dir / f"{task}-s{seed}-{setting_label(niceness, realtime)}"
     run_dir.mkdir(parents=True, exist_ok=True)
     scenario = run_dir / "scenario.json"
     scenario.write_text(json.dumps(_scenario_doc(task, seed, None, None), indent=2) + "\n")
@@ -245,12 +331,13 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
     t0 = time.monotonic()
     with open(run_dir / "cell.log", "w") as log:
         launcher = Launcher(list(CELL_SERVICES), opts, port=0, out=log,
-                            niceness=table if niceness else {}).start()
+                            niceness=table if niceness else {}, realtime=None if realtime else {}).start()
         cpu = {}
         # Subscribed before the services come up: on a loaded machine the world's person
         # may start (12 s after its first frame) before the slowest service is alive.
-        probe = Probe(launcher.router)
+        probe = None
         try:
+            probe = Probe(launcher.port, run_dir / "probe.msgpack")
             ok, alive_s, seen = launcher.wait_alive(timeout_s=30.0)
             while time.monotonic() - t0 < 120.0:
                 launcher.poll()
@@ -261,7 +348,8 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
             by_pid = cpu_seconds([c.proc.pid for c in live])
             cpu = {c.name: by_pid[c.proc.pid] for c in live}
         finally:
-            probe.close()
+            if probe is not None:
+                probe.close()
             launcher.stop()
     wall_s = time.monotonic() - t0
     load_after = os.getloadavg()
@@ -275,12 +363,17 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
                         "compute_ms": None if c is None else c["compute_ms"],
                         "codec_ms": None if c is None else c["codec_ms"]})
     n_plans = sum(1 for _ in iter_messages(str(recording), keys=["plan/robot"], decode=False))
+    # The camera → hands/right rate the cell kept up (a starved world renders fewer frames).
+    hand_arrivals = [t for t, key, _ in probe.samples if key.startswith("hands/")]
     return {"task": task, "seed": seed, "niceness": "on" if niceness else "off",
+            "realtime": "on" if realtime else "off", "setting": setting_label(niceness, realtime),
             "plans_recorded": n_plans, "plans_paired": len(lat),
             "services_alive_s": alive_s if ok else None, "person_ended": probe.person_end_mono is not None,
+            "probe_scheduling": probe.scheduling,
             "wall_s": wall_s, "load_avg_before": list(load_before), "load_avg_after": list(load_after),
             "cpu_s": cpu, "replay_exact": replay_predictor(recording, model).ok,
-            "recording": str(recording), "samples": samples}
+            "recording": str(recording), "samples": samples,
+            "hand_gaps_ms": (np.diff(hand_arrivals) * 1e-6).tolist()}
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -292,6 +385,8 @@ def summarise(runs: list[dict]) -> dict:
            "compute": stats([x["compute_ms"] for x in full]),
            "codec": stats([x["codec_ms"] for x in full]),
            "bus_sched": stats([x["latency_ms"] - x["compute_ms"] - x["codec_ms"] for x in full]),
+           "plans_paired": sum(r["plans_paired"] for r in runs),
+           "hand_interval": stats([g for r in runs for g in r["hand_gaps_ms"]]),
            "load_avg_1min": [r["load_avg_before"][0] for r in runs],
            "replay_exact": all(r["replay_exact"] for r in runs)}
     lat = out["latency"]
@@ -308,13 +403,19 @@ def summarise(runs: list[dict]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     from pickassist.cli.scenario_cmd import SCENARIO_FILES
 
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--probe"]:
+        return probe_main(int(argv[1]), argv[2])
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recording", default=None,
                     help="only measure an existing recording (recorder receive times)")
     ap.add_argument("--tasks", default="all", help=f"comma-separated, of {', '.join(SCENARIO_FILES)}, or all")
-    ap.add_argument("--runs", type=int, default=1, help="seeds per task and niceness setting")
+    ap.add_argument("--runs", type=int, default=1, help="seeds per task and setting")
     ap.add_argument("--seed", type=int, default=0, help="first seed (held-out person 1000 + seed)")
-    ap.add_argument("--niceness", choices=["off", "on", "both"], default="both")
+    ap.add_argument("--niceness", choices=["off", "on", "both"], default="on")
+    ap.add_argument("--realtime", choices=["off", "on", "both"], default="both",
+                    help="the hand path at pickassist.cell.CELL_REALTIME's SCHED_FIFO priorities")
     ap.add_argument("--table", type=json.loads, default=None,
                     help='niceness table of the "on" runs as JSON (default pickassist.cell.CELL_NICENESS), '
                          'e.g. \'{"grasp": 10, "predictor": -5}\'')
@@ -340,25 +441,31 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown task(s) {bad}" if bad else "--runs must be at least 1")
     model = str(Path(ensure_model(args.model)).resolve())
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="bench-cell-"))
-    settings = {"off": [False], "on": [True], "both": [False, True]}[args.niceness]
+    choice = {"off": [False], "on": [True], "both": [False, True]}
+    settings = [(n, r) for n in choice[args.niceness] for r in choice[args.realtime]]
+    if len(settings) > 2:
+        ap.error("compare one thing at a time: --niceness both or --realtime both, not both")
     plan = []
     for k, (task, seed) in enumerate((t, args.seed + i) for i in range(args.runs) for t in tasks):
         # ABBA: alternate which setting goes first so a load trend hits both alike.
-        for nice in (settings if k % 2 == 0 else settings[::-1]):
-            plan.append((task, seed, nice))
+        for nice, realtime in (settings if k % 2 == 0 else settings[::-1]):
+            plan.append((task, seed, nice, realtime))
     runs = []
-    for task, seed, nice in plan:
-        print(f"run {len(runs) + 1}/{len(plan)}: {task} seed {seed} niceness {'on' if nice else 'off'} "
+    for task, seed, nice, realtime in plan:
+        print(f"run {len(runs) + 1}/{len(plan)}: {task} seed {seed} {setting_label(nice, realtime)} "
               f"(load {os.getloadavg()[0]:.2f})", file=sys.stderr, flush=True)
-        runs.append(run_cell(task, seed, nice, out_dir, model, args.tail, args.replays, args.table))
-    from pickassist.cell import CELL_NICENESS
+        runs.append(run_cell(task, seed, nice, out_dir, model, args.tail, args.replays, args.table, realtime))
+    from pickassist.cell import CELL_NICENESS, CELL_REALTIME
+    from pickassist.realtime import fifo_permitted
 
     result["niceness_table_on"] = args.table if args.table is not None else dict(CELL_NICENESS)
+    result["realtime_table_on"] = dict(CELL_REALTIME)
+    result["realtime_permitted"] = fifo_permitted(max(CELL_REALTIME.values()))
     result["out"] = str(out_dir)
     result["tasks"] = tasks
-    for setting in sorted({r["niceness"] for r in runs}):
-        result[f"niceness_{setting}"] = summarise([r for r in runs if r["niceness"] == setting])
-    result["per_run"] = [{k: v for k, v in r.items() if k != "samples" or args.samples}
+    for setting in sorted({r["setting"] for r in runs}):
+        result[setting] = summarise([r for r in runs if r["setting"] == setting])
+    result["per_run"] = [{k: v for k, v in r.items() if k not in ("samples", "hand_gaps_ms") or args.samples}
                          | {"latency": stats([x["latency_ms"] for x in r["samples"]])} for r in runs]
     json.dump(result, sys.stdout, indent=2)
     print()

@@ -12,7 +12,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["CELL_SERVICES", "CELL_NICENESS", "CellOptions", "service_command", "service_niceness", "REPO"]
+__all__ = ["CELL_SERVICES", "CELL_NICENESS", "CELL_REALTIME", "ROUTER", "CellOptions", "service_command",
+           "service_niceness", "service_realtime", "REPO"]
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -55,7 +56,36 @@ every service at one priority p50 21 / p90 46 / p99 74 ms (n 116); with this tab
 p50 9 / p90 24 / p99 87 ms (n 120).  The table halves the typical delay; the tail is
 set by the load from outside the cell, which only a raised priority of the router (the
 launcher) and the predictor shortens (both at -10, needs CAP_SYS_NICE: p50 4 / p99 26 ms,
-n 42), hence no negative value here."""
+n 42), hence no negative value here: the hand path's raised priority is real-time
+scheduling instead (:data:`CELL_REALTIME`)."""
+
+
+ROUTER = "router"
+"""The name :data:`CELL_REALTIME` gives the launcher's embedded router (its Zenoh threads)."""
+
+CELL_REALTIME: dict[str, int] = {ROUTER: 20, "predictor": 20}
+"""``SCHED_FIFO`` priority (1..99) of the hand path's threads under the local launcher and
+in ``compose.yaml`` (:mod:`pickassist.realtime`; needs CAP_SYS_NICE or an rtprio limit,
+else they run at their niceness):
+
+* ``router`` (20): the launcher's Zenoh threads; every sample goes through them.
+* ``predictor`` (20): a hand sample to its plan (issue target p99 <= 5 ms); ~2 ms of
+  work per sample, ~8 % of a core.
+
+Both are light, so real-time priority costs the others almost nothing.  Not the
+executor and the tracker: measured with them too (tracker 10, executor 20;
+``benchmarks/bench_cell_latency.py``, 2 runs per task, load 6-7), the executor's plan
+checks (tens of ms each, several per hand sample in a covering) took a core at
+real-time priority, the world's cameras starved (hand samples 150-260 ms after capture
+instead of ~80, every 0.16 s instead of 0.09), the cell saw 84 plans instead of 140,
+and p99 went from 45 to 84 ms."""
+
+
+def service_realtime(name: str) -> int | None:
+    """``SCHED_FIFO`` priority of service ``name`` (:data:`CELL_REALTIME`), None if it has none."""
+    if name not in CELL_SERVICES:
+        raise KeyError(f"unknown service {name!r}; the cell's services are {', '.join(CELL_SERVICES)}")
+    return CELL_REALTIME.get(name)
 
 
 @dataclass(frozen=True)

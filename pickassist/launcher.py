@@ -11,6 +11,13 @@ world, the slow perception services and the recorder below the hand → plan pat
 reasons are there).  The niceness is set by ``nice -n N`` exec'ing the service, so the
 interpreter and every thread it starts (Zenoh's, OpenBLAS's) run at it from the first
 instruction; a restarted child gets it again.
+
+The hand path runs under ``SCHED_FIFO`` (:data:`pickassist.cell.CELL_REALTIME`,
+:mod:`pickassist.realtime`): the launcher raises its own Zenoh threads (the router) as
+soon as they appear, and tells each service on the path its priority through
+:data:`~pickassist.realtime.PRIORITY_ENV`, which the service applies once its session is
+open.  Where the kernel refuses, the launcher says so once and every process runs at
+its niceness.
 """
 
 from __future__ import annotations
@@ -26,7 +33,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence, TextIO
 
 from pickassist.bus.session import free_port, open_router
-from pickassist.cell import CELL_NICENESS, CELL_SERVICES, REPO, CellOptions, service_command
+from pickassist import realtime as rt
+from pickassist.cell import CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions, service_command
 from pickassist.errors import UserError
 
 __all__ = ["Launcher", "Child"]
@@ -46,6 +54,8 @@ class Child:
     exit_codes: list[int] = field(default_factory=list)
     niceness: int = 0
     """``nice(2)`` increment the service runs at (0: the launcher's own priority)."""
+    realtime: int | None = None
+    """``SCHED_FIFO`` priority the service raises itself to (None: none)."""
 
 
 def _check_niceness(table: Mapping[str, int]) -> dict[str, int]:
@@ -66,6 +76,20 @@ def _check_niceness(table: Mapping[str, int]) -> dict[str, int]:
     return out
 
 
+def _check_realtime(table: Mapping[str, int]) -> dict[str, int]:
+    """Validate a service (or ``router``) → SCHED_FIFO priority table (integers 1..99)."""
+    out = {}
+    for name, value in table.items():
+        if name not in CELL_SERVICES and name != ROUTER:
+            raise UserError(f"realtime: unknown service {name!r}; the cell's services are "
+                            f"{', '.join(CELL_SERVICES)} (and {ROUTER})")
+        try:
+            out[name] = rt.check_priority(value, f"realtime priority of {name}")
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    return out
+
+
 class Launcher:
     """Runs the router and supervises the services.
 
@@ -82,18 +106,24 @@ class Launcher:
         Service name → niceness increment (-20..19) for its process; default
         :data:`pickassist.cell.CELL_NICENESS`; ``{}`` runs every service at the
         launcher's priority (the benchmark's "before").
+    realtime :
+        Service name (or ``router``, the launcher's Zenoh threads) → ``SCHED_FIFO``
+        priority (1..99); default :data:`pickassist.cell.CELL_REALTIME`; ``{}`` runs
+        everything under the fair scheduler.
     """
 
     def __init__(self, services: Sequence[str], opts: CellOptions = CellOptions(), port: int = 7447,
                  namespace: str | None = None, restart: bool = True, out: TextIO = sys.stdout,
                  max_backoff_s: float = 10.0, stable_s: float = 30.0, grace_s: float = 5.0,
-                 niceness: Mapping[str, int] | None = None):
+                 niceness: Mapping[str, int] | None = None, realtime: Mapping[str, int] | None = None):
         nice = _check_niceness(CELL_NICENESS if niceness is None else niceness)
+        self.realtime = _check_realtime(CELL_REALTIME if realtime is None else realtime)
+        self.realtime_permitted = True  # until the kernel refuses
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace
         self.children = [Child(n, service_command(n, opts, connect=self.endpoint, namespace=namespace),
-                               niceness=nice.get(n, 0))
+                               niceness=nice.get(n, 0), realtime=self.realtime.get(n))
                          for n in services]
         self.restart = restart
         self.out = out
@@ -123,6 +153,12 @@ class Launcher:
             raise UserError(f"cannot start the Zenoh router on 127.0.0.1:{self.port} ({exc}); "
                             "is another cell running? choose another --port") from None
         self.say("launcher", f"router listening on {self.endpoint}")
+        if self.realtime and not rt.fifo_permitted(max(self.realtime.values())):
+            self.realtime_permitted = False
+            self.say("launcher", "real-time scheduling (SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE "
+                                 "or an RLIMIT_RTPRIO allowance): the cell runs under the fair scheduler, "
+                                 "at its niceness")
+        self._raise_router()
         for child in self.children:
             self._spawn(child)
         return self
@@ -131,6 +167,9 @@ class Launcher:
         from pickassist.bus.runtime import LAUNCHER_PID_ENV
 
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
+        env.pop(rt.PRIORITY_ENV, None)  # the table says who runs at real-time priority, not our own env
+        if child.realtime is not None and self.realtime_permitted:
+            env[rt.PRIORITY_ENV] = str(child.realtime)
         cmd = child.cmd
         if child.niceness:
             # nice(1) execs the service (same PID, so stop() signals the service itself);
@@ -144,14 +183,30 @@ class Launcher:
                                       stdin=subprocess.DEVNULL, text=True, bufsize=1, cwd=REPO, env=env)
         child.started_mono = time.monotonic()
         niced = f", nice {child.niceness}" if child.niceness else ""
+        if rt.PRIORITY_ENV in env:
+            niced += f", SCHED_FIFO {child.realtime}"
         self.say("launcher", f"started {child.name} (pid {child.proc.pid}{niced})")
         t = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True,
                              name=f"out-{child.name}")
         t.start()
         self._threads.append(t)
 
+    def _raise_router(self) -> None:
+        """The router's Zenoh threads to their SCHED_FIFO priority (new ones appear as
+        links come up, so every poll looks again); a refusal (a limit lowered while we
+        run) is said once and turns real-time scheduling off for this cell."""
+        prio = self.realtime.get(ROUTER)
+        if prio is None or not self.realtime_permitted:
+            return
+        try:
+            rt.raise_threads(prio, name_prefixes=rt.ZENOH_THREAD_PREFIXES)
+        except rt.RealtimeNotPermitted as exc:
+            self.realtime_permitted = False
+            self.say("launcher", f"{exc.strerror}: the cell runs under the fair scheduler, at its niceness")
+
     def poll(self) -> None:
         """Notice exits and restart with backoff; call periodically."""
+        self._raise_router()
         now = time.monotonic()
         for child in self.children:
             if child.proc is None:

@@ -63,3 +63,18 @@ def test_cpu_shares_mirror_the_launchers_niceness(compose):
         n = service_niceness(name)
         want = None if n == 0 else round(1024 / 1.25 ** n)
         assert compose["services"][name].get("cpu_shares") == want, name
+
+
+def test_the_hand_path_asks_for_the_launchers_real_time_priority(compose):
+    """The same SCHED_FIFO priorities as under the launcher (CELL_REALTIME), asked the same
+    way (PRIORITY_ENV) and allowed by SYS_NICE; the others run fair-scheduled."""
+    from pickassist.cell import service_realtime
+    from pickassist.realtime import PRIORITY_ENV
+
+    for name in CELL_SERVICES:
+        svc, prio = compose["services"][name], service_realtime(name)
+        if prio is None:
+            assert PRIORITY_ENV not in svc.get("environment", {}) and "cap_add" not in svc, name
+        else:
+            assert svc["environment"][PRIORITY_ENV] == str(prio), name
+            assert svc["cap_add"] == ["SYS_NICE"], name

@@ -112,11 +112,28 @@ def _thread_niceness(pid: int) -> set[int]:
     return out
 
 
-def test_services_run_at_their_niceness_also_after_a_restart(model_path, tmp_path):
+def _thread_policies(pid: int) -> set[tuple[int, int]]:
+    """(scheduling policy, real-time priority) of every thread of ``pid``."""
+    from pickassist.realtime import thread_ids
+
+    out = set()
+    for tid in thread_ids(pid):
+        try:
+            out.add((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+        except ProcessLookupError:  # a thread that just ended
+            continue
+    return out
+
+
+def test_services_run_at_their_niceness_and_priority_also_after_a_restart(model_path, tmp_path):
+    from pickassist.realtime import fifo_permitted
+
     out = io.StringIO()
     opts = CellOptions(model=model_path, runs_dir=str(tmp_path / "runs"))
     base = os.getpriority(os.PRIO_PROCESS, 0)
-    launcher = Launcher(["predictor", "recorder"], opts, port=0, out=out, niceness={"recorder": 7})
+    fifo = fifo_permitted()
+    launcher = Launcher(["predictor", "recorder"], opts, port=0, out=out, niceness={"recorder": 7},
+                        realtime={"predictor": 20, "router": 21})
     launcher.start()
     try:
         ok, _, seen = launcher.wait_alive(timeout_s=15.0)
@@ -125,6 +142,18 @@ def test_services_run_at_their_niceness_also_after_a_restart(model_path, tmp_pat
         # Alive means its Zenoh session (its threads) is up: every thread carries the niceness.
         assert _thread_niceness(recorder.proc.pid) == {min(base + 7, 19)}
         assert _thread_niceness(predictor.proc.pid) == {base}
+        # The predictor raises itself just after its session opened: every thread, none left over.
+        want = {(os.SCHED_FIFO, 20)} if fifo else {(os.SCHED_OTHER, 0)}
+        assert wait_until(lambda: _thread_policies(predictor.proc.pid) == want, timeout_s=5.0), \
+            (_thread_policies(predictor.proc.pid), out.getvalue()[-2000:])
+        assert _thread_policies(recorder.proc.pid) == {(os.SCHED_OTHER, 0)}
+        if fifo:  # the router's Zenoh threads, and only those, in this process
+            from pickassist.realtime import ZENOH_THREAD_PREFIXES, thread_ids, thread_name
+
+            zenoh = [t for t in thread_ids() if (thread_name(t) or "").startswith(ZENOH_THREAD_PREFIXES)]
+            assert zenoh and {(os.sched_getscheduler(t), os.sched_getparam(t).sched_priority)
+                              for t in zenoh} == {(os.SCHED_FIFO, 21)}
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER
         first = recorder.proc.pid
         os.kill(first, signal.SIGKILL)
         assert wait_until(lambda: (launcher.poll() or True) and recorder.proc is not None
@@ -134,6 +163,10 @@ def test_services_run_at_their_niceness_also_after_a_restart(model_path, tmp_pat
     finally:
         launcher.stop()
     assert "started recorder (pid" in out.getvalue() and ", nice 7)" in out.getvalue()
+    if fifo:
+        assert ", SCHED_FIFO 20)" in out.getvalue() and "threads at SCHED_FIFO 20" in out.getvalue()
+    else:
+        assert "not permitted" in out.getvalue()
 
 
 def test_default_niceness_is_the_cells_table_and_bad_values_are_refused():
@@ -151,3 +184,39 @@ def test_default_niceness_is_the_cells_table_and_bad_values_are_refused():
         Launcher(["world"], port=0, niceness={"world": 20})
     with pytest.raises(UserError, match="-20..19"):
         Launcher(["world"], port=0, niceness={"world": 2.5})
+
+
+def test_default_realtime_is_the_cells_table_and_bad_values_are_refused():
+    from pickassist.cell import CELL_REALTIME
+    from pickassist.errors import UserError
+
+    launcher = Launcher(list(CELL_SERVICES), CellOptions(model="m.msgpack"), port=0)
+    assert {c.name: c.realtime for c in launcher.children} == {n: CELL_REALTIME.get(n) for n in CELL_SERVICES}
+    # Only the hand path: the world, the slow perception and the recorder stay fair-scheduled.
+    assert {c.name for c in launcher.children if c.realtime} == {"predictor"}
+    assert launcher.realtime["router"] == CELL_REALTIME["router"]
+    assert all(c.realtime is None for c in Launcher(["tracker", "predictor"], port=0, realtime={}).children)
+    with pytest.raises(UserError, match="unknown service 'warp'"):
+        Launcher(["world"], port=0, realtime={"warp": 3})
+    for bad in (0, 100, 2.5, "x"):
+        with pytest.raises(UserError, match="realtime priority of predictor: .* 1..99"):
+            Launcher(["world"], port=0, realtime={"predictor": bad})
+
+
+def test_where_real_time_is_refused_the_cell_says_so_and_runs_fair(monkeypatch, tmp_path):
+    from pickassist import realtime
+
+    monkeypatch.setattr(realtime, "fifo_permitted", lambda priority=1: False)
+    out = io.StringIO()
+    launcher = Launcher(["tracker"], CellOptions(runs_dir=str(tmp_path)), port=0, out=out,
+                        realtime={"tracker": 10, "router": 20}).start()  # (not the cell's table)
+    try:
+        tracker = launcher.children[0]
+        with open(f"/proc/{tracker.proc.pid}/environ", "rb") as f:
+            env = f.read().split(b"\0")
+        assert not any(e.startswith(realtime.PRIORITY_ENV.encode() + b"=") for e in env)
+        assert _thread_policies(tracker.proc.pid) == {(os.SCHED_OTHER, 0)}
+    finally:
+        launcher.stop()
+    assert "SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE" in out.getvalue()
+    assert "SCHED_FIFO 10" not in out.getvalue()

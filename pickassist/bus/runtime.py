@@ -276,6 +276,7 @@ class Service:
         self._last_diag: dict[tuple[str, str], float] = {}
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
+        self.scheduling = "normal"  # or "SCHED_FIFO <priority>" (_raise_priority)
         self._diag_pub = self.publisher("diagnostic", service=self.name)
         compile_all()
 
@@ -386,7 +387,31 @@ class Service:
         """Uptime and message counters (what the status queryable answers)."""
         return {"service": self.name, "namespace": self.namespace, "pid": os.getpid(),
                 "uptime_s": round(time.monotonic() - self._start_mono, 3),
-                "connected": self.session is not None, **self.counters.as_dict()}
+                "connected": self.session is not None, "scheduling": self.scheduling,
+                **self.counters.as_dict()}
+
+    def _raise_priority(self) -> None:
+        """SCHED_FIFO for every thread of this process if :data:`PRIORITY_ENV
+        <pickassist.realtime.PRIORITY_ENV>` asks for it (:mod:`pickassist.realtime`):
+        after the session opened, so Zenoh's threads exist and the start-up ran at the
+        normal priority; threads started later inherit it.  Refused or misspelt: one
+        warning, and the service runs on at its normal priority."""
+        from pickassist import realtime
+
+        try:
+            prio = realtime.priority_from_env()
+        except ValueError as exc:
+            self.log.warning("%s; running at normal priority", exc)
+            return
+        if prio is None:
+            return
+        try:
+            realtime.raise_threads(prio)
+        except realtime.RealtimeNotPermitted as exc:
+            self.log.warning("%s; running at normal priority", exc.strerror)
+            return
+        self.scheduling = f"SCHED_FIFO {prio}"
+        self.log.info("threads at %s", self.scheduling)
 
     # --- lifecycle -------------------------------------------------------------------
     def _declare_publisher(self, pub: Publisher) -> None:
@@ -496,6 +521,7 @@ class Service:
         try:
             if not self._open():
                 return 0
+            self._raise_priority()
             self._ready.set()
             launcher = os.environ.get(LAUNCHER_PID_ENV)
             launcher_pid = int(launcher) if launcher and launcher.isdigit() else None

@@ -1,0 +1,138 @@
+"""Real-time scheduling (``SCHED_FIFO``) for the cell's hand sample → plan path.
+
+Why: on a small machine the cell's services share the cores, and the predictor waits for
+one.  Niceness (:data:`pickassist.cell.CELL_NICENESS`) only reweights Linux's fair
+scheduler: a woken nice-0 predictor still queues behind a CPU-bound world for a time
+slice.  A ``SCHED_FIFO`` thread preempts every fair-scheduled one the moment it wakes, as
+a robot controller's threads do (ROS 2's real-time guidance, PREEMPT_RT cells).  Measured
+by ``benchmarks/bench_cell_latency.py`` (a hand sample to its plan at the router, whole
+cell running, this 2-core machine): p50 11.6 / p99 45.7 ms with the niceness table alone,
+p50 3.4 / p99 18.1 ms with the router's and the predictor's threads at FIFO 20 (one run
+each of OHTH_screw and OCWC, first experiment; the README has the benchmark's figures).
+
+Who runs at it (:data:`pickassist.cell.CELL_REALTIME`): the launcher's own Zenoh threads
+(the embedded router routes every sample) and every thread of the services on the path.
+A service raises itself once its session is open (:meth:`Service.run
+<pickassist.bus.runtime.Service.run>`), so its start-up (imports, model load) does not
+hold a core at real-time priority; threads it starts later inherit the policy.  The
+launcher asks for it through :data:`PRIORITY_ENV`, which ``compose.yaml`` sets too.
+
+Needs CAP_SYS_NICE (root, or a container with ``cap_add: [SYS_NICE]``) or an
+``RLIMIT_RTPRIO`` allowance (``/etc/security/limits.conf``: ``@realtime - rtprio 99``).
+Without it the process says so once and keeps running at its normal priority.  The
+kernel's real-time throttling (``sched_rt_runtime_us``, 95 % of each second by default)
+keeps a runaway real-time thread from starving the machine.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+
+__all__ = ["PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
+           "fifo_permitted", "priority_from_env", "raise_threads", "thread_ids", "thread_name"]
+
+PRIORITY_ENV = "PICKASSIST_REALTIME_PRIORITY"
+"""Environment variable: a service started with it raises its threads to ``SCHED_FIFO``
+at this priority (1..99) once its session is open."""
+
+ZENOH_THREAD_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")
+"""Names of Zenoh's runtime threads (zenoh-python 1.x: application, network, acceptor,
+receive and transmit pools), the only threads the launcher raises in its own process."""
+
+
+class RealtimeNotPermitted(OSError):
+    """The process may not use ``SCHED_FIFO`` (no CAP_SYS_NICE, no RLIMIT_RTPRIO)."""
+
+
+def check_priority(value, where: str) -> int:
+    """``value`` as a ``SCHED_FIFO`` priority (an integer 1..99); ValueError naming ``where``."""
+    if isinstance(value, bool):
+        raise ValueError(f"{where}: {value!r} is not a real-time priority (an integer 1..99)")
+    try:
+        prio = int(str(value).strip()) if isinstance(value, str) else value
+    except ValueError:
+        raise ValueError(f"{where}: {value!r} is not a real-time priority (an integer 1..99)") from None
+    if not isinstance(prio, int) or not 1 <= prio <= 99:
+        raise ValueError(f"{where}: {value!r} is not a real-time priority (an integer 1..99)")
+    return prio
+
+
+def priority_from_env(environ=os.environ) -> int | None:
+    """The priority :data:`PRIORITY_ENV` asks for, None when unset or empty; ValueError if bad."""
+    raw = environ.get(PRIORITY_ENV, "")
+    return None if raw.strip() == "" else check_priority(raw, PRIORITY_ENV)
+
+
+def thread_ids(pid: int | None = None) -> list[int]:
+    """Thread ids of process ``pid`` (default this one), from ``/proc/<pid>/task``."""
+    try:
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid or os.getpid()}/task"))
+    except OSError:
+        return []
+
+
+def thread_name(tid: int, pid: int | None = None) -> str | None:
+    """A thread's name (``comm``), None if it is gone."""
+    try:
+        with open(f"/proc/{pid or os.getpid()}/task/{tid}/comm") as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def fifo_permitted(priority: int = 1) -> bool:
+    """Whether this process may use ``SCHED_FIFO`` at ``priority``: tried on a throwaway
+    thread (pid 0 is the calling thread), which then ends."""
+    result = []
+
+    def attempt():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError:
+            result.append(False)
+            return
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        result.append(True)
+
+    import threading
+
+    t = threading.Thread(target=attempt, name="fifo-probe")
+    t.start()
+    t.join()
+    return bool(result and result[0])
+
+
+def raise_threads(priority: int, pid: int | None = None,
+                  name_prefixes: Iterable[str] | None = None) -> list[int]:
+    """Put the threads of ``pid`` (default this process) under ``SCHED_FIFO`` at ``priority``.
+
+    Only threads whose name starts with one of ``name_prefixes`` (all when None) and that
+    are not at that policy and priority already; returns the ids it changed.  A thread
+    that ends meanwhile is skipped.
+
+    Raises
+    ------
+    RealtimeNotPermitted
+        The kernel refused (EPERM): no CAP_SYS_NICE and no RLIMIT_RTPRIO for ``priority``.
+    """
+    prio = check_priority(priority, "real-time priority")
+    prefixes = None if name_prefixes is None else tuple(name_prefixes)
+    changed = []
+    for tid in thread_ids(pid):
+        if prefixes is not None:
+            name = thread_name(tid, pid)
+            if name is None or not name.startswith(prefixes):
+                continue
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == prio:
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+        except ProcessLookupError:
+            continue  # the thread ended
+        except PermissionError as exc:
+            raise RealtimeNotPermitted(
+                exc.errno, f"SCHED_FIFO {prio} not permitted (needs CAP_SYS_NICE or an RLIMIT_RTPRIO "
+                           f"of at least {prio})") from None
+        changed.append(tid)
+    return changed
