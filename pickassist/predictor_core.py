@@ -17,8 +17,9 @@ Per hand sample, while a motion is under way (Qian et al., §4):
    the most likely one until then) is conditioned on the observation and, if an obstacle
    has been measured and the model has an environment regression, on ``e* = (w, h)``
    (EIProMP); otherwise plain IProMP, and the output says so (``model``);
-5. ``predict/human`` (mean, standard deviation, phase) and ``plan/robot`` (the robot's
-   end-effector trajectory, each point with its time) are returned.
+5. ``plan/robot`` (the robot's end-effector trajectory, each point with its time) and
+   ``predict/human`` (mean, standard deviation, phase) are returned, in that order after
+   the intent.
 
 A motion starts when the hand has moved ``start_distance`` from where it rested (the
 observation then begins at the last resting sample, the shared start of Assumption 2)
@@ -384,7 +385,10 @@ class PredictorCore:
         plan = {"stamp_ns": stamp, "inputs": used, "task": task,
                 "times_ns": plan_t.tolist(), "positions": plan_p.tolist(),
                 "orientations": [list(GRIPPER_DOWN)] * len(plan_t), "model": label}
-        return [("task_intent", intent), ("human_prediction", human), ("robot_plan", plan)]
+        # The plan before the human prediction: the plan is what the robot waits for, and the
+        # prediction's publication (6.6 kB) was measured to stall for 7-12 ms now and then in
+        # Zenoh's put (on the second sample of each motion, in 4 of 4 measured runs).
+        return [("task_intent", intent), ("robot_plan", plan), ("human_prediction", human)]
 
     def _priors_for(self, loglik):
         return None if self.priors is None else {k: self.priors[k] for k in loglik}

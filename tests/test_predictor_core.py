@@ -70,8 +70,8 @@ def test_recognises_the_task_early_and_predicts_the_rest(setup, label):
         if not out:
             continue
         types = [t for t, _ in out]
-        assert types == ["task_intent", "human_prediction", "robot_plan"]
-        intent, human, plan = (o for _, o in out)
+        assert types == ["task_intent", "robot_plan", "human_prediction"]  # the plan first
+        intent, plan, human = (o for _, o in out)
         assert abs(sum(intent["probabilities"].values()) - 1.0) < 1e-9
         ratio = (m["stamp_ns"] - start) / (end - start)
         decided.append((ratio, intent["decided"]))
@@ -94,11 +94,11 @@ def test_eipromp_only_once_an_obstacle_is_known_and_the_output_says_so(setup):
     msgs, _, _ = stream(demo)
     core = PredictorCore(models)
     outs = run(core, msgs[:60])
-    labels = {o[1][1]["model"] for o in outs if o}
+    labels = {dict(o)["human_prediction"]["model"] for o in outs if o}
     assert labels == {"ipromp"}
     core.on_obstacle(obstacle_of(demo, seq=11), "env/obstacle")
     outs = [o for o in run(core, msgs[60:]) if o]
-    human = outs[0][1][1]
+    human = dict(outs[0])["human_prediction"]
     assert human["model"] == "eipromp" and human["env"] == pytest.approx(list(demo.env))
     assert {"key": "env/obstacle", "seq": 11} in human["inputs"]
 
@@ -148,7 +148,7 @@ def test_plan_orientation_is_the_robots_home_tool_orientation():
 def test_plans_are_evenly_timed(setup):
     models, held = setup
     msgs, _, _ = stream(held["handover_screwdriver"])
-    plans = [o[2][1] for o in run(PredictorCore(models), msgs) if o]
+    plans = [dict(o)["robot_plan"] for o in run(PredictorCore(models), msgs) if o]
     assert plans
     for plan in plans:
         dt = np.diff(plan["times_ns"]) * 1e-9
