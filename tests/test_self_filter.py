@@ -151,6 +151,21 @@ def test_history_picks_the_nearest_stamp():
     assert len(h) == 3 and h.nearest(0).stamp_ns == 20 * ms
 
 
+def test_a_frame_gets_the_state_it_names_else_the_nearest():
+    ms = 1_000_000
+    h = RobotStateHistory(horizon_ns=1000 * ms, max_gap_ns=100 * ms)
+    for k, t in enumerate((0, 10, 130)):
+        h.add(_state(t * ms, seq=k, q=[t, 0, 0, 0, 0, 0]))
+    # a simulated frame stamped at 128 ms that shows the state of 10 ms (the newest the
+    # world had), not the one nearest its stamp
+    frame = {"stamp_ns": 128 * ms, "inputs": [{"key": "ns/robot/state", "seq": 1}]}
+    assert h.for_frame(frame).stamp_ns == 10 * ms
+    assert h.for_frame({"stamp_ns": 128 * ms}).stamp_ns == 130 * ms  # a real camera: nearest
+    assert h.for_frame({"stamp_ns": 128 * ms, "inputs": []}).stamp_ns == 130 * ms
+    with pytest.raises(KeyError, match="robot/state seq 7"):
+        h.for_frame({"stamp_ns": 128 * ms, "inputs": [{"key": "robot/state", "seq": 7}]})
+
+
 def test_robot_pose_from_message():
     p = RobotPose.from_message(_state(5, seq=3, width=0.05, held="screw_box"), "ns/robot/state")
     assert (p.stamp_ns, p.seq, p.gripper_width, p.held_object, p.key) == (5, 3, 0.05, "screw_box", "ns/robot/state")

@@ -104,6 +104,20 @@ def test_camera_message_schema_and_roundtrip(world):
     assert np.max(np.abs(depth[ok] * 1e-3 - frame["depth"][ok])) <= 0.0006
 
 
+def test_a_frame_names_the_robot_state_it_shows_not_the_newest_received(world):
+    """The obstacle's self filter removes the arm as it was rendered (the state applied at
+    the last step), even when a newer state has come in since."""
+    world.step(T0)
+    assert "inputs" not in world.camera_message("scene", world.render("scene"), T0)  # no state yet
+    q = [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
+    world.on_robot_state(dict(_state(q, 0.085, None), seq=41))
+    world.step(T0 + 10_000_000)
+    world.on_robot_state(dict(_state(q, 0.05, None), seq=42))  # arrives after the step
+    msg = world.camera_message("scene", world.render("scene"), T0 + 10_000_000)
+    check("camera_frame", dict(msg, seq=1))
+    assert msg["inputs"] == [{"key": "robot/state", "seq": 41}]
+
+
 def test_playback_at_recorded_timing(world):
     sc = world.scenario
     traj = sc.hand

@@ -484,6 +484,27 @@ class RobotStateHistory:
             return None
         return self._poses[j]
 
+    def for_frame(self, frame_msg: dict) -> RobotPose | None:
+        """The state a camera frame shows: the ``robot/state`` its ``inputs`` name (a
+        simulated camera renders the newest state it has received, which under load was
+        31-130 ms from the frame's stamp, and the arm left unfiltered was measured as a
+        0.55 m tall obstacle: a covering run's protective stop), else the one nearest its
+        stamp (:meth:`nearest`; a real camera names none).
+
+        Raises
+        ------
+        KeyError
+            The frame names a state this history does not hold (not arrived yet, or
+            older than the horizon): the arm in it cannot be told from an obstacle.
+        """
+        named = [int(i["seq"]) for i in frame_msg.get("inputs") or () if str(i.get("key", "")).endswith("robot/state")]
+        if not named:
+            return self.nearest(int(frame_msg["stamp_ns"]))
+        for pose in reversed(self._poses):
+            if pose.seq == named[-1]:
+                return pose
+        raise KeyError(f"robot/state seq {named[-1]}")
+
 
 # ------------------------------------------------------------------------- the filter
 def _within(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray, rounded: np.ndarray,

@@ -65,6 +65,7 @@ class WorldSim:
         self.motion_end_ns = self.motion_start_ns + int(round(scenario.hand.duration * 1e9))
         self.held_by_robot: str | None = None
         self._robot_state: dict | None = None
+        self._rendered_state: dict | None = None  # the robot/state the last step applied
         self.events: list[tuple[int, str, str]] = []
         s = self.scene
         if scenario.task == "OHTR_screwdriver":
@@ -103,6 +104,7 @@ class WorldSim:
         s = self.scene
         s.set_hand(self.hand_at(now_ns))
         rs = self._robot_state
+        self._rendered_state = rs
         if rs is not None:
             s.set_robot(rs["joints"]["positions"][:6], rs["gripper"]["width"])
             held = rs.get("held_object")
@@ -152,6 +154,10 @@ class WorldSim:
             "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
             "pose": {"position": [float(v) for v in cam.position],
                      "orientation": [float(v) for v in cam.pose_quaternion]},
+            # the robot/state this frame shows (the newest one applied, not the one nearest
+            # the stamp): the obstacle's self filter must remove the arm as it was rendered
+            **({"inputs": [{"key": "robot/state", "seq": int(self._rendered_state["seq"])}]}
+               if self._rendered_state is not None and "seq" in self._rendered_state else {}),
         }
 
     def truth(self, now_ns: int | None = None) -> dict:

@@ -56,6 +56,7 @@ class ObstacleService:
         self.bad = BadFrameReporter(svc.report)
         self.frames = ThrottledFrames(period_s, self.bad)
         self.measured = 0
+        self.unknown_state = 0  # frames not measured: the robot state they show never came
         self.robots = RobotStateHistory()
         if self_filter:
             # the robot model and its capsules now, not at the first frame with a robot state
@@ -74,7 +75,21 @@ class ObstacleService:
         frame = self.frames(msg, key)
         if frame is None:
             return
-        m = self.core.measure(frame, self.robots.nearest(frame.stamp_ns))
+        robot = None
+        if self.core.self_filter is not None:
+            try:
+                robot = self.robots.for_frame(msg)
+            except KeyError as exc:
+                # the state the frame shows has not come (or is gone): measuring it anyway
+                # would take the arm for an obstacle
+                self.unknown_state += 1
+                if self.unknown_state in (1, 10) or self.unknown_state % 100 == 0:
+                    self.service.report("info", "frame_state_unknown",
+                                        f"{key} seq {msg.get('seq')} shows {exc.args[0]}, not received: "
+                                        "frame not measured", key=key, count=self.unknown_state,
+                                        stamp_ns=int(msg["stamp_ns"]))
+                return
+        m = self.core.measure(frame, robot)
         self.measured += 1
         if self.gate.should_publish(m, frame.stamp_ns):
             self.pub.publish(self.core.message(m, frame, key))
