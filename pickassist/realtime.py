@@ -6,9 +6,10 @@ scheduler: a woken nice-0 predictor still queues behind a CPU-bound world for a 
 slice.  A ``SCHED_FIFO`` thread preempts every fair-scheduled one the moment it wakes, as
 a robot controller's threads do (ROS 2's real-time guidance, PREEMPT_RT cells).  Measured
 by ``benchmarks/bench_cell_latency.py`` (a hand sample to its plan at the router, whole
-cell running, this 2-core machine): p50 11.6 / p99 45.7 ms with the niceness table alone,
-p50 3.4 / p99 18.1 ms with the router's and the predictor's threads at FIFO 20 (one run
-each of OHTH_screw and OCWC, first experiment; the README has the benchmark's figures).
+cell running, this 2-core machine at load 5-7, 2 runs per task and setting alternated):
+p50 10.4 / p90 15.7 / p99 21.2 ms (n 134) with the niceness table alone, p50 4.4 / p90
+5.7 / p99 15.6 ms (n 126) with the router's and the predictor's threads at FIFO 20; the
+camera → hand rate stayed the same (a hand sample every 88.5 / 90.7 ms, median).
 
 Who runs at it (:data:`pickassist.cell.CELL_REALTIME`): the launcher's own Zenoh threads
 (the embedded router routes every sample) and every thread of the services on the path.
