@@ -32,9 +32,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence, TextIO
 
-from pickassist.bus.session import free_port, open_router
 from pickassist import realtime as rt
-from pickassist.cell import CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions, service_command
+from pickassist.bus.session import free_port, open_router
+from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions,
+                             service_command)
 from pickassist.errors import UserError
 
 __all__ = ["Launcher", "Child"]

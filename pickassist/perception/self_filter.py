@@ -497,7 +497,8 @@ class RobotStateHistory:
             The frame names a state this history does not hold (not arrived yet, or
             older than the horizon): the arm in it cannot be told from an obstacle.
         """
-        named = [int(i["seq"]) for i in frame_msg.get("inputs") or () if str(i.get("key", "")).endswith("robot/state")]
+        named = [int(i["seq"]) for i in frame_msg.get("inputs") or ()
+                 if str(i.get("key", "")).endswith("robot/state")]
         if not named:
             return self.nearest(int(frame_msg["stamp_ns"]))
         for pose in reversed(self._poses):
