@@ -220,3 +220,20 @@ def test_where_real_time_is_refused_the_cell_says_so_and_runs_fair(monkeypatch, 
         launcher.stop()
     assert "SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE" in out.getvalue()
     assert "SCHED_FIFO 10" not in out.getvalue()
+
+
+@pytest.mark.parametrize("flag, want", [([], None), (["--no-realtime"], {})])
+def test_up_runs_the_hand_path_at_real_time_priority_unless_told_not_to(monkeypatch, flag, want, capsys):
+    import pickassist.launcher
+    from pickassist.errors import UserError
+
+    seen = {}
+
+    class Stop(pickassist.launcher.Launcher):
+        def __init__(self, *args, **kwargs):
+            seen.update(kwargs)
+            raise UserError("stopped before starting")
+
+    monkeypatch.setattr(pickassist.launcher, "Launcher", Stop)
+    assert main(["up", "--services", "tracker", "--port", "0", *flag]) == 2
+    assert seen["realtime"] == want and "stopped before starting" in capsys.readouterr().err

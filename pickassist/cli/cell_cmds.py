@@ -29,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--services", default=",".join(CELL_SERVICES),
                    help="comma-separated services to start (default: all)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="run the router and the predictor fair-scheduled, not at SCHED_FIFO "
+                        "(pickassist.cell.CELL_REALTIME)")
     p.set_defaults(func=up)
 
     r = sub.add_parser("run", help="run one service alone against a running cell (for debugging)",
@@ -98,7 +101,8 @@ def up(args) -> int:
         _check_file(args.scenario, "--scenario")
     model = ensure_model(args.model) if "predictor" in names else args.model
     opts = CellOptions(scenario=args.scenario, model=model, runs_dir=args.runs)
-    launcher = Launcher(names, opts, port=args.port, namespace=args.namespace).start()
+    launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
+                        realtime={} if args.no_realtime else None).start()
     ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)
     if ok:
         launcher.say("launcher", f"all {len(names)} services alive after {seconds:.1f} s")

@@ -60,6 +60,8 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=float, default=40.0,
                    help="seconds after the person's motion to wait for the robot")
     p.add_argument("--port", type=int, default=0, help="router port (0: a free one)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="run the router and the predictor fair-scheduled, not at SCHED_FIFO")
     p.set_defaults(func=run)
 
 
@@ -131,7 +133,8 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     opts = CellOptions(scenario=str(scenario.resolve()), model=str(Path(ensure_model(args.model)).resolve()),
                        record_file=str(recording.resolve()), seed=seed)
     log = open(run_dir / "cell.log", "w")
-    launcher = Launcher(list(CELL_SERVICES), opts, port=args.port, out=log).start()
+    launcher = Launcher(list(CELL_SERVICES), opts, port=args.port, out=log,
+                        realtime={} if getattr(args, "no_realtime", False) else None).start()
     subtasks = subtasks_of(name)
     t0 = time.monotonic()
     watch = None
