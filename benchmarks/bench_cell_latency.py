@@ -172,21 +172,23 @@ def probe_main(port: int, out_path: str) -> int:
         print("error: no router", flush=True)
         return 1
     samples: list = []
-    ended = threading.Event()
+    newest_truth: list = [None]  # kept raw: decoded off the receive thread that stamps
 
     def on_sample(sample):
         samples.append((time.monotonic_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def on_truth(sample):
-        if ended.is_set():
-            return
+        newest_truth[0] = sample.payload.to_bytes()
+
+    def person_ended() -> bool:
+        payload, newest_truth[0] = newest_truth[0], None
+        if payload is None:
+            return False
         try:
-            m = decode("sim_truth", sample.payload.to_bytes())
+            m = decode("sim_truth", payload)
         except Exception:  # noqa: BLE001 - a bad truth message only delays the stop
-            return
-        if m.get("phase") is not None and m["phase"] >= 1.0:
-            ended.set()
-            print(f"person_end {time.monotonic_ns()}", flush=True)
+            return False
+        return m.get("phase") is not None and m["phase"] >= 1.0
 
     subs = [session.declare_subscriber("hands/*", on_sample),
             session.declare_subscriber("plan/robot", on_sample),
@@ -199,8 +201,11 @@ def probe_main(port: int, out_path: str) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print("ready", flush=True)
-    while not stop.wait(0.5):
-        pass
+    ended = False
+    while not stop.wait(0.1):
+        if not ended and person_ended():
+            ended = True
+            print(f"person_end {time.monotonic_ns()}", flush=True)
     for sub in subs:
         sub.undeclare()
     session.close()

@@ -28,6 +28,7 @@ keeps a runaway real-time thread from starving the machine.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Iterable
 
 __all__ = ["PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
@@ -95,8 +96,6 @@ def fifo_permitted(priority: int = 1) -> bool:
             return
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         result.append(True)
-
-    import threading
 
     t = threading.Thread(target=attempt, name="fifo-probe")
     t.start()
