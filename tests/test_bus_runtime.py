@@ -280,3 +280,35 @@ def test_slow_callback_on_a_busy_stream_does_not_starve_timers(zenoh_router, ser
     assert len(got) > 10 and len(window) > 10, (len(got), len(window))
     gaps = [b - a for a, b in zip(window, window[1:])]
     assert max(gaps) < 0.5, f"timer starved for {max(gaps):.2f} s"
+
+
+def test_stop_ends_the_pump_threads_of_channel_subscriptions(zenoh_router, services):
+    """A pump thread still inside Zenoh's ``recv`` when the interpreter finalises is ended by
+    pthread_exit in Rust frames, and the process aborts (exit -6: the recorder did, on SIGTERM).
+    So a stopped service must leave no pump thread behind."""
+    got: list = []
+    sub = Service("sub", zenoh_router.client_config())
+    subscription = sub.subscribe("hand_observation", lambda msg, key: got.append(msg["seq"]), channel=64)
+    fast = subscription._on_sample
+    armed, in_pump = threading.Event(), threading.Event()
+
+    def slow_on_sample(sample):  # the pump busy with a sample when the service stops
+        fast(sample)
+        if armed.is_set():
+            in_pump.set()
+            time.sleep(0.5)
+
+    subscription._on_sample = slow_on_sample
+    pub_svc = Service("pub", zenoh_router.client_config())
+    pub = pub_svc.publisher("hand_observation", side="right")
+    services += [sub, pub_svc]
+    sub.start()
+    pub_svc.start()
+    _publish_until(pub, got)
+    armed.set()
+    pub.publish(_hand(10_000))
+    assert in_pump.wait(5.0)
+    pumps = [t for t in threading.enumerate() if t.name.startswith("pump-")]
+    assert pumps and all(t.is_alive() for t in pumps)
+    sub.stop()
+    assert not any(t.is_alive() for t in pumps)

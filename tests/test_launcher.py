@@ -61,7 +61,7 @@ def test_services_come_up_restart_and_stop(model_path, tmp_path):
     assert "[predictor]" in text and "[recorder]" in text and "restarting in 0.5 s" in text
     assert list((tmp_path / "runs").glob("*.mcap"))  # the recorder wrote its file and closed it
     # SIGTERM stops a service cleanly: exit code 0, not a kill.
-    assert launcher.children[1].exit_codes[-1] == 0
+    assert launcher.children[1].exit_codes[-1] == 0, text[-3000:]
 
 
 def test_backoff_doubles_for_a_service_that_keeps_dying(tmp_path):

@@ -220,14 +220,21 @@ class Subscription:
 
     def _run_pump(self, handler) -> None:
         on_sample = self._on_sample
-        while True:
-            try:
-                sample = handler.recv()  # blocks without holding the GIL
-            except Exception:  # noqa: BLE001 - "channel is empty and closed": undeclared
-                return
-            on_sample(sample)
-            while (sample := handler.try_recv()) is not None:
-                on_sample(sample)
+        try:
+            while True:
+                on_sample(handler.recv())  # recv blocks without holding the GIL
+                while (sample := handler.try_recv()) is not None:
+                    on_sample(sample)
+        except zenoh.ZError:  # "channel is empty and closed": the subscriber is undeclared
+            return
+
+    def _join_pump(self, timeout_s: float) -> None:
+        # After the undeclare the pump drains the channel and returns.  A daemon thread
+        # still inside ``recv`` when the interpreter finalises is ended by pthread_exit in
+        # Rust frames, which aborts the process ("FATAL: exception not rethrown", exit -6).
+        pump, self._pump = self._pump, None
+        if pump is not None:
+            pump.join(timeout_s)
 
 
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
@@ -580,6 +587,8 @@ class Service:
             except Exception:  # noqa: BLE001 - already gone with the session
                 pass
         self._declared.clear()
+        for sub in self._subs:
+            sub._join_pump(timeout_s=2.0)
         for pub in self._publishers:
             pub._zpub = None
         session, self.session = self.session, None
