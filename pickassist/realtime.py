@@ -32,7 +32,8 @@ import threading
 from collections.abc import Iterable
 
 __all__ = ["PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
-           "fifo_permitted", "priority_from_env", "raise_threads", "thread_ids", "thread_name"]
+           "fifo_permitted", "priority_from_env", "raise_threads", "thread_ids", "thread_name",
+           "thread_policy"]
 
 PRIORITY_ENV = "PICKASSIST_REALTIME_PRIORITY"
 """Environment variable: a service started with it raises its threads to ``SCHED_FIFO``
@@ -83,6 +84,11 @@ def thread_name(tid: int, pid: int | None = None) -> str | None:
         return None
 
 
+def thread_policy(tid: int) -> tuple[int, int]:
+    """(scheduling policy, real-time priority) of a thread; ProcessLookupError if it is gone."""
+    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+
 def fifo_permitted(priority: int = 1) -> bool:
     """Whether this process may use ``SCHED_FIFO`` at ``priority``: tried on a throwaway
     thread (pid 0 is the calling thread), which then ends."""
@@ -125,7 +131,7 @@ def raise_threads(priority: int, pid: int | None = None,
             if name is None or not name.startswith(prefixes):
                 continue
         try:
-            if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == prio:
+            if thread_policy(tid) == (os.SCHED_FIFO, prio):
                 continue
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
         except ProcessLookupError:

@@ -17,6 +17,7 @@ from pickassist.demos.synth import synth_ocwc
 from pickassist.forecast import ForecastConfig
 from pickassist.launcher import Launcher
 from pickassist.models import save_model, train
+from pickassist.realtime import ZENOH_THREAD_PREFIXES, thread_ids, thread_name, thread_policy
 
 pytestmark = pytest.mark.router
 
@@ -114,12 +115,10 @@ def _thread_niceness(pid: int) -> set[int]:
 
 def _thread_policies(pid: int) -> set[tuple[int, int]]:
     """(scheduling policy, real-time priority) of every thread of ``pid``."""
-    from pickassist.realtime import thread_ids
-
     out = set()
     for tid in thread_ids(pid):
         try:
-            out.add((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+            out.add(thread_policy(tid))
         except ProcessLookupError:  # a thread that just ended
             continue
     return out
@@ -148,11 +147,8 @@ def test_services_run_at_their_niceness_and_priority_also_after_a_restart(model_
             (_thread_policies(predictor.proc.pid), out.getvalue()[-2000:])
         assert _thread_policies(recorder.proc.pid) == {(os.SCHED_OTHER, 0)}
         if fifo:  # the router's Zenoh threads, and only those, in this process
-            from pickassist.realtime import ZENOH_THREAD_PREFIXES, thread_ids, thread_name
-
             zenoh = [t for t in thread_ids() if (thread_name(t) or "").startswith(ZENOH_THREAD_PREFIXES)]
-            assert zenoh and {(os.sched_getscheduler(t), os.sched_getparam(t).sched_priority)
-                              for t in zenoh} == {(os.SCHED_FIFO, 21)}
+            assert zenoh and {thread_policy(t) for t in zenoh} == {(os.SCHED_FIFO, 21)}
             assert os.sched_getscheduler(0) == os.SCHED_OTHER
         first = recorder.proc.pid
         os.kill(first, signal.SIGKILL)

@@ -25,10 +25,6 @@ time.sleep(60)
 """
 
 
-def _policy(tid: int) -> tuple[int, int]:
-    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
-
-
 @pytest.fixture
 def named_child():
     proc = subprocess.Popen([sys.executable, "-c", _NAMED_THREADS], stdout=subprocess.PIPE, text=True)
@@ -65,13 +61,13 @@ def test_only_the_named_threads_are_raised_and_once(named_child):
     by_name = {rt.thread_name(t, pid): t for t in rt.thread_ids(pid)}
     changed = rt.raise_threads(5, pid=pid, name_prefixes=rt.ZENOH_THREAD_PREFIXES)
     assert changed == [by_name["rx-7"]]
-    assert _policy(by_name["rx-7"]) == (os.SCHED_FIFO, 5)
-    assert _policy(by_name["render"])[0] == os.SCHED_OTHER
-    assert _policy(pid)[0] == os.SCHED_OTHER
+    assert rt.thread_policy(by_name["rx-7"]) == (os.SCHED_FIFO, 5)
+    assert rt.thread_policy(by_name["render"])[0] == os.SCHED_OTHER
+    assert rt.thread_policy(pid)[0] == os.SCHED_OTHER
     # Already there: nothing to change; every thread when no names are given.
     assert rt.raise_threads(5, pid=pid, name_prefixes=rt.ZENOH_THREAD_PREFIXES) == []
     assert sorted(rt.raise_threads(6, pid=pid)) == sorted(by_name.values())
-    assert {_policy(t) for t in by_name.values()} == {(os.SCHED_FIFO, 6)}
+    assert {rt.thread_policy(t) for t in by_name.values()} == {(os.SCHED_FIFO, 6)}
 
 
 def test_the_probe_agrees_with_the_kernel_and_leaves_this_process_alone():
