@@ -42,7 +42,7 @@ class Collector:
 
 def test_world_publishes_frames_and_truth(zenoh_router):
     world = WorldService(ROOT / "scenarios" / "ocwc_env5.json", zenoh_router.client_config(),
-                         namespace="t_w", fps=20.0)
+                         namespace="t_w", fps=20.0, camera_fps={"scene": 2.0})
     tester = Service("tester", zenoh_router.client_config(), namespace="t_w")
     c = Collector()
     tester.subscribe("camera_frame", c.cb("hand"), name="hand", latest=False)
@@ -55,14 +55,18 @@ def test_world_publishes_frames_and_truth(zenoh_router):
     tester.start()
     try:
         assert wait_until(lambda: len(c.get("hand")) > 3, 15.0)
-        t0, n0 = time.monotonic(), len(c.get("hand"))
+        t0, n0, s0 = time.monotonic(), len(c.get("hand")), len(c.get("scene"))
         time.sleep(2.0)
         rate = (len(c.get("hand")) - n0) / (time.monotonic() - t0)
+        scene_rate = (len(c.get("scene")) - s0) / (time.monotonic() - t0)
         # >= 15 Hz is measured by benchmarks/bench_world_render.py --service (the world as
         # its own process); here the world shares this process and its cores with the test
         # and the rest of the suite, so the test only asks for a steady stream
         assert rate >= 5.0, rate
-        assert abs(len(c.get("hand")) - len(c.get("scene"))) <= 2  # both cameras every tick
+        # each camera on its own clock: the scene camera at its 2 Hz, the hand camera not held to it
+        assert 0.5 <= scene_rate <= 3.0, scene_rate
+        hand_stamps = [m["stamp_ns"] for _, m in c.get("hand")]
+        assert hand_stamps == sorted(hand_stamps) and len(set(hand_stamps)) == len(hand_stamps)
         _, frame = c.get("scene")[-1]
         rgb = decode_jpeg(frame["color"]["data"])
         depth = decode_png16(frame["depth"]["data"])

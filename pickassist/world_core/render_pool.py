@@ -11,6 +11,7 @@ only steps the simulation and publishes.  Workers are started with the ``spawn``
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 
 from pickassist.world_core.camera import Camera
 
@@ -49,9 +50,12 @@ class RenderPool:
     renderer : {"auto", "egl", "tiny"}
     """
 
-    def __init__(self, obstacle_size, cameras: dict, renderer: str = "tiny", jpeg_quality: int = 85):
+    def __init__(self, obstacle_size, cameras: dict, renderer: str = "tiny", jpeg_quality: int = 85,
+                 timeout_s: float = 5.0):
         ctx = mp.get_context("spawn")
         self.cameras = cameras
+        self.timeout_s = float(timeout_s)
+        self._sent: dict[str, float] = {}  # camera -> when its pending snapshot was sent
         self._conns = {}
         self._procs = {}
         for name, cam in cameras.items():
@@ -62,15 +66,45 @@ class RenderPool:
             child.close()
             self._conns[name], self._procs[name] = parent, p
 
-    def render(self, snapshot: dict, timeout_s: float = 5.0) -> dict:
-        """Encoded (jpeg, png16) bytes per camera for the scene state ``snapshot``."""
-        for conn in self._conns.values():
-            conn.send(snapshot)
-        out = {}
-        for name, conn in self._conns.items():
+    def busy(self, name: str) -> bool:
+        """Camera ``name``'s worker is rendering a snapshot it has not returned yet."""
+        return name in self._sent
+
+    def submit(self, name: str, snapshot: dict) -> None:
+        """Start rendering camera ``name`` at the scene state ``snapshot`` (it must be idle)."""
+        if name in self._sent:
+            raise RuntimeError(f"render worker {name} is still busy")
+        self._conns[name].send(snapshot)
+        self._sent[name] = time.monotonic()
+
+    def poll(self, name: str, timeout_s: float = 0.0):
+        """Camera ``name``'s encoded ``(jpeg, png16)`` if its frame is done, else None.
+
+        Raises RuntimeError when the worker has died or held a frame over ``self.timeout_s``.
+        """
+        if name not in self._sent:
+            return None
+        conn = self._conns[name]
+        try:
             if not conn.poll(timeout_s):
-                raise RuntimeError(f"render worker {name} did not answer within {timeout_s} s")
-            out[name] = conn.recv()
+                if time.monotonic() - self._sent[name] > self.timeout_s:
+                    raise RuntimeError(f"render worker {name} did not answer within {self.timeout_s} s")
+                return None
+            out = conn.recv()
+        except (EOFError, OSError) as e:
+            raise RuntimeError(f"render worker {name} has died ({e or type(e).__name__})") from None
+        del self._sent[name]
+        return out
+
+    def render(self, snapshot: dict) -> dict:
+        """Encoded (jpeg, png16) bytes per camera for the scene state ``snapshot`` (waits)."""
+        for name in self._conns:
+            self.submit(name, snapshot)
+        out = {}
+        for name in self._conns:
+            while (frame := self.poll(name, 0.05)) is None:
+                pass
+            out[name] = frame
         return out
 
     def close(self) -> None:

@@ -140,10 +140,25 @@ class WorldSim:
         return self.encoded_camera_message(name, encode_jpeg(frame["rgb"], quality=jpeg_quality),
                                            encode_png16(depth_to_mm(frame["depth"])), stamp_ns)
 
-    def encoded_camera_message(self, name: str, jpeg: bytes, png16: bytes, stamp_ns: int) -> dict:
-        """A ``camera_frame`` message from already encoded images (see :mod:`.render_pool`)."""
+    def rendered_inputs(self) -> list:
+        """``inputs`` of a frame rendered now: the robot/state the last step applied.
+
+        The newest state applied, not the one nearest the stamp: the obstacle's self filter
+        must remove the arm as it was rendered.
+        """
+        rs = self._rendered_state
+        return [{"key": "robot/state", "seq": int(rs["seq"])}] if rs is not None and "seq" in rs else []
+
+    def encoded_camera_message(self, name: str, jpeg: bytes, png16: bytes, stamp_ns: int,
+                               inputs: list | None = None) -> dict:
+        """A ``camera_frame`` message from already encoded images (see :mod:`.render_pool`).
+
+        ``inputs``: :meth:`rendered_inputs` taken when the frame's scene state was
+        (default: now, for a frame rendered since the last step).
+        """
         cam = self.cameras[name]
         k = cam.intrinsics
+        inputs = self.rendered_inputs() if inputs is None else inputs
         return {
             "schema_version": 1,
             "stamp_ns": int(stamp_ns),
@@ -154,10 +169,7 @@ class WorldSim:
             "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
             "pose": {"position": [float(v) for v in cam.position],
                      "orientation": [float(v) for v in cam.pose_quaternion]},
-            # the robot/state this frame shows (the newest one applied, not the one nearest
-            # the stamp): the obstacle's self filter must remove the arm as it was rendered
-            **({"inputs": [{"key": "robot/state", "seq": int(self._rendered_state["seq"])}]}
-               if self._rendered_state is not None and "seq" in self._rendered_state else {}),
+            **({"inputs": inputs} if inputs else {}),
         }
 
     def truth(self, now_ns: int | None = None) -> dict:
