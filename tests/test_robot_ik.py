@@ -54,3 +54,25 @@ def test_ik_reports_out_of_reach(arm):
     # 1.3 m from the shoulder: beyond the UR5e's 0.85 m reach
     r = arm.ik([0.85, 0.0, CELL.table_top_z + 0.2], down_quat(), seed=HOME_Q)
     assert not r.ok and r.position_error > 0.2
+
+
+def test_a_pose_is_solved_in_closed_form_back_to_its_posture(arm):
+    """The analytic solution nearest the seed is the posture the pose came from."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q = HOME_Q + rng.uniform(-0.6, 0.6, 6)
+        p, o = arm.fk(q)
+        r = arm.ik(p, o, seed=q + rng.uniform(-0.05, 0.05, 6))
+        assert r.ok and r.position_error < 1e-6 and r.orientation_error < 1e-5
+        assert np.max(np.abs(r.q - q)) < 1e-5, (q, r.q)
+
+
+def test_the_nearest_of_the_closed_form_solutions_follows_the_seed(arm):
+    """Elbow up and elbow down reach the same pose: each seed keeps its own."""
+    up = np.array([0.2, -1.6, 1.5, -1.5, -1.571, 0.0])
+    p, o = arm.fk(up)
+    down = arm._ik_analytic(p, o, up + np.array([0, 1.2, -2.8, 1.6, 0, 0]))
+    assert down is not None and down[2] < 0 < up[2]
+    np.testing.assert_allclose(arm.fk(down)[0], p, atol=1e-6)
+    assert np.max(np.abs(arm.ik(p, o, seed=up).q - up)) < 1e-5
+    assert np.max(np.abs(arm.ik(p, o, seed=down).q - down)) < 1e-5

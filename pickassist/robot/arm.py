@@ -1,15 +1,28 @@
 """A UR5e + Robotiq 2F-85 in a pybullet client: forward and inverse kinematics, clearance.
 
 Used by the executor (its own DIRECT client: inverse kinematics and checks) and by the
-simulated world (the robot the cameras see).  Inverse kinematics is pybullet's
-damped-least-squares ``calculateInverseKinematics`` with null-space rest poses, followed
-by an iterative refinement: Gauss-Newton steps on the full 6-D pose error with the
-geometric Jacobian (``calculateJacobian``), damped as in Wampler's DLS,
+simulated world (the robot the cameras see).
+
+Inverse kinematics of a full pose (position and orientation) is closed-form: the UR5e's
+analytic solution (Hawkins, "Analytic inverse kinematics for the Universal Robots UR-5/
+UR-10 arms", 2013; the ``ur-analytic-ik`` package of the airo-models authors) gives its up
+to 8 solutions for the flange, and the one nearest the seed is taken, so a path stays on
+its branch.  The flange target is the TCP target times the fixed flange-to-TCP transform
+of this URDF, in the UR base frame; both transforms are read from the loaded model and
+checked against the package's forward kinematics (they agree to 1e-7 m).  Measured: 47 µs
+per call, against 0.6-3 ms for the numerical solver below (``benchmarks/bench_ik.py``).
+
+A pose with no analytic solution (out of reach) and a position-only target go to the
+numerical solver: pybullet's damped-least-squares ``calculateInverseKinematics`` with
+null-space rest poses, followed by an iterative refinement: Gauss-Newton steps on the
+full 6-D pose error with the geometric Jacobian (``calculateJacobian``), damped as in
+Wampler's DLS,
 
     dq = J^T (J J^T + lambda^2 I)^-1 e,      e = [p* - p ; log(R* R^T)],
 
 until the position error is below the tolerance (5 mm is the issue's reach criterion; we
-converge to well under a millimetre where the pose is reachable).
+converge to well under a millimetre where the pose is reachable).  Its best effort is
+what an unreachable pose's :class:`IKResult` reports.
 """
 
 from __future__ import annotations
@@ -18,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
+import ur_analytic_ik
 
 from pickassist.geometry import CELL, Box
 from pickassist.robot.model import ARM_JOINT_NAMES, TCP_LINK, RobotModel, robot_model
@@ -84,6 +98,14 @@ def _rot_log(r: np.ndarray) -> np.ndarray:
         axis = vecs[:, np.argmax(w)]
         return axis * ang
     return v * (ang / (2.0 * np.sin(ang)))
+
+
+def _pose_matrix(position, quaternion) -> np.ndarray:
+    """4x4 homogeneous transform of a pose (position, quaternion xyzw)."""
+    m = np.eye(4)
+    m[:3, :3] = _mat(quaternion)
+    m[:3, 3] = position
+    return m
 
 
 def _mat(q) -> np.ndarray:
@@ -154,8 +176,28 @@ class UR5eArm:
         self._q_set = np.full(6, np.nan)  # joints last written to pybullet
         self._ik_cache: dict = {}
         self._width = self.model.max_opening
+        self._analytic = ur_analytic_ik.ur5e
+        self._base_inv, self._tcp_in_flange_inv = self._analytic_frames()
         self.set_joints(HOME_Q)
         self.set_gripper(self._width)
+
+    def _analytic_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(world -> UR base, TCP -> flange) transforms for the analytic solver.
+
+        Read from the loaded URDF at two postures; a model whose kinematics differ from the
+        UR5e's nominal ones is refused (the analytic solution would be wrong for it).
+        """
+        frames = []
+        for q in (np.zeros(6), np.array([0.4, -1.2, 1.1, -0.9, 0.7, 0.3])):
+            self.set_joints(q)
+            flange = _pose_matrix(*self.link_pose("tool0"))
+            tcp = _pose_matrix(*self.link_pose(TCP_LINK))
+            base = flange @ np.linalg.inv(self._analytic.forward_kinematics(*q))
+            frames.append((base, np.linalg.inv(flange) @ tcp))
+        (b0, t0), (b1, t1) = frames
+        if np.max(np.abs(b0 - b1)) > 1e-5 or np.max(np.abs(t0 - t1)) > 1e-5:
+            raise RuntimeError("the robot model's kinematics are not the UR5e's: analytic IK does not apply")
+        return np.linalg.inv(b0), np.linalg.inv(t0)
 
     def _colour_links(self) -> None:
         """Flat UR colours on every link (pybullet takes mesh colours from the OBJ's .mtl
@@ -238,7 +280,7 @@ class UR5eArm:
 
     def ik(self, position, orientation=None, seed=None, pos_tol: float = 5e-3,
            rot_tol: float = np.radians(2.0), refine_tol: float = 2e-4,
-           max_refine: int = 60, fast: bool = True) -> IKResult:
+           max_refine: int = 60, fast: bool = True, analytic: bool = True) -> IKResult:
         """Joint angles that put the TCP at ``position`` (and ``orientation``).
 
         Parameters
@@ -259,6 +301,9 @@ class UR5eArm:
             First try the refinement alone from the seed (a few steps suffice when the
             seed is the previous waypoint's solution); pybullet's solver runs only if that
             does not converge.
+        analytic : bool
+            Solve a full pose in closed form (the default); False: numerically (the
+            benchmark's peer).
 
         Returns
         -------
@@ -272,18 +317,24 @@ class UR5eArm:
         # (quantised to 0.1 mm and 1e-5 in the quaternion) if it lies on the seed's branch.
         key = (tuple(np.round(target * 1e4).astype(np.int64)),
                None if want_o is None else tuple(np.round(want_o * 1e5).astype(np.int64)),
-               pos_tol, rot_tol)
+               pos_tol, rot_tol, analytic)
         hit = self._ik_cache.get(key)
         if hit is not None and np.max(np.abs(hit.q - seed)) < 0.5:
             self.set_joints(hit.q)
             return hit
-        r = self._ik_solve(target, want_o, seed, pos_tol, rot_tol, refine_tol, max_refine, fast)
+        r = self._ik_solve(target, want_o, seed, pos_tol, rot_tol, refine_tol, max_refine, fast, analytic)
         if len(self._ik_cache) > 20000:
             self._ik_cache.clear()
         self._ik_cache[key] = r
         return r
 
-    def _ik_solve(self, target, want_o, seed, pos_tol, rot_tol, refine_tol, max_refine, fast):
+    def _ik_solve(self, target, want_o, seed, pos_tol, rot_tol, refine_tol, max_refine, fast, analytic):
+        if want_o is not None and analytic:
+            q = self._ik_analytic(target, want_o, seed)
+            if q is not None:
+                p, o = self.fk(q)
+                pe, oe = float(np.linalg.norm(p - target)), quat_angle(o, want_o)
+                return IKResult(q, pe, oe, bool(pe <= pos_tol and oe <= rot_tol))
         if fast:
             # a near seed (the previous waypoint) converges in a few damped Newton steps
             q = self._refine(seed.copy(), target, want_o, refine_tol, 12, seed)
@@ -317,6 +368,28 @@ class UR5eArm:
         pe = float(np.linalg.norm(p - target))
         oe = 0.0 if want_o is None else quat_angle(o, want_o)
         return IKResult(q, pe, oe, bool(pe <= pos_tol and oe <= rot_tol))
+
+    def _ik_analytic(self, target, want_o, seed) -> np.ndarray | None:
+        """The closed-form solution nearest ``seed`` (largest joint change), None if none.
+
+        Each solution's angles are shifted by multiples of 2 pi towards the seed within
+        the joint limits (:meth:`_wrap`); one still outside the limits is not taken.
+        """
+        flange = self._base_inv @ _pose_matrix(target, want_o) @ self._tcp_in_flange_inv
+        sols = self._analytic.inverse_kinematics(np.ascontiguousarray(flange))
+        if not sols:
+            return None
+        q = np.array(sols, dtype=float)
+        # _wrap for all solutions at once
+        q = seed + (q - seed + np.pi) % (2 * np.pi) - np.pi
+        lo, hi = self.limits.lower, self.limits.upper
+        q = np.where(q > hi, q - 2 * np.pi, q)
+        q = np.where(q < lo, q + 2 * np.pi, q)
+        fine = np.isfinite(q).all(axis=1) & (q >= lo).all(axis=1) & (q <= hi).all(axis=1)
+        if not fine.any():
+            return None
+        q = q[fine]
+        return q[int(np.argmin(np.abs(q - seed).max(axis=1)))]
 
     def _refine(self, q, target, want_o, tol, steps, seed) -> np.ndarray:
         lam = 0.02
