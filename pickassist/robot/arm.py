@@ -9,8 +9,10 @@ UR-10 arms", 2013; the ``ur-analytic-ik`` package of the airo-models authors) gi
 to 8 solutions for the flange, and the one nearest the seed is taken, so a path stays on
 its branch.  The flange target is the TCP target times the fixed flange-to-TCP transform
 of this URDF, in the UR base frame; both transforms are read from the loaded model and
-checked against the package's forward kinematics (they agree to 1e-7 m).  Measured: 47 µs
-per call, against 0.6-3 ms for the numerical solver below (``benchmarks/bench_ik.py``).
+checked against the package's forward kinematics (they agree to 1e-7 m).  Measured
+(``benchmarks/bench_ik.py``, with the forward-kinematics check of the result): 0.28 ms per
+pose solved from the home posture against 1.7 ms for the numerical solver below, 0.23
+against 0.37 ms along a path seeded by the previous waypoint.
 
 A pose with no analytic solution (out of reach) and a position-only target go to the
 numerical solver: pybullet's damped-least-squares ``calculateInverseKinematics`` with
