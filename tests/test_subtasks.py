@@ -801,3 +801,36 @@ def test_a_box_that_shrinks_during_a_task_is_not_taken(arm):
         assert np.allclose(core.scene.obstacle.size, size), (task, msg["seq"])
         codes = [m["code"] for k, m in core.drain() if k == "diagnostic"]
         assert ("obstacle_shrank" in codes) == kept, codes
+
+
+def test_in_the_cell_no_task_starts_before_the_scene_is_measured(arm):
+    """cell_config: the preparation and a decided intent wait for the first env/obstacle
+    (detected or not); the intent then starts, with the box in the checks."""
+    from pickassist.executor_core.core import cell_config
+
+    core = ExecutorCore(arm=arm, config=cell_config(prepare="cloth"))
+    handle = CELL.on_table(CELL.covering_start[:2] + np.asarray(CELL.covering_robot_offset)[:2], 0.04)
+    core.on_grasp(_grasp_msg("cloth", handle, 0.024), T0)
+    core.on_intent({"decided": "OCWC"}, T0)
+    for k in range(50):
+        core.step(T0 + k * DT)
+    assert core.task is None and np.allclose(core.follower.qd, 0.0)
+    diags = [m for kind, m in core.drain() if kind == "diagnostic"]
+    assert [d["code"] for d in diags] == ["intent_waits_for_obstacle"], diags
+    box = obstacle_box(0.14, 0.185)
+    t = T0 + 50 * DT
+    core.on_obstacle({"detected": True, "center": box.center.tolist(), "size": box.size.tolist(),
+                      "yaw": 0.0, "seq": 0}, t)
+    assert core.task == "OCWC" and core.scene.obstacle is not None
+
+
+def test_an_obstacle_message_without_a_box_also_counts_as_measured(arm):
+    from pickassist.executor_core.core import cell_config
+
+    core = ExecutorCore(arm=arm, config=cell_config())
+    core.on_intent({"decided": "OHTR_screwdriver"}, T0)
+    assert core.task is None
+    core.on_obstacle({"detected": False, "seq": 0}, T0 + DT)
+    assert core.task == "OHTR_screwdriver" and core.scene.obstacle is None
+    # the core's own default (scripted tests, replays of a given box) does not wait
+    assert not ExecutorCore(arm=arm).cfg.wait_for_obstacle

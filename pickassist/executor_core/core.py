@@ -143,6 +143,13 @@ class ExecutorConfig:
     """An object to pick up and hold before any task (``"cloth"``: the robot takes its edge
     of the cloth as soon as grasp/pose shows it, so that robot and person hold the cloth
     together when the person starts covering; a later PUO of that object is then done)."""
+    wait_for_obstacle: bool = False
+    """Start no task (neither the preparation nor a decided intent) before the first
+    ``env/obstacle`` message, detected or not: until the scene has been measured the
+    clearance checks have no box to check against.  A decided intent waits and starts
+    then.  On in the cell (:func:`cell_config`): a cell run whose obstacle service was
+    starved of CPU published its first box 0.65 s into the person's covering; the plans
+    accepted before it went through the box and the live check stopped the arm."""
     prepare_lift: float = 0.03
     """How far the prepared object is lifted (m): the cloth's edge just off the table."""
     connect_lifts: tuple[float, ...] = (0.06, 0.12)
@@ -383,7 +390,7 @@ def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
     base = ExecutorConfig()
     return replace(base, safety=replace(base.safety, acceleration_margin=acceleration_scale),
                    follower=replace(base.follower, acceleration_fraction=acceleration_scale),
-                   prepare=prepare)
+                   prepare=prepare, wait_for_obstacle=True)
 
 
 # ------------------------------------------------------------------------------ core
@@ -446,6 +453,7 @@ class ExecutorCore:
         self.completed: list[str] = []
         self._prepare_started = False
         self._queued_intent: str | None = None
+        self.scene_measured = obstacle is not None  # an env/obstacle message (or a given box) has come
 
     # ------------------------------------------------------------------ inputs
     def on_intent(self, msg: dict, now_ns: int) -> None:
@@ -467,6 +475,11 @@ class ExecutorCore:
             return
         if self.pstop.active:
             self._diag("warning", "protective_stop", f"intent {decided} ignored: protective stop latched", now_ns)
+            return
+        if self.cfg.wait_for_obstacle and not self.scene_measured:
+            self._queued_intent = decided
+            self._diag("warning", "intent_waits_for_obstacle",
+                       f"intent {decided} waits: no env/obstacle has come yet (the box is not known)", now_ns)
             return
         self._start_task(decided, now_ns)
 
@@ -495,6 +508,14 @@ class ExecutorCore:
                 self.grasps[obj["object"]] = best
 
     def on_obstacle(self, msg: dict, now_ns: int) -> None:
+        """env/obstacle: the box for the clearance checks (:meth:`_take_obstacle`); the first
+        message, detected or not, also starts an intent that waited for it."""
+        self._take_obstacle(msg, now_ns)
+        self.scene_measured = True
+        if self.task is None and self._queued_intent is not None and not self.pstop.active:
+            self._start_queued(now_ns)
+
+    def _take_obstacle(self, msg: dict, now_ns: int) -> None:
         """env/obstacle: update the box the clearance checks use.
 
         A box the arm's links lie inside (at the current joints, or at those when its
@@ -707,7 +728,8 @@ class ExecutorCore:
             return
         obj = self.cfg.prepare
         if (obj is not None and not self._prepare_started and self.task is None
-                and self.held_object is None and obj in self.grasps):
+                and self.held_object is None and obj in self.grasps
+                and (self.scene_measured or not self.cfg.wait_for_obstacle)):
             self._prepare_started = True
             self._start_task(PREPARE_PREFIX + obj, now)
         stage = self._stage()
@@ -795,7 +817,8 @@ class ExecutorCore:
             self._start_queued(now)
 
     def _start_queued(self, now: int) -> None:
-        """An intent that came while a preparation ran starts once it is over."""
+        """An intent that came while a preparation ran, or before the scene was measured,
+        starts once that is over."""
         task, self._queued_intent = self._queued_intent, None
         if task is not None and self.task is None and not self.pstop.active:
             self._start_task(task, now)
