@@ -40,7 +40,7 @@ task ``k``'s primitive at phase 0:
 
 with ``mu_k(0), Sigma_k(0)`` the human marginal of the (E)IProMP prior at ``z = 0``
 (Maeda et al. 2017, §3) and ``r = start_tolerance`` the uncertainty of the resting point
-itself (tracker bias, the 3 cm start threshold).  Tasks that fail it get likelihood 0;
+itself (tracker bias, the 2 cm start threshold).  Tasks that fail it get likelihood 0;
 a motion that no task's start admits (a resting hand's tracker drift, a second motion
 from where the first ended) is followed for its end but publishes nothing, so it can
 neither decide nor replace the decision of the motion before it.  In the 40 recorded
@@ -85,8 +85,13 @@ ENV_FROM_OBSTACLE = {"width": lambda m: float(m["size"][1]),
 class PredictorConfig:
     """Thresholds of the motion segmentation and the decision (SI units)."""
 
-    start_distance: float = 0.03
-    """The hand must move this far (m) from its resting point for a motion to start."""
+    start_distance: float = 0.02
+    """The hand must move this far (m) from its resting point for a motion to start.
+    Was 3 cm.  Replayed through this core (every hand sample of 40 cell runs at ~11 Hz,
+    series final8, and 24 at ~17 Hz), 2 cm decided OHTR_screwdriver at phase 0.34 instead
+    of 0.39 (medians; 0.34 / 0.40 at 17 Hz) and OCWC at 0.23 instead of 0.24 (17 Hz), the
+    others unchanged, with no decision of a wrong task added: the start gate (below)
+    still turns the spurious motions away.  1.5 cm gained only in OHTR (0.32)."""
     rest_speed: float = 0.03
     """Below this speed (m/s) the hand rests …"""
     speed_window_s: float = 0.25

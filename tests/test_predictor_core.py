@@ -247,8 +247,9 @@ def test_recorded_late_wrong_decisions_are_gone(recording):
     """The hands of cell runs that decided a wrong task after the hand-over (series final3,
     OHTH_screwdriver seeds 5 and 9; hands, obstacle, truth and the published intents kept,
     model ``tests/recordings/model.msgpack``): replayed through the core, only the
-    scenario's task is decided, as early as it was; with the start gate opened the
-    recorded wrong decision comes back (what the cell published)."""
+    scenario's task is decided, as early as it was; with the start gate opened (and the
+    3 cm start distance those runs had) the recorded wrong decision comes back (what the
+    cell published)."""
     from pickassist.models import load_model
     from pickassist.predictor_core import PredictorConfig
     from pickassist.recording.reader import iter_messages
@@ -274,7 +275,7 @@ def test_recorded_late_wrong_decisions_are_gone(recording):
     assert {i["decided"] for i in intents} - {None} == {task}
     first = next(i["stamp_ns"] for i in intents if i["decided"] == task)
     assert first == next(i["stamp_ns"] for i in recorded if i["decided"] == task)
-    opened = replay(PredictorConfig(start_tolerance=10.0))
+    opened = replay(PredictorConfig(start_tolerance=10.0, start_distance=0.03))
     assert {i["decided"] for i in opened} - {None, task} == recorded_wrong
 
 
