@@ -381,12 +381,8 @@ class UR5eArm:
         sols = self._analytic.inverse_kinematics(np.ascontiguousarray(flange))
         if not sols:
             return None
-        q = np.array(sols, dtype=float)
-        # _wrap for all solutions at once
-        q = seed + (q - seed + np.pi) % (2 * np.pi) - np.pi
+        q = self._wrap(np.array(sols, dtype=float), seed)  # all solutions at once (broadcast)
         lo, hi = self.limits.lower, self.limits.upper
-        q = np.where(q > hi, q - 2 * np.pi, q)
-        q = np.where(q < lo, q + 2 * np.pi, q)
         fine = np.isfinite(q).all(axis=1) & (q >= lo).all(axis=1) & (q <= hi).all(axis=1)
         if not fine.any():
             return None
