@@ -476,7 +476,7 @@ class ExecutorCore:
         if self.pstop.active:
             self._diag("warning", "protective_stop", f"intent {decided} ignored: protective stop latched", now_ns)
             return
-        if self.cfg.wait_for_obstacle and not self.scene_measured:
+        if not self._scene_ready():
             self._queued_intent = decided
             self._diag("warning", "intent_waits_for_obstacle",
                        f"intent {decided} waits: no env/obstacle has come yet (the box is not known)", now_ns)
@@ -514,6 +514,10 @@ class ExecutorCore:
         self.scene_measured = True
         if self.task is None and self._queued_intent is not None and not self.pstop.active:
             self._start_queued(now_ns)
+
+    def _scene_ready(self) -> bool:
+        """A task may start: the scene has been measured, or the configuration does not wait."""
+        return self.scene_measured or not self.cfg.wait_for_obstacle
 
     def _take_obstacle(self, msg: dict, now_ns: int) -> None:
         """env/obstacle: update the box the clearance checks use.
@@ -729,7 +733,7 @@ class ExecutorCore:
         obj = self.cfg.prepare
         if (obj is not None and not self._prepare_started and self.task is None
                 and self.held_object is None and obj in self.grasps
-                and (self.scene_measured or not self.cfg.wait_for_obstacle)):
+                and self._scene_ready()):
             self._prepare_started = True
             self._start_task(PREPARE_PREFIX + obj, now)
         stage = self._stage()
