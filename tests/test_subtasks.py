@@ -144,6 +144,29 @@ def test_fetch_FO_PD_COR(arm):
     assert core.held_object is None
 
 
+def test_fetch_whose_plans_stopped_coming_meets_the_resting_hand(arm):
+    """Cell run OHTR_screwdriver seed 1: the plans stopped while the arm was on its way to
+    the person's hand, the watchdog stopped it smoothly, and FO waited for a plan that never
+    came.  Once the hand rests, holding the tool out, the arm goes to take it on its own
+    checked move, as a hand-over's HO brings the tool to a resting hand."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    target = HO_POINT + [-0.02, 0.08, 0.02]
+    calls = []
+
+    def plan_fn(t0, p0):  # one plan, then none
+        tt, pp, oo, g = _waypoint_plan([p0, target], t0, [3.0])
+        calls.append(t0)
+        return (tt, pp, oo, g) if len(calls) == 1 else (tt[:0], pp[:0], oo[:0], g)
+
+    hand = _hand_towards(target, target + [0.25, 0, -0.1], 0.0, 2.0)
+    events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand, t_max_s=20)
+    assert any(d["code"] == "watchdog" for d in diags), diags
+    assert _sequence(events) == ["FO", "PD", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
+    assert any(e["event"] == "meet_hand" and e["subtask"] == "FO" for e in events)
+    grasped = next(e for e in events if e["event"] == "grasped")
+    assert grasped["subtask"] == "FO"
+
+
 def test_covering_PUO_OC_COR(arm):
     w, h = 0.14, 0.185
     box = obstacle_box(w, h)

@@ -1260,7 +1260,9 @@ class ExecutorCore:
         if subtask == "FO":
             return [
                 _Gripper("open", lambda c: c.arm.model.max_opening),
-                _FollowPlans("follow", finish_on_hand=True),
+                # meets the resting hand too: plans that stop before the arm is at the hand
+                # (cell run OHTR_screwdriver seed 1) would otherwise leave FO waiting for good
+                _FollowPlans("follow", finish_on_hand=True, meet_resting_hand=True),
                 _Gripper("close", lambda c: cfg.fetch_close_width, attach=obj),
             ]
         if subtask == "PD":
