@@ -20,6 +20,23 @@ def test_the_kept_covering_run_is_done_again_by_the_executor_core():
     assert not any(d["code"] in ("protective_stop", "subtask_failed") for d in r.diagnostics)
 
 
+@pytest.mark.slow
+def test_the_motion_into_a_plan_is_checked_until_the_lagging_arm_settles():
+    """A covering cell run (OCWC seed 3, 2026-12-17; its executor inputs kept): the arm
+    followed its first plan 1.5 times slower, the blend into each newer plan came within
+    15 mm of the box and was refused, until one that ended 0.13 s later was taken with the
+    arm far behind it.  The simulated motion into it stopped with the blend, 0.7 rad short of
+    the plan's end, and the unchecked rest of the way there came 8 mm from the box: a
+    protective stop, in the cell and in this replay (before the check went on until the arm
+    settles: OC aborted at 8 mm).  Checked until the arm settles, the motion into that plan
+    is refused like the ones before it, a later one is taken, and the covering is done."""
+    rec = RECORDINGS / "cases" / "OCWC-s3-lagging.mcap"
+    r = replay_executor(rec)
+    assert r.done() == ["prepare_cloth/PUO", "OCWC/PUO", "OCWC/OC", "OCWC/CO-R"], r.done()
+    assert not any(d["code"] in ("protective_stop", "subtask_failed") for d in r.diagnostics)
+    assert r.min_box_distance is not None and r.min_box_distance >= 0.02
+
+
 def test_the_command_reports_and_refuses_a_missing_file(tmp_path, capsys):
     assert main(["regress", "executor", str(tmp_path / "none.mcap")]) == 2
     assert "no such recording" in capsys.readouterr().err

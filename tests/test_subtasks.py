@@ -857,3 +857,24 @@ def test_an_obstacle_message_without_a_box_also_counts_as_measured(arm):
     assert core.task == "OHTR_screwdriver" and core.scene.obstacle is None
     # the core's own default (scripted tests, replays of a given box) does not wait
     assert not ExecutorCore(arm=arm).cfg.wait_for_obstacle
+
+
+def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
+    """The motion into a newer plan is simulated until the arm has settled on the plan's end
+    (the rest of it is swept too); an arm that would still be on its way after
+    ``blend_settle_ns`` gets the plan refused as ``unsettled``, not taken half-checked."""
+    from dataclasses import replace
+
+    from pickassist.executor_core.core import ExecutorConfig
+    from pickassist.executor_core.follower import JointTrajectory
+
+    def far_short_plan(core):
+        q0 = core.follower.q.copy()
+        q1 = q0 + np.array([0.8, -0.3, 0.3, 0.0, 0.0, 0.0])  # far away, and over in 0.1 s
+        return JointTrajectory(np.array([T0, T0 + 100_000_000], dtype=np.int64), np.stack([q0, q1]))
+
+    quick = ExecutorCore(arm=arm, config=replace(ExecutorConfig(), blend_settle_ns=100_000_000))
+    v = quick._blend_clearance(far_short_plan(quick), T0)
+    assert v is not None and v.reason == "unsettled" and v.details["lag_rad"] > 0.1, v
+    patient = ExecutorCore(arm=arm)  # 3 s: time enough to get there, and the way is clear
+    assert patient._blend_clearance(far_short_plan(patient), T0) is None

@@ -162,6 +162,10 @@ class ExecutorConfig:
     reference by a few mm wherever it lags (measured: 14-19 mm where plans had 20)."""
     blend_sim_step_ns: int = 20_000_000
     """Step of the follower simulation that checks the motion into a newer plan."""
+    blend_settle_ns: int = 3_000_000_000
+    """The simulated motion into a newer plan goes on past the plan's end and the blend until
+    the arm has settled on that end, for at most this long; a plan the arm would not settle
+    on by then is refused (``unsettled``): the rest of its motion would go unchecked."""
     max_step_ns: int = 20_000_000
     """Longest single control step; a longer gap between calls is made up in sub-steps."""
     late_report_ns: int = 100_000_000
@@ -893,7 +897,7 @@ class ExecutorCore:
             if bad is not None:
                 # the checked plan is fine, the way into it is not: keep following the plan
                 # being followed (checked the same way when it came)
-                v = Verdict(False, "clearance", dict(bad.details, segment="blend into this plan"),
+                v = Verdict(False, bad.reason, dict(bad.details, segment="blend into this plan"),
                             v.times_ns, v.joints, v.gripper)
                 self.last_verdict = v
                 self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
@@ -983,19 +987,24 @@ class ExecutorCore:
         instant (two plans slowed by different factors, or a plan that starts elsewhere
         than the connecting move being followed): covering runs cut the box's corner and
         came 4-8 mm from it.  A copy of the follower is stepped, at ``blend_sim_step_ns``,
-        from now to the new plan's end plus ``blend_s``; its joint path is swept like any
-        plan's (``sweep_clearance``).  None if clear.
+        from now to the new plan's end plus ``blend_s``, and on until it has settled there
+        (at most ``blend_settle_ns`` more); its joint path is swept like any plan's
+        (``sweep_clearance``).  None if clear.
         """
         import copy
 
-        from pickassist.executor_core.safety import sweep_clearance
+        from pickassist.executor_core.safety import _reject, sweep_clearance
 
         sim = copy.deepcopy(self.follower)
         sim.follow(traj, now)
         step = self.cfg.blend_sim_step_ns
         end = traj.end_ns + int(sim.cfg.blend_s * 1e9)
+        settle_by = end + self.cfg.blend_settle_ns
         t, qs = now, [sim.q.copy()]
-        while t < end:
+        # on until the arm has settled on the plan's end: an arm that lags the plan is still
+        # converging on it after the blend, on a path of its own (a covering run: 0.7 rad
+        # from the end when the blend was over, and that unchecked rest came 8 mm from the box)
+        while t < end or (t < settle_by and not sim.done(t)):
             t += step
             qs.append(sim.step(t))
         from dataclasses import replace
@@ -1003,6 +1012,9 @@ class ExecutorCore:
         cfg = replace(self.cfg.safety, min_clearance=self.cfg.blend_min_clearance)
         bad = sweep_clearance(self.scene, np.array(qs), cfg)
         self.arm.set_joints(self.follower.q)
+        if bad is None and not sim.done(t):
+            return _reject("unsettled", settle_s=round((settle_by - traj.end_ns) / 1e9, 2),
+                           lag_rad=round(sim.lag, 3))
         return bad
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
