@@ -30,7 +30,7 @@ def test_the_motion_into_a_plan_is_checked_until_the_lagging_arm_settles():
     protective stop, in the cell and in this replay (before the check went on until the arm
     settles: OC aborted at 8 mm).  Checked until the arm settles, the motion into that plan
     is refused like the ones before it, a later one is taken, and the covering is done."""
-    rec = RECORDINGS / "cases" / "OCWC-s3-lagging.mcap"
+    rec = RECORDINGS / "executor_cases" / "OCWC-s3-lagging.mcap"
     r = replay_executor(rec)
     assert r.done() == ["prepare_cloth/PUO", "OCWC/PUO", "OCWC/OC", "OCWC/CO-R"], r.done()
     assert not any(d["code"] in ("protective_stop", "subtask_failed") for d in r.diagnostics)

@@ -239,8 +239,7 @@ def test_the_start_gate_admits_each_tasks_own_start_and_a_next_task(setup):
     assert set(decided[:first_b]) == {"OHTH_screwdriver"} and set(decided[first_b:]) == {"OHTR_screwdriver"}
 
 
-# the wrong-decision cases of series final3 (the folder also holds executor replay cases)
-CASES = sorted((Path(__file__).parent / "recordings" / "cases").glob("*-final3.mcap"))
+CASES = sorted((Path(__file__).parent / "recordings" / "cases").glob("*.mcap"))
 
 
 @pytest.mark.parametrize("recording", CASES, ids=[c.stem for c in CASES])

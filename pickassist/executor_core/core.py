@@ -993,7 +993,7 @@ class ExecutorCore:
         """
         import copy
 
-        from pickassist.executor_core.safety import _reject, sweep_clearance
+        from pickassist.executor_core.safety import sweep_clearance
 
         sim = copy.deepcopy(self.follower)
         sim.follow(traj, now)
@@ -1013,8 +1013,8 @@ class ExecutorCore:
         bad = sweep_clearance(self.scene, np.array(qs), cfg)
         self.arm.set_joints(self.follower.q)
         if bad is None and not sim.done(t):
-            return _reject("unsettled", settle_s=round((settle_by - traj.end_ns) / 1e9, 2),
-                           lag_rad=round(sim.lag, 3))
+            return Verdict(False, "unsettled", {"settle_s": round((settle_by - traj.end_ns) / 1e9, 2),
+                                                "lag_rad": round(sim.lag, 3)})
         return bad
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
