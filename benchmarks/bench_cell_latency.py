@@ -16,12 +16,12 @@ stamps and cancels.  The recorder's receive times, the previous figure, are also
 the recorder runs at a lower priority, so they carry its own scheduling delay as well
 (under real-time scheduling it is often served after both samples have arrived).
 
-Breakdown per plan: ``compute`` is the predictor core's time for that hand sample,
-measured afterwards in this process by feeding the run's recorded hand and obstacle
-messages to a fresh :class:`~pickassist.predictor_core.PredictorCore` (the replay
+Breakdown per plan: ``compute`` is the predictor core's time from that hand sample to
+its plan (the core yields the plan first, the service publishes it at once), measured
+afterwards in this process by feeding the run's recorded hand and obstacle messages to a fresh :class:`~pickassist.predictor_core.PredictorCore` (the replay
 regression's order; it must reproduce the run's plans exactly, ``replay_exact``), the
 minimum over ``--replays`` replays (the work itself, without contention); ``codec`` the
-decode of the hand sample plus the encode of the three outputs; ``bus_sched`` =
+decode of the hand sample plus the encode of the plan; ``bus_sched`` =
 latency - compute - codec: routing, the predictor's wake-up and waiting for a core.
 
 ``hand_interval`` is the time between consecutive ``hands/right`` samples at the router:
@@ -106,8 +106,10 @@ def _replay_inputs(recording: str):
 
 
 def compute_times(recording: str, model: str, replays: int = 3) -> dict[tuple[str, int], dict]:
-    """Per hand sample that produced a plan: the core's time (min over ``replays`` fresh
-    replays) and the codec time (decode of the sample, encode of the outputs), in ms."""
+    """Per hand sample that produced a plan: the core's time until it yields the plan (min
+    over ``replays`` fresh replays; the service publishes each output as the core yields
+    it) and the codec time on the plan's path (decode of the sample, encode of the
+    outputs up to the plan), in ms."""
     from pickassist.bus.codec import decode, encode
     from pickassist.bus.schemas import SCHEMA_VERSION, compile_all
     from pickassist.models import load_model
@@ -126,10 +128,17 @@ def compute_times(recording: str, model: str, replays: int = 3) -> dict[tuple[st
             if want is not None and want != current and want in obstacles:
                 core.on_obstacle(obstacles[want][1], obstacles[want][0])
                 current = want
+            out, dt = [], None
             t0 = time.perf_counter_ns()
-            out = core.on_hand(msg, key)
-            dt = (time.perf_counter_ns() - t0) * 1e-6
-            if not any(t == "robot_plan" for t, _ in out):
+            outputs = core.outputs(msg, key)
+            for msg_type, o in outputs:
+                out.append((msg_type, o))
+                if msg_type == "robot_plan":
+                    dt = (time.perf_counter_ns() - t0) * 1e-6
+                    break
+            for _ in outputs:  # the rest of the sample (off the plan's path)
+                pass
+            if dt is None:
                 continue
             k = (key, msg["seq"])
             best[k] = min(dt, best.get(k, dt))

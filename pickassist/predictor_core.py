@@ -17,9 +17,13 @@ Per hand sample, while a motion is under way (Qian et al., §4):
    the most likely one until then) is conditioned on the observation and, if an obstacle
    has been measured and the model has an environment regression, on ``e* = (w, h)``
    (EIProMP); otherwise plain IProMP, and the output says so (``model``);
-5. ``plan/robot`` (the robot's end-effector trajectory, each point with its time) and
-   ``predict/human`` (mean, standard deviation, phase) are returned, in that order after
-   the intent.
+5. ``plan/robot`` (the robot's end-effector trajectory, each point with its time),
+   ``task/intent`` and ``predict/human`` (mean, standard deviation, phase) are returned,
+   in that order (:meth:`PredictorCore.outputs` yields each when it is ready).  The plan
+   is what the robot waits for (and the prediction's 6.6 kB put was measured to stall
+   7-12 ms now and then in Zenoh's put).  Once a task is decided and no other one can replace it
+   on this sample (``revise_samples``), the decided task's plan is computed before the
+   other candidates are scored.
 
 A motion starts when the hand has moved ``start_distance`` from where it rested (the
 observation then begins at the last resting sample, the shared start of Assumption 2)
@@ -53,7 +57,7 @@ from __future__ import annotations
 import collections
 import copy
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Iterator, Mapping
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -199,22 +203,33 @@ class PredictorCore:
 
     def on_hand(self, msg: dict, key: str) -> list[tuple[str, dict]]:
         """One hand sample; returns ``[(message type, message), ...]`` to publish."""
+        return list(self.outputs(msg, key))
+
+    def outputs(self, msg: dict, key: str) -> Iterator[tuple[str, dict]]:
+        """One hand sample's outputs, each yielded as soon as it is computed.
+
+        The same messages as :meth:`on_hand`, for a service that publishes the plan while
+        the rest is still being computed (module docstring, step 5).  Consume it to the
+        end: the motion's bookkeeping after the last output (has it ended?) belongs to the
+        sample.
+        """
         stamp = int(msg["stamp_ns"])
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            return []  # stale or repeated sample: order is the stamp order
+            return  # stale or repeated sample: order is the stamp order
         gap = None if self._last_stamp is None else (stamp - self._last_stamp) * 1e-9
         self._last_stamp = stamp
         if not msg.get("detected") or msg.get("position") is None or \
                 float(msg.get("confidence", 0.0)) < self.config.min_confidence:
-            return []
+            return
         p = np.asarray(msg["position"], dtype=float)
         if gap is not None and gap > self.config.max_gap_s:
             self._reset_motion()
             self._rest_anchor = None
             self._recent.clear()
         if not self.moving:
-            return self._idle(stamp, p, key, msg)
-        return self._moving(stamp, p, key, msg)
+            yield from self._idle(stamp, p, key, msg)
+        else:
+            yield from self._moving(stamp, p, key, msg)
 
     # --- motion segmentation ----------------------------------------------------------
 
@@ -246,20 +261,20 @@ class PredictorCore:
         speed = self._speed(stamp, p)
         if self._rest_anchor is None:
             self._rest_anchor = (stamp, p)
-            return []
+            return
         a_stamp, a_pos = self._rest_anchor
         moved = np.linalg.norm(p - a_pos)
         if moved < cfg.start_distance:
             if speed < cfg.rest_speed:
                 self._rest_anchor = (stamp, p)  # still resting: the motion will start here
-            return []
+            return
         # The motion began at the last resting sample.
         self.moving = True
         self._t0_ns = a_stamp
         self._t, self._x = [0.0], [a_pos]
         self._candidates = self.start_candidates(a_pos)
         self._trackers = {name: SUIITracker(self._suii(self.models[name])) for name in self._candidates}
-        return self._moving(stamp, p, key, msg, speed)
+        yield from self._moving(stamp, p, key, msg, speed)
 
     @property
     def candidates(self) -> tuple[str, ...]:
@@ -291,8 +306,8 @@ class PredictorCore:
         if len(self._t) > cfg.max_observation:
             self._reset_motion()
             self._rest_anchor = (stamp, p)
-            return []
-        out = self._predict(stamp, key, msg)
+            return
+        yield from self._predict(stamp, key, msg)
         # End of the motion: resting near the end of its phase, or resting long.
         phase = self._last_phase
         if speed < cfg.rest_speed:
@@ -304,7 +319,6 @@ class PredictorCore:
                 self._rest_anchor = (stamp, p)
         else:
             self._rest_since = None
-        return out
 
     def _suii(self, model: TaskModel):
         """The model's SUII estimator with at least ``axis_tolerance`` for observations."""
@@ -325,30 +339,57 @@ class PredictorCore:
         except KeyError:
             return None  # a model whose environment an obstacle message does not describe
 
-    def _predict(self, stamp, key, msg) -> list[tuple[str, dict]]:
+    def _decision_holds(self) -> str | None:
+        """The decided task if this sample cannot change the decision, else None.
+
+        Only a task that has led for ``revise_samples - 1`` samples in a row can replace
+        the decided one on this sample; if none has, the plan is the decided task's
+        whatever the other candidates score, and it is computed (and published) before
+        they are scored: ~0.8 ms per other candidate off the plan's latency
+        (``benchmarks/bench_cell_latency.py``).
+        """
+        if self._decided is None:
+            return None
+        leader, run = self._leading
+        reach = run + 1 if leader not in (None, self._decided) else 1
+        return self._decided if reach < self.config.revise_samples else None
+
+    def _estimate(self, name, t, x, estimates):
+        """Task ``name``'s SUII estimate of the observation (once per sample), None if
+        the observation cannot be that task (kept in ``estimates`` either way)."""
+        if name in estimates:
+            return estimates[name]
+        est = None
+        if name in self._candidates:
+            try:
+                est = self.models[name].forecaster.estimate_phase(t, x, tracker=self._trackers[name])
+            except ValueError:
+                est = None  # not monotone along this task's axis: it cannot be this task
+            if est is not None and est.observation.t.shape[0] < self.config.min_points:
+                est = None
+        estimates[name] = est
+        return est
+
+    def _predict(self, stamp, key, msg) -> Iterator[tuple[str, dict]]:
         self._last_phase = None
+        if not self._candidates:
+            return  # no task starts here (start gate): nothing to recognise or predict
         t = np.asarray(self._t)
         x = np.asarray(self._x)
-        estimates, loglik = {}, {}
-        if not self._candidates:
-            return []  # no task starts here (start gate): nothing to recognise or predict
+        inputs = [{"key": key, "seq": int(msg["seq"])}]
+        estimates: dict = {}
+        planned, human = self._decision_holds(), None
+        if planned is not None and self._estimate(planned, t, x, estimates) is not None:
+            plan, human = self._forecast(planned, estimates[planned], t, x, stamp, inputs)
+            yield ("robot_plan", plan)
+        else:
+            planned = None
+        loglik = {}
         for name, model in self.models.items():
-            if name not in self._candidates:
-                loglik[name] = -np.inf  # its demonstrations never start here
-                continue
-            try:
-                est = model.forecaster.estimate_phase(t, x, tracker=self._trackers[name])
-            except ValueError:
-                # Not monotone along this task's axis: the observation cannot be this task.
-                loglik[name] = -np.inf
-                continue
-            if est.observation.t.shape[0] < self.config.min_points:
-                loglik[name] = -np.inf
-                continue
-            estimates[name] = est
-            loglik[name] = model.forecaster.log_likelihood(est)
-        if not estimates:
-            return []
+            est = self._estimate(name, t, x, estimates)
+            loglik[name] = -np.inf if est is None else model.forecaster.log_likelihood(est)
+        if all(e is None for e in estimates.values()):
+            return
         probs = task_probabilities(loglik, self._priors_for(loglik))
         best = max(probs, key=probs.get)
         # Decided once a task passes the threshold; revised only when another one does
@@ -363,37 +404,43 @@ class PredictorCore:
         if self._leading[0] is not None and self._leading[1] >= need:
             self._decided = best
         task = self._decided or best
-        if task not in estimates:  # the decided task no longer fits: fall back to the best
+        if estimates.get(task) is None:  # the decided task no longer fits: fall back to the best
             task = best
-        inputs = [{"key": key, "seq": int(msg["seq"])}]
-        intent = {"stamp_ns": stamp, "inputs": inputs,
-                  "probabilities": {k: float(v) for k, v in probs.items()},
-                  "decided": self._decided}
+        assert planned in (None, task), (planned, task)  # _decision_holds said it could not change
+        if planned is None:
+            plan, human = self._forecast(task, estimates[task], t, x, stamp, inputs)
+            yield ("robot_plan", plan)
+        yield ("task_intent", {"stamp_ns": stamp, "inputs": inputs,
+                               "probabilities": {k: float(v) for k, v in probs.items()},
+                               "decided": self._decided})
+        yield ("human_prediction", human())
+
+    def _forecast(self, task, est, t, x, stamp, inputs) -> tuple[dict, Callable[[], dict]]:
+        """Task ``task``'s ``plan/robot`` for the observation, and a function building
+        its ``predict/human`` (after the plan is out)."""
         model = self.models[task]
         env = self._env_for(model)
-        est = estimates[task]
         fc = model.forecaster.forecast(t, x, env=env, estimate=est)
         self._last_phase = fc.phase_last
         used = inputs + ([{"key": self.obstacle_key, "seq": int(self.obstacle["seq"])}]
                          if env is not None else [])
         times_ns = (self._t0_ns + np.round(fc.t * 1e9)).astype(np.int64)
         times_ns = np.maximum(times_ns, 0)
-        std = np.sqrt(np.clip(np.diagonal(fc.human_cov, axis1=1, axis2=2), 0.0, None))
         label = "eipromp" if fc.env_used else "ipromp"
-        human = {"stamp_ns": stamp, "inputs": used, "task": task, "phase": float(fc.phase_last),
-                 "phase_index": int(est.index_last), "times_ns": times_ns.tolist(),
-                 "mean": fc.human_mean.tolist(), "std": std.tolist(), "model": label,
-                 "env": None if env is None else [float(v) for v in env]}
         # The robot plans the rest of the motion, from the current phase on, every PLAN_DT_S.
         k = min(int(est.index_last), len(times_ns) - 1)
         plan_t, plan_p = resample_in_time(times_ns[k:], fc.robot_mean[k:], PLAN_DT_S)
         plan = {"stamp_ns": stamp, "inputs": used, "task": task,
                 "times_ns": plan_t.tolist(), "positions": plan_p.tolist(),
                 "orientations": [list(GRIPPER_DOWN)] * len(plan_t), "model": label}
-        # The plan before the human prediction: the plan is what the robot waits for, and the
-        # prediction's publication (6.6 kB) was measured to stall for 7-12 ms now and then in
-        # Zenoh's put (on the second sample of each motion, in 4 of 4 measured runs).
-        return [("task_intent", intent), ("robot_plan", plan), ("human_prediction", human)]
+
+        def human() -> dict:
+            std = np.sqrt(np.clip(np.diagonal(fc.human_cov, axis1=1, axis2=2), 0.0, None))
+            return {"stamp_ns": stamp, "inputs": used, "task": task, "phase": float(fc.phase_last),
+                    "phase_index": int(est.index_last), "times_ns": times_ns.tolist(),
+                    "mean": fc.human_mean.tolist(), "std": std.tolist(), "model": label,
+                    "env": None if env is None else [float(v) for v in env]}
+        return plan, human
 
     def _priors_for(self, loglik):
         return None if self.priors is None else {k: self.priors[k] for k in loglik}

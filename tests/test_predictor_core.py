@@ -70,8 +70,8 @@ def test_recognises_the_task_early_and_predicts_the_rest(setup, label):
         if not out:
             continue
         types = [t for t, _ in out]
-        assert types == ["task_intent", "robot_plan", "human_prediction"]  # the plan first
-        intent, plan, human = (o for _, o in out)
+        assert types == ["robot_plan", "task_intent", "human_prediction"]  # the plan first
+        plan, intent, human = (o for _, o in out)
         assert abs(sum(intent["probabilities"].values()) - 1.0) < 1e-9
         ratio = (m["stamp_ns"] - start) / (end - start)
         decided.append((ratio, intent["decided"]))
@@ -305,3 +305,67 @@ def test_a_decision_is_revised_only_on_revise_samples_in_a_row(setup, monkeypatc
     assert len(decided) == len(script)
     assert decided[:9] == [None] + ["OHTH_screw"] * 8  # the 2-sample flip did not revise it
     assert decided[9:12] == ["OHTH_screw"] * 3 and decided[12] == "OHTH_screwdriver"
+    # each sample's plan is for the task decided on that very sample: the revising one
+    # included, though the plan is computed before the candidates are scored when the
+    # decision cannot change
+    planned = [o["task"] for out in outs for t, o in out if t == "robot_plan"][:len(script)]
+    assert planned[1:] == decided[1:]
+
+
+def _all_scored_first(monkeypatch):
+    """Make the core score every candidate before it plans (the order before the plan
+    was moved ahead of the scoring)."""
+    monkeypatch.setattr(PredictorCore, "_decision_holds", lambda self: None)
+
+
+@pytest.mark.parametrize("label", ["handover_screw", "handover_screwdriver", "OCWC"])
+def test_planning_before_scoring_gives_the_same_messages(setup, label, monkeypatch):
+    """The decided task's plan, computed before the other candidates are scored, is the
+    message the core gave when it scored every task first, and so are the intent and the
+    human prediction, sample by sample."""
+    models, held = setup
+    demo = held[label]
+    msgs, _, _ = stream(demo, rest_s=0.5)
+
+    def outputs():
+        core = PredictorCore(models)
+        if label == "OCWC":
+            core.on_obstacle(obstacle_of(demo), "env/obstacle")
+        return [sorted(out, key=lambda to: to[0]) for out in run(core, msgs)]
+
+    staged = outputs()
+    with monkeypatch.context() as mp:
+        _all_scored_first(mp)
+        reference = outputs()
+    assert sum(1 for out in staged if out) > 10
+    assert staged == reference
+
+
+def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, monkeypatch):
+    """Both hand-over tasks start at the same place, so both stay candidates for the whole
+    reach; once one is decided (and cannot be replaced on the sample) the plan is the
+    first output, yielded before any task's likelihood is computed."""
+    from pickassist.forecast import IndexForecaster
+
+    models, held = setup
+    msgs, _, _ = stream(held["handover_screwdriver"], rest_s=0.5)
+    scored = []
+    real = IndexForecaster.log_likelihood
+    monkeypatch.setattr(IndexForecaster, "log_likelihood",
+                        lambda self, est: scored.append(1) or real(self, est))
+    core = PredictorCore(models)
+    early = 0
+    for m in msgs:
+        decided_before = core._decided
+        gen = core.outputs(m, "hands/right")
+        scored.clear()
+        first = next(gen, None)
+        if first is None:
+            continue
+        assert first[0] == "robot_plan"
+        if decided_before is not None and len(core.candidates) > 1:
+            assert not scored  # nothing scored yet
+            early += 1
+        assert [t for t, _ in gen] == ["task_intent", "human_prediction"]
+        assert scored  # the intent's probabilities: every candidate scored after the plan
+    assert early > 5

@@ -40,7 +40,8 @@ class PredictorService:
 
     def _on_hand(self, msg: dict, key: str) -> None:
         was_moving = self.core.moving
-        for msg_type, out in self.core.on_hand(msg, self._local(key)):
+        # each output goes out as soon as the core has it: the plan first
+        for msg_type, out in self.core.outputs(msg, self._local(key)):
             self.pubs[msg_type].publish(out)
         if self.core.moving and not was_moving and not self.core.candidates:
             start = ", ".join(f"{v:.3f}" for v in self.core.motion_start)
