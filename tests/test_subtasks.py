@@ -651,8 +651,41 @@ def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     assert _sequence(events) == ["PUO", "HO", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
     assert any(d["code"] == "plan_rejected" and "workspace" in d["message"] for d in diags)
     assert any(e["event"] == "meet_hand" and e["subtask"] == "HO" for e in events)
+    # plans kept coming (each rejected): the hand was met only after meet_after_ns
+    ho_start = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "started")
+    met = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "meet_hand")
+    assert met - ho_start >= core.cfg.meet_after_ns
     rel = next(e for e in events if e["event"] == "released")
     assert rel["subtask"] == "CO-R"
+
+
+def test_handover_after_the_plans_stopped_meets_the_resting_hand_at_once(arm):
+    """Cell runs: the person's reach (1.1-1.6 s) was over, and the predictor's plans with
+    it, 2-3 s before the pick-up ended; HO then waited ``meet_after_ns`` (1.5 s) for a plan
+    that could not come.  With the newest plan older than ``plans_gone_ns`` the resting
+    hand is met as soon as HO finds no acceptable plan; with plans still coming (the test
+    above) it waits as before."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]  # out of the workspace: HO cannot take it
+    events, t, seq = [], T0, 0
+    while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
+        core.step(t)
+        if t < T0 + 1_500_000_000 and (t // DT) % 10 == 0:  # the person's reach: plans come
+            seq += 1
+            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t, [2.0])
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        events += [m for kind, m in core.drain() if kind == "task_status"]
+        t += DT
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
+    ho_start = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "started")
+    met = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "meet_hand")
+    assert ho_start > T0 + 2_500_000_000  # the pick-up outlasted the plans by far
+    assert met - ho_start < 200_000_000  # at once, not meet_after_ns (1.5 s) later
 
 
 def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(arm):

@@ -99,6 +99,12 @@ class ExecutorConfig:
     above-beside it (within CO-R's 5 cm release distance)."""
     meet_after_ns: int = 1_500_000_000
     """HO: how long without an acceptable plan before a resting hand is met directly."""
+    plans_gone_ns: int = 600_000_000
+    """… or at once, the first time, if the newest plan/robot is older than this: the
+    predictor publishes a plan for every hand sample of a motion (every 60-110 ms in the
+    cell) and none once the motion has ended, so no plan is coming.  A hand-over's HO
+    starts after the pick-up, 2-3 s after the person's reach ended (cell runs): it waited
+    ``meet_after_ns`` for nothing."""
     meet_rest: float = 0.01
     """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
     goal_tolerance: float = 0.005
@@ -271,6 +277,7 @@ class _FollowPlans(_Stage):
         self.accepted = 0
         self.near_since: int | None = None
         self.meeting = False
+        self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
         self.stalled_since: int | None = None
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
             core._try_plan(core._pending_plan, now)
@@ -280,8 +287,11 @@ class _FollowPlans(_Stage):
             return core.follower.done(now)
         stalled = self.accepted == 0 or (core.paused and core.follower.at_rest)
         self.stalled_since = (self.stalled_since or now) if stalled else None
-        if (stalled and self.meet_resting_hand and now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
+        waited = stalled and (now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
+                              or (not self.meet_tried and core.plans_stopped(now)))
+        if (waited and self.meet_resting_hand
                 and (core.follower.done(now) or core.paused) and core.hand_resting(now)):
+            self.meet_tried = True
             hand = core.fresh_hand(now)
             d = hand - core.tcp_position
             dist = float(np.linalg.norm(d))
@@ -440,6 +450,7 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
+        self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
@@ -489,6 +500,9 @@ class ExecutorCore:
 
     def on_plan(self, msg: dict, now_ns: int) -> Verdict | None:
         """plan/robot: follow it if a plan-following subtask of its task is running."""
+        stamp = int(msg.get("stamp_ns", 0))
+        if self._newest_plan_ns is None or stamp > self._newest_plan_ns:
+            self._newest_plan_ns = stamp
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
             if getattr(stage, "meeting", False):
@@ -659,6 +673,11 @@ class ExecutorCore:
             self.arm.set_joints(self.follower.q)  # fk moved the model arm: back to the real one
             self._goal_of = traj
         return float(np.linalg.norm(self._tcp - self._goal)) < self.cfg.goal_tolerance
+
+    def plans_stopped(self, now_ns: int) -> bool:
+        """Plans came, and the newest is older than ``plans_gone_ns``: the predictor's
+        motion is over (unknown before the first plan: False)."""
+        return self._newest_plan_ns is not None and now_ns - self._newest_plan_ns > self.cfg.plans_gone_ns
 
     def hand_resting(self, now_ns: int) -> bool:
         """The hand has been observed for ``release_hold_ns`` and moved under ``meet_rest``."""
