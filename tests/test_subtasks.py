@@ -206,7 +206,11 @@ def test_rejected_plan_nothing_moves_and_reported(arm):
                             down_quat(), down_quat(), t, 3.0)
     v = core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=7, task="OHTR_screwdriver"), t)
     assert v is not None and not v.ok
-    for _ in range(100):
+    for k in range(100):
+        if k % 10 == 9:  # the predictor goes on sending it (a plan every 100 ms), re-stamped
+            dt = t - int(tt[0])
+            again = core.on_plan(plan_message(tt + dt, pp, oo, stamp_ns=t, seq=8 + k, task="OHTR_screwdriver"), t)
+            assert again is not None and again.reason == v.reason
         core.on_hand(_hand_msg(t, HO_POINT), t)
         core.step(t)
         t += DT
