@@ -18,11 +18,12 @@ the recorder runs at a lower priority, so they carry its own scheduling delay as
 
 Breakdown per plan: ``compute`` is the predictor core's time from that hand sample to
 its plan (the core yields the plan first, the service publishes it at once), measured
-afterwards in this process by feeding the run's recorded hand and obstacle messages to a fresh :class:`~pickassist.predictor_core.PredictorCore` (the replay
-regression's order; it must reproduce the run's plans exactly, ``replay_exact``), the
-minimum over ``--replays`` replays (the work itself, without contention); ``codec`` the
-decode of the hand sample plus the encode of the plan; ``bus_sched`` =
-latency - compute - codec: routing, the predictor's wake-up and waiting for a core.
+afterwards in this process by feeding the run's recorded hand and obstacle messages to
+a fresh :class:`~pickassist.predictor_core.PredictorCore` (the replay regression's
+order; it must reproduce the run's plans exactly, ``replay_exact``), the minimum over
+``--replays`` replays (the work itself, without contention); ``codec`` the decode of
+the hand sample plus the encode of the plan; ``bus_sched`` = latency - compute - codec:
+routing, the predictor's wake-up and waiting for a core.
 
 ``hand_interval`` is the time between consecutive ``hands/right`` samples at the router:
 a setting that starves the world's cameras shows there (fewer, later hand samples).

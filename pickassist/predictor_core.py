@@ -21,9 +21,9 @@ Per hand sample, while a motion is under way (Qian et al., §4):
    ``task/intent`` and ``predict/human`` (mean, standard deviation, phase) are returned,
    in that order (:meth:`PredictorCore.outputs` yields each when it is ready).  The plan
    is what the robot waits for (and the prediction's 6.6 kB put was measured to stall
-   7-12 ms now and then in Zenoh's put).  Once a task is decided and no other one can replace it
-   on this sample (``revise_samples``), the decided task's plan is computed before the
-   other candidates are scored.
+   7-12 ms now and then in Zenoh's put).  Once a task is decided and no other one can
+   replace it on this sample (``revise_samples``), the decided task's plan is computed
+   before the other candidates are scored.
 
 A motion starts when the hand has moved ``start_distance`` from where it rested (the
 observation then begins at the last resting sample, the shared start of Assumption 2)
