@@ -692,6 +692,45 @@ def test_handover_after_the_plans_stopped_meets_the_resting_hand_at_once(arm):
     assert met - ho_start < 200_000_000  # at once, not meet_after_ns (1.5 s) later
 
 
+def test_a_meeting_move_stopped_by_the_watchdog_is_not_taken_for_done(arm):
+    """Cell run OCWC seed 0 (a starved camera: hand samples 130-340 ms apart, up to 360 ms
+    old): the watchdog stopped the move to the resting hand, and the subtask counted as done
+    with the arm still far away, so CO-R waited for good.  Here the hand samples stop for
+    0.7 s just after the meeting move started: it is stopped, the hand is met again once
+    it is seen again, HO ends there and the tool is released."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]
+    events, diags, t, seq, dropout, tcp_at_ho_end = [], [], T0, 0, None, None
+    while t < T0 + 25_000_000_000 and not (core.completed and core.task is None):
+        core.step(t)
+        if t < T0 + 1_500_000_000 and (t // DT) % 10 == 0:
+            seq += 1
+            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t, [2.0])
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
+        blind = dropout is not None and dropout <= t < dropout + 700_000_000
+        if (t // DT) % 3 == 0 and not blind:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        for kind, m in core.drain():
+            (events if kind == "task_status" else diags).append(m)
+            if kind == "task_status" and m["event"] == "meet_hand" and dropout is None:
+                dropout = t + 100_000_000  # the camera starves just after the move starts
+            if kind == "task_status" and m["subtask"] == "HO" and m["state"] == "done":
+                tcp_at_ho_end = core.tcp_position.copy()
+        t += DT
+    ev = [(e["subtask"], e["event"]) for e in events]
+    assert any(d["code"] == "watchdog" for d in diags), diags
+    # HO ended with the tool at the hand (CO-R's release distance), not where it was stopped
+    assert tcp_at_ho_end is not None and np.linalg.norm(tcp_at_ho_end - HO_POINT) < core.cfg.release_distance
+    i = ev.index(("HO", "meet_interrupted"))
+    assert ("HO", "meet_hand") in ev[i:]  # met again
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
+    released = next(e for e in events if e["event"] == "released")
+    assert released["subtask"] == "CO-R"
+
+
 def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(arm):
     """The direct approach to a hand 7 cm from the box's corner brings the fingers inside
     the 2 cm margin (rejected, reported); the meeting point beside the hand, away from the

@@ -284,7 +284,17 @@ class _FollowPlans(_Stage):
 
     def update(self, core, now):
         if self.meeting:
-            return core.follower.done(now)
+            if not core.paused:
+                return core.follower.done(now)
+            # stopped on the way (the watchdog: the hand samples went stale): the arm is not
+            # at the hand, so the subtask is not done (cell run OCWC seed 0: the covering
+            # counted as laid 57 cm short, and CO-R waited for good); the hand is met again
+            # once it is seen resting
+            if not core.follower.at_rest:
+                return False
+            self.meeting, self.meet_tried, self.t0 = False, False, now
+            core._event("meet_interrupted", "the move to the hand was stopped on the way: "
+                                            "meeting it again when it is seen resting", now)
         stalled = self.accepted == 0 or (core.paused and core.follower.at_rest)
         self.stalled_since = (self.stalled_since or now) if stalled else None
         waited = stalled and (now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
