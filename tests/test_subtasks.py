@@ -692,6 +692,46 @@ def test_handover_after_the_plans_stopped_meets_the_resting_hand_at_once(arm):
     assert met - ho_start < 200_000_000  # at once, not meet_after_ns (1.5 s) later
 
 
+@pytest.mark.parametrize("detour_s", [3.0, None])
+def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, detour_s):
+    """The person's reach was over before the pick-up: HO starts with the newest plan
+    ended (caught up, re-timed from now) and the hand resting at its end.  A plan with a
+    long detour over the box (``detour_s`` per leg) would be caught up later than a move
+    straight to the hand, which is taken instead; a short one straight to the hand is
+    caught up as before (``None``)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    over_box = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    events, diags, t, seq, ho_start = [], [], T0, 0, None
+    while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
+        core.step(t)
+        if t < T0 + 1_000_000_000 and (t // DT) % 10 == 0:  # the reach: plans come, then none
+            seq += 1
+            points, legs = ([HO_POINT + [0.1, -0.2, 0.05], over_box, HO_POINT], [detour_s, detour_s]) \
+                if detour_s else ([HO_POINT + [0.0, -0.1, 0.0], HO_POINT], [0.6])
+            tt, pp, oo, _ = _waypoint_plan(points, t, legs)
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        for kind, m in core.drain():
+            (events if kind == "task_status" else diags).append(m)
+        t += DT
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
+    assert any(d["code"] == "plan_caught_up" for d in diags), diags
+    ho = [e for e in events if e["subtask"] == "HO"]
+    met = [e for e in ho if e["event"] == "meet_hand"]
+    if detour_s:
+        assert len(met) == 1 and met[0]["stamp_ns"] == ho[0]["stamp_ns"], ho  # at once
+        done_in = float(met[0]["detail"].split("done ")[1].split(" s")[0])
+        caught_in = float(met[0]["detail"].split("caught up ")[1].split(" s")[0])
+        assert done_in < caught_in
+        assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < caught_in
+    else:
+        assert not met, ho
+
+
 def test_a_meeting_move_stopped_by_the_watchdog_is_not_taken_for_done(arm):
     """Cell run OCWC seed 0 (a starved camera: hand samples 130-340 ms apart, up to 360 ms
     old): the watchdog stopped the move to the resting hand, and the subtask counted as done

@@ -281,6 +281,33 @@ class _FollowPlans(_Stage):
         self.stalled_since: int | None = None
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
             core._try_plan(core._pending_plan, now)
+            self._meet_if_quicker(core, now)
+
+    def _meet_if_quicker(self, core, now):
+        """The newest plan was caught up (it had ended: the person was faster than the
+        pick-up), no plan is coming and the hand rests: meet the hand directly instead if
+        that is done sooner.  The caught-up plan is re-timed up to 2.8 times slower (cell run
+        OHTH_screw seed 1: HO took 5.9 s on it).  Replayed over 32 recorded hand-overs, HO
+        ended 0.1-3.7 s sooner in 10 of them and later in none."""
+        caught = core.follower.traj
+        if (caught is None or core._live_plan or self.accepted != 1 or not self.meet_resting_hand
+                or not core.plans_stopped(now) or not core.hand_resting(now) or not core.follower.at_rest):
+            return
+        hand = core.fresh_hand(now)
+        if self.partner_offset is not None:
+            meet = core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=True)
+        else:
+            meet = core._meet(hand, now, dry=True)
+        # a followed plan ends at its goal (at_plan_goal), often well before its slow last
+        # stretch; the meeting move once it has settled on its end
+        caught_ns = core.goal_reached_ns(caught)
+        if meet is None or meet.end_ns >= caught_ns:
+            return
+        core.follower.hold()  # at rest, and neither has moved it yet
+        core.follower.follow(meet, now)
+        self.meeting = True
+        core._event("meet_hand", f"meeting the resting hand: done {(meet.end_ns - now) / 1e9:.1f} s from now, "
+                                 f"the outdated plan caught up {(caught_ns - now) / 1e9:.1f} s", now)
 
     def update(self, core, now):
         if self.meeting:
@@ -684,6 +711,15 @@ class ExecutorCore:
             self._goal_of = traj
         return float(np.linalg.norm(self._tcp - self._goal)) < self.cfg.goal_tolerance
 
+    def goal_reached_ns(self, traj: JointTrajectory) -> int:
+        """When ``traj``'s reference comes within ``goal_tolerance`` of its last point (the
+        TCP at its waypoints), for good: where :meth:`at_plan_goal` would end it."""
+        tcp = np.array([self.arm.fk(q)[0] for q in traj.q])
+        self.arm.set_joints(self.follower.q)  # fk moved the model arm: back to the real one
+        far = np.flatnonzero(np.linalg.norm(tcp - tcp[-1], axis=1) >= self.cfg.goal_tolerance)
+        k = int(far[-1]) + 1 if far.size else 0
+        return int(traj.times_ns[min(k, len(traj.times_ns) - 1)])
+
     def plans_stopped(self, now_ns: int) -> bool:
         """Plans came, and the newest is older than ``plans_gone_ns``: the predictor's
         motion is over (unknown before the first plan: False)."""
@@ -950,8 +986,9 @@ class ExecutorCore:
             stage.accepted += 1
         return v
 
-    def _meet_at(self, target: np.ndarray, now: int) -> bool:
-        """A checked move to ``target``, straight or over the top (``meet_lift``)."""
+    def _meet_at(self, target: np.ndarray, now: int, dry: bool = False) -> JointTrajectory | None:
+        """A checked move to ``target``, straight or over the top (``meet_lift``): started
+        (or only returned, ``dry``), None if none passes."""
         z = max(self._tcp[2], target[2]) + self.cfg.meet_lift
         routes = [(), (np.array([self._tcp[0], self._tcp[1], z]),)]
         box = self.scene.obstacle
@@ -960,14 +997,14 @@ class ExecutorCore:
             routes.append((np.array([self._tcp[0], self._tcp[1], z]), np.array([target[0], target[1], z])))
         for via in routes:
             try:
-                self._move_to(target, self._tcp_o, now, "meet_hand", via=via)
-                return True
+                return self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry)
             except _Failed:
                 continue  # each rejection is on diag/executor
-        return False
+        return None
 
-    def _meet(self, hand: np.ndarray, now: int) -> bool:
-        """Start a checked move that brings the tool to a resting hand; False if none passes.
+    def _meet(self, hand: np.ndarray, now: int, dry: bool = False) -> JointTrajectory | None:
+        """Start a checked move that brings the tool to a resting hand (or only return it,
+        ``dry``); None if none passes.
 
         Tried in turn: ``meet_gap`` short of the hand on the line from the tool; then
         ``meet_side`` from the hand on its side away from the obstacle box, diagonally
@@ -998,14 +1035,14 @@ class ExecutorCore:
         for via in lifted:
             for target in targets:
                 try:
-                    self._move_to(target, self._tcp_o, now, "meet_hand", via=via)
-                    if via:
+                    traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry)
+                    if via and not dry:
                         self._event("meet_over", f"meeting the hand over the top, "
                                                  f"{cfg.meet_lift * 100:.0f} cm above", now)
-                    return True
+                    return traj
                 except _Failed:
                     continue  # each rejection is on diag/executor
-        return False
+        return None
 
     def _blend_clearance(self, traj: JointTrajectory, now: int) -> Verdict | None:
         """The motion the arm would really make into ``traj``, swept for clearance.
@@ -1184,8 +1221,10 @@ class ExecutorCore:
         return (float(lim.velocity.min()) * sc.velocity_margin,
                 float(lim.acceleration.min()) * sc.acceleration_margin)
 
-    def _move_to(self, pos, quat, now: int, label: str, via=(), leaving: bool = False) -> None:
-        """Plan, check and start one of the executor's own moves; _Failed if rejected.
+    def _move_to(self, pos, quat, now: int, label: str, via=(), leaving: bool = False,
+                 dry: bool = False) -> JointTrajectory:
+        """Plan, check and start one of the executor's own moves (``dry``: only plan and
+        check it); returns its joint trajectory, _Failed if rejected.
 
         Straight min-jerk legs from the TCP through the points ``via`` (same orientation
         change spread over the legs' ends) to ``pos``, each leg timed as
@@ -1240,8 +1279,10 @@ class ExecutorCore:
                 # start from the current joints exactly (the first waypoint is the current pose)
                 qs = v.joints.copy()
                 qs[0] = self.follower.q
-                self.follower.follow(JointTrajectory(v.times_ns, qs), now)
-                return
+                traj = JointTrajectory(v.times_ns, qs)
+                if not dry:  # dry: checked and returned, not started
+                    self.follower.follow(traj, now)
+                return traj
             if v.reason not in ("velocity", "acceleration"):
                 break
             durs = [d * 1.6 for d in durs]
