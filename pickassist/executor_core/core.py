@@ -283,6 +283,13 @@ class _FollowPlans(_Stage):
             core._try_plan(core._pending_plan, now)
             self._meet_if_quicker(core, now)
 
+    def _meet_hand(self, core, hand, now, dry=False):
+        """The executor's own checked move to a resting hand (covering: to the hand shifted
+        by ``partner_offset``), started or only planned (``dry``); None if none passes."""
+        if self.partner_offset is not None:
+            return core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=dry)
+        return core._meet(hand, now, dry=dry)
+
     def _meet_if_quicker(self, core, now):
         """The newest plan was caught up (it had ended: the person was faster than the
         pick-up), no plan is coming and the hand rests: meet the hand directly instead if
@@ -293,11 +300,7 @@ class _FollowPlans(_Stage):
         if (caught is None or core._live_plan or self.accepted != 1 or not self.meet_resting_hand
                 or not core.plans_stopped(now) or not core.hand_resting(now) or not core.follower.at_rest):
             return
-        hand = core.fresh_hand(now)
-        if self.partner_offset is not None:
-            meet = core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=True)
-        else:
-            meet = core._meet(hand, now, dry=True)
+        meet = self._meet_hand(core, core.fresh_hand(now), now, dry=True)
         # a followed plan ends at its goal (at_plan_goal), often well before its slow last
         # stretch; the meeting move once it has settled on its end
         caught_ns = core.goal_reached_ns(caught)
@@ -332,10 +335,8 @@ class _FollowPlans(_Stage):
             hand = core.fresh_hand(now)
             d = hand - core.tcp_position
             dist = float(np.linalg.norm(d))
-            if self.partner_offset is not None:
-                met = core._meet_at(hand + np.asarray(self.partner_offset, float), now)
-            else:
-                met = dist > core.cfg.meet_gap and core._meet(hand, now)
+            met = (self.partner_offset is not None or dist > core.cfg.meet_gap) \
+                and self._meet_hand(core, hand, now)
             if met:
                 core.paused = False
                 core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
