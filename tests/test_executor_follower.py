@@ -95,3 +95,37 @@ def test_smooth_stop():
     assert np.all(acc <= LIM.acceleration + 1e-6)
     # stopping distance of a constant-deceleration stop: v^2 / (2 a)
     assert abs(qs[-1][0] - qs[0][0]) < v0**2 / (2 * LIM.acceleration[0]) + 0.02
+
+
+def test_a_move_from_rest_is_followed_from_its_start_without_a_blend():
+    """An own move starts where the arm rests: blended in from the held reference it lags
+    while the blend weight rises (a 0.5 s move: 0.06 rad); followed from its start it
+    lags only by what the acceleration limit costs."""
+    goal = HOME_Q + [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]
+    lags = {}
+    for from_rest in (False, True):
+        f = JointFollower(HOME_Q, LIM.velocity, LIM.acceleration * 2.0)
+        t = 0
+        f.step(t)
+        f.follow(_ramp(HOME_Q, goal, t, 0.6), t, from_rest=from_rest)
+        lag = []
+        for _ in range(70):
+            t += DT
+            f.step(t)
+            lag.append(f.lag)
+        lags[from_rest] = max(lag)
+        assert f.reached(t)
+    assert lags[True] < 0.008 and lags[False] > 0.03, lags  # measured 0.004 and 0.048
+
+
+def test_from_rest_still_blends_out_of_a_moving_reference():
+    """``from_rest`` only skips the blend when nothing is being followed: a move handed
+    over while the reference still moves is blended in as before (continuous)."""
+    f = JointFollower(HOME_Q, LIM.velocity, LIM.acceleration)
+    t = 0
+    f.step(t)
+    f.follow(_ramp(HOME_Q, HOME_Q + [1.0, 0, 0, 0, 0, 0], t, 2.0), t)
+    t, _, _ = _run(f, t, 50)  # half way: moving
+    q_ref_before = f.reference(t)[0]
+    f.follow(_ramp(f.q.copy(), HOME_Q, t, 1.0), t, from_rest=True)
+    np.testing.assert_allclose(f.reference(t)[0], q_ref_before, atol=1e-9)

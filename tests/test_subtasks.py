@@ -700,9 +700,14 @@ def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, 
     straight to the hand, which is taken instead; a short one straight to the hand is
     caught up as before (``None``)."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
-    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)
     over_box = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
-    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
+    lifted = tool + [0.0, 0.0, core.cfg.lift_height]  # where the pick-up ends
+    # the detour's hand rests at the hand-over point; the short plan goes half the way to
+    # a hand 14 cm from the lift (CO-R meets it from there)
+    rest = HO_POINT if detour_s else lifted + [0.14, 0.0, 0.0]
+    hand = _hand_towards(rest, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
     core.on_intent({"decided": "OHTH_screwdriver"}, T0)
     events, diags, t, seq, ho_start = [], [], T0, 0, None
     while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
@@ -710,7 +715,7 @@ def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, 
         if t < T0 + 1_000_000_000 and (t // DT) % 10 == 0:  # the reach: plans come, then none
             seq += 1
             points, legs = ([HO_POINT + [0.1, -0.2, 0.05], over_box, HO_POINT], [detour_s, detour_s]) \
-                if detour_s else ([HO_POINT + [0.0, -0.1, 0.0], HO_POINT], [0.6])
+                if detour_s else ([lifted, (lifted + rest) / 2.0], [0.6])
             tt, pp, oo, _ = _waypoint_plan(points, t, legs)
             core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
         if (t // DT) % 3 == 0:
@@ -729,7 +734,9 @@ def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, 
         assert done_in < caught_in
         assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < caught_in
     else:
-        assert not met, ho
+        assert not met, [e.get("detail") for e in ho]  # the caught-up plan was followed
+        # to its end, half way to the hand, and CO-R met the hand from there
+        assert any(e["subtask"] == "CO-R" and e["event"] == "meet_hand" for e in events), events
 
 
 def test_a_meeting_move_stopped_by_the_watchdog_is_not_taken_for_done(arm):

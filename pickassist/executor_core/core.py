@@ -119,12 +119,14 @@ class ExecutorConfig:
     approach_height: float = 0.10
     lift_height: float = 0.12
     retreat_back: float = 0.10
-    move_speed: float = 0.4
-    """Average TCP speed of the executor's own moves (m/s)."""
-    min_move_s: float = 0.5
-    limit_fraction: float = 0.7
+    tcp_speed: float = 0.75
+    """Largest TCP speed of the executor's own moves (m/s): the peak of the minimum-jerk
+    moves they replaced (0.4 m/s on average)."""
+    limit_fraction: float = 0.85
     """Fraction of the joint velocity and acceleration limits the executor's own moves are
-    planned for (the min-jerk peaks; the plan checks use the full limits)."""
+    timed for (:func:`~pickassist.executor_core.timing.straight_leg`); the plan checks use
+    the full limits.  The checks re-solve the waypoints' IK and difference them: at 0.95
+    a pick-up's descent measured 4.9 of 5.0 rad/s^2."""
     gripper_speed: float = 0.10
     """Opening/closing rate of the gripper (m/s)."""
     grasp_squeeze: float = 0.004
@@ -198,11 +200,16 @@ class _Stage:
 
 
 class _Move(_Stage):
-    """Straight-line min-jerk move of the TCP to a target pose computed at start."""
+    """Time-optimal straight-line move of the TCP to a target pose computed at start."""
 
     def __init__(self, label: str, target, wait_ns: int = 0, after_gripper: bool = False,
-                 on_start=None, leaving: bool = False):
+                 on_start=None, leaving: bool = False, settle: bool = True):
         self.label = label
+        self.settle = settle
+        """Done once the arm has settled at rest on the target; False: once it is within
+        the follower's ``settle_tol`` of it, where the next stage is another of the
+        executor's own moves or the gripper (the arm ends a time-optimal move 5-7 mrad
+        behind it, and creeping the rest of the way took 150-280 ms)."""
         self.leaving = leaving  # a move away: checked at "never closer than now" (see _move_to)
         self.on_start = on_start  # callable(core) once the move has started (e.g. open)
         self.target = target  # callable(core) -> (pos, quat) or None (not yet known)
@@ -228,7 +235,7 @@ class _Move(_Stage):
             if self.on_start is not None:
                 self.on_start(core)
             return False
-        return core.follower.done(now)
+        return core.follower.done(now) if self.settle else core.follower.reached(now)
 
 
 class _Gripper(_Stage):
@@ -280,8 +287,9 @@ class _FollowPlans(_Stage):
         self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
         self.stalled_since: int | None = None
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
+            arrived = core.follower.reached(now)  # the pick-up's lift, before a plan replaces it
             core._try_plan(core._pending_plan, now)
-            self._meet_if_quicker(core, now)
+            self._meet_if_quicker(core, now, arrived)
 
     def _meet_hand(self, core, hand, now, dry=False):
         """The executor's own checked move to a resting hand (covering: to the hand shifted
@@ -290,7 +298,7 @@ class _FollowPlans(_Stage):
             return core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=dry)
         return core._meet(hand, now, dry=dry)
 
-    def _meet_if_quicker(self, core, now):
+    def _meet_if_quicker(self, core, now, arrived: bool):
         """The newest plan was caught up (it had ended: the person was faster than the
         pick-up), no plan is coming and the hand rests: meet the hand directly instead if
         that is done sooner.  The caught-up plan is re-timed up to 2.8 times slower (cell run
@@ -298,7 +306,7 @@ class _FollowPlans(_Stage):
         ended 0.1-3.7 s sooner in 10 of them and later in none."""
         caught = core.follower.traj
         if (caught is None or core._live_plan or self.accepted != 1 or not self.meet_resting_hand
-                or not core.plans_stopped(now) or not core.hand_resting(now) or not core.follower.at_rest):
+                or not core.plans_stopped(now) or not core.hand_resting(now) or not arrived):
             return
         meet = self._meet_hand(core, core.fresh_hand(now), now, dry=True)
         # a followed plan ends at its goal (at_plan_goal), often well before its slow last
@@ -306,16 +314,16 @@ class _FollowPlans(_Stage):
         caught_ns = core.goal_reached_ns(caught)
         if meet is None or meet.end_ns >= caught_ns:
             return
-        core.follower.hold()  # at rest, and neither has moved it yet
-        core.follower.follow(meet, now)
+        core.follower.hold()  # (nearly) at rest, and the caught-up plan has not moved it yet
+        core.follower.follow(meet, now, from_rest=True)
         self.meeting = True
         core._event("meet_hand", f"meeting the resting hand: done {(meet.end_ns - now) / 1e9:.1f} s from now, "
                                  f"the outdated plan caught up {(caught_ns - now) / 1e9:.1f} s", now)
 
     def update(self, core, now):
         if self.meeting:
-            if not core.paused:
-                return core.follower.done(now)
+            if not core.paused:  # CO-R's release waits for the hand to be near anyway
+                return core.follower.reached(now)
             # stopped on the way (the watchdog: the hand samples went stale): the arm is not
             # at the hand, so the subtask is not done (cell run OCWC seed 0: the covering
             # counted as laid 57 cm short, and CO-R waited for good); the hand is met again
@@ -1227,20 +1235,19 @@ class ExecutorCore:
         """Plan, check and start one of the executor's own moves (``dry``: only plan and
         check it); returns its joint trajectory, _Failed if rejected.
 
-        Straight min-jerk legs from the TCP through the points ``via`` (same orientation
-        change spread over the legs' ends) to ``pos``, each leg timed as
-
-            T = max(min_move_s, D / move_speed, 1.875 dq / (f v_max), sqrt(5.77 dq / (f a_max)))
-
-        (min-jerk peaks within ``limit_fraction`` f of the joint limits), and the whole
-        checked as one plan.  A move ``leaving`` a place (the retreat after a release) is
-        checked against the smaller of the 2 cm clearance and the one the arm has now, but
-        never below the live check's 1 cm: a hand-over at the box's corner leaves the
-        fingers 19.7 mm from it, and a retreat that must start at 2 cm could never start.
+        Straight legs of the TCP from where it is through the points ``via`` (same
+        orientation; it changes on the last leg) to ``pos``, each from rest to rest and
+        time-optimal within ``limit_fraction`` of the joint limits and ``tcp_speed``
+        (:func:`~pickassist.executor_core.timing.straight_leg`, TOPP-RA), and the whole
+        checked as one plan.  A plan over the speed or acceleration limits all the same is
+        re-timed 1.25 times slower, twice at most.  A move ``leaving`` a place (the retreat
+        after a release) is checked against the smaller of the 2 cm clearance and the one
+        the arm has now, but never below the live check's 1 cm: a hand-over at the box's
+        corner leaves the fingers 19.7 mm from it, and a retreat that must start at 2 cm
+        could never start.
         """
-        from dataclasses import replace
-
         from pickassist.executor_core.plans import concat_segments
+        from pickassist.executor_core.timing import straight_leg
 
         safety = self.cfg.safety
         if leaving:
@@ -1255,22 +1262,19 @@ class ExecutorCore:
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
         vmax, amax = self._limits()
         f = self.cfg.limit_fraction
-        durs, q_prev, p_prev = [], self.follower.q, self._tcp
-        for k, pt in enumerate(points):
-            r = self.arm.ik(pt, quat, seed=q_prev)
-            dq = float(np.max(np.abs(r.q - q_prev))) if r.ok else 0.0
-            durs.append(max(self.cfg.min_move_s, float(np.linalg.norm(pt - p_prev)) / self.cfg.move_speed,
-                            1.875 * dq / (f * vmax), float(np.sqrt(5.77 * dq / (f * amax)))))
-            q_prev, p_prev = (r.q if r.ok else q_prev), pt
-        self.arm.set_joints(self.follower.q)
         start = now + 20_000_000  # a control step ahead
+        legs, t0, a, oa, q = [], start, self._tcp, self._tcp_o, self.follower.q
+        for k, pt in enumerate(points):
+            ob = quat if k == len(points) - 1 else oa  # the orientation changes on the last leg
+            leg = straight_leg(self.arm, q, a, pt, oa, ob, t0, f * vmax, f * amax, self.cfg.tcp_speed)
+            if leg is None:  # no IK on the way: the check below says where
+                leg = (*segment(a, pt, oa, ob, t0, max(0.5, 1.875 * float(np.linalg.norm(pt - a))
+                                                       / self.cfg.tcp_speed))[:3],)
+            legs.append((*leg, None))
+            t0, a, oa, q = int(leg[0][-1]), pt, ob, self.arm.q
+        self.arm.set_joints(self.follower.q)
+        t, p, o, _ = concat_segments(*legs)
         for attempt in range(3):
-            legs, t0, a, oa = [], start, self._tcp, self._tcp_o
-            for k, (pt, dur) in enumerate(zip(points, durs)):
-                ob = quat if k == len(points) - 1 else oa  # the orientation changes on the last leg
-                legs.append(segment(a, pt, oa, ob, t0, dur))
-                t0, a, oa = int(legs[-1][0][-1]), pt, ob
-            t, p, o, _ = concat_segments(*legs)
             self._internal_seq += 1
             msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
                                subtask=self.subtask)
@@ -1282,11 +1286,11 @@ class ExecutorCore:
                 qs[0] = self.follower.q
                 traj = JointTrajectory(v.times_ns, qs)
                 if not dry:  # dry: checked and returned, not started
-                    self.follower.follow(traj, now)
+                    self.follower.follow(traj, now, from_rest=True)
                 return traj
             if v.reason not in ("velocity", "acceleration"):
                 break
-            durs = [d * 1.6 for d in durs]
+            t = start + np.round((t - start) * 1.25).astype(np.int64)
         self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
         raise _Failed(f"{label}: {v.describe()}")
 
@@ -1331,10 +1335,11 @@ class ExecutorCore:
                                                     core.arm.model.max_opening))
 
             return [
-                _Move("approach", above_grasp, wait_ns=cfg.grasp_timeout_ns, on_start=open_for_pick),
-                _Move("descend", lambda c: above_grasp(c, 0.0), after_gripper=True),
+                _Move("approach", above_grasp, wait_ns=cfg.grasp_timeout_ns, on_start=open_for_pick,
+                      settle=False),
+                _Move("descend", lambda c: above_grasp(c, 0.0), after_gripper=True, settle=False),
                 _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
-                _Move("lift", (lambda c: lift(c, cfg.prepare_lift)) if prepare else lift),
+                _Move("lift", (lambda c: lift(c, cfg.prepare_lift)) if prepare else lift, settle=False),
             ]
         if subtask == "HO":
             return [_FollowPlans("follow", meet_resting_hand=True)]
@@ -1351,12 +1356,13 @@ class ExecutorCore:
         if subtask == "PD":
             place = self.cell.on_table(self.cell.tool_return_xy, cfg.put_down_height)
             return [
-                _Move("carry", lambda c: (place + cfg.approach_height * up, down_quat())),
+                _Move("carry", lambda c: (place + cfg.approach_height * up, down_quat()), settle=False),
                 _Move("place", lambda c: (place, down_quat())),
             ]
         if subtask == "CO-R":
             release = [_Gripper("release", lambda c: c.arm.model.max_opening, release=True),
-                       _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back), leaving=True),
+                       _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back), leaving=True,
+                             settle=False),
                        _Move("home", home)]
             if task.startswith("OHTH"):
                 return [_WaitHand("wait_hand", lambda c: c._tcp, meet=True)] + release

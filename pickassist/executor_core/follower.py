@@ -116,9 +116,21 @@ class JointFollower:
         """Commanded speed over the reference speed at the last step (>1: catching up)."""
 
     # ------------------------------------------------------------------ commands
-    def follow(self, traj: JointTrajectory, now_ns: int) -> None:
-        """Follow ``traj`` from now on, blending from the current reference if moving."""
-        if self.traj is not None and not self.stopping:
+    def follow(self, traj: JointTrajectory, now_ns: int, from_rest: bool = False) -> None:
+        """Follow ``traj`` from now on, blending from the current reference.
+
+        ``from_rest``: ``traj`` starts at rest where the arm is (the executor's own moves),
+        so if the reference is at rest too (no trajectory, or the last one has ended) it is
+        followed from its start without a blend: blended in from a held reference, a 0.5 s
+        move lagged 0.06 rad behind its own start (the blend's weight still rising) and
+        took 0.5 s more to settle.  The arm's last few mrad onto the old end are left to
+        the feedback.
+        """
+        ref_at_rest = self.traj is None or (now_ns >= self.traj.end_ns and self._old is None)
+        if (from_rest and ref_at_rest and not self.stopping
+                and float(np.max(np.abs(traj.q[0] - self.q))) < self.cfg.settle_tol):
+            self._old, self._blend_t0 = None, None
+        elif self.traj is not None and not self.stopping:
             self._old, self._blend_t0 = self.traj, int(now_ns)
         else:
             # start from where the arm is: a held reference at the current joints
@@ -156,6 +168,13 @@ class JointFollower:
         s = float(min_jerk(u))
         q_old, v_old = self._old.sample(t_ns)
         return (1.0 - s) * q_old + s * q_new, (1.0 - s) * v_old + s * v_new
+
+    def reached(self, t_ns: int) -> bool:
+        """True once the trajectory has ended and the arm is within ``settle_tol`` of its
+        last point (it may still be creeping onto it)."""
+        if self.traj is None:
+            return self.at_rest
+        return t_ns >= self.traj.end_ns and float(np.max(np.abs(self.traj.q[-1] - self.q))) < self.cfg.settle_tol
 
     def done(self, t_ns: int) -> bool:
         """True once the trajectory has ended and the arm has settled on its last point."""
