@@ -91,3 +91,14 @@ def test_a_leg_to_where_the_tcp_is_holds_one_step(arm):
     t, pos, orn = straight_leg(arm, HOME_Q, p0, p0, o0, o0, 5, V, A, 0.75)
     assert list(t) == [5, 5 + 20_000_000]
     np.testing.assert_allclose(pos, [p0, p0])
+
+
+def test_the_executor_core_loads_the_timing_library_when_it_is_imported():
+    """Not on its first move: importing toppra takes 1.2-1.5 s, and a cell run whose first
+    move imported it there published no robot/state for 1.7 s."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import sys, pickassist.executor_core.core; "
+                          "print('toppra' in sys.modules)"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"

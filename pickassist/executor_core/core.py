@@ -54,6 +54,9 @@ from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan, plan_arrays
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
+# at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
+# and a cell run's first move, importing it there, stopped robot/state for 1.7 s
+from pickassist.executor_core.timing import straight_leg
 from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
@@ -1247,7 +1250,6 @@ class ExecutorCore:
         could never start.
         """
         from pickassist.executor_core.plans import concat_segments
-        from pickassist.executor_core.timing import straight_leg
 
         safety = self.cfg.safety
         if leaving:
