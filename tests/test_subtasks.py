@@ -38,10 +38,10 @@ def _grasp_msg(obj, position, width):
                  "width": width, "score": 0.1}]}]}
 
 
-def _hand_msg(t, p):
+def _hand_msg(t, p, confidence=0.9):
     return {"schema_version": 1, "stamp_ns": int(t), "seq": 0,
             "inputs": [{"key": "camera/hand/rgbd", "seq": 0}], "side": "right",
-            "detected": True, "position": [float(v) for v in p], "confidence": 0.9}
+            "detected": True, "position": [float(v) for v in p], "confidence": confidence}
 
 
 def _waypoint_plan(points, t0, durations):
@@ -128,6 +128,38 @@ def test_handover_PUO_HO_COR(arm, task, obj, grasp_h, width):
     # back home after the retreat
     assert np.linalg.norm(core.tcp_position - core.home_pose[0]) < 0.01
     assert not [d for d in diags if d["level"] == "error"], diags
+
+
+def test_an_occluded_hand_is_taken_where_it_was_last_seen_clearly(arm):
+    """Cell run OHTH_screw seed 3: with the tool at the resting hand the tracker's samples
+    had confidence 0-0.5 and were 2.6-6.7 cm off, and CO-R met that "hand" over and over
+    until a protective stop (the glove's confidence fell once it was 3.8-5.8 cm from the
+    tool).  Here every sample of a hand within 4.5 cm of the tool is 7 cm off with
+    confidence 0: the hand is kept where it was last seen clearly, by the tool, and the
+    tool is released to it."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    via = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, via, HO_POINT], t0, [1.6, 1.6])  # noqa: E731
+    reach = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 5.0, 4.0)
+    occluded = []
+
+    def hand(t, core):
+        true = reach(t, core)
+        if np.linalg.norm(true - core.tcp_position) > 0.045:
+            return true
+        occluded.append(t)
+        core.on_hand(_hand_msg(t, HO_POINT + [0.07, 0.0, 0.0], confidence=0.0), t)
+        return None
+
+    events, diags, _ = run(core, "OHTH_screwdriver", "HO", plan_fn, hand)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], (events, diags)
+    assert occluded
+    cor = [e for e in events if e["subtask"] == "CO-R"]
+    assert not [e for e in cor if e["event"] == "meet_hand"], cor
+    opening = next(e for e in cor if e["event"] == "release")  # the gripper starts to open
+    assert (opening["stamp_ns"] - occluded[0]) / 1e9 < 0.5  # the 0.3 s hold, not a chase
+    assert any(e["event"] == "released" for e in cor)
 
 
 def test_fetch_FO_PD_COR(arm):

@@ -108,6 +108,12 @@ class ExecutorConfig:
     cell) and none once the motion has ended, so no plan is coming.  A hand-over's HO
     starts after the pick-up, 2-3 s after the person's reach ended (cell runs): it waited
     ``meet_after_ns`` for nothing."""
+    hand_min_confidence: float = 0.3
+    """A hand sample under this confidence keeps the hand's last confident position (see
+    ``on_hand``): with the tool at the resting hand, the tracker's occluded samples (0-0.5)
+    were 2.6-6.7 cm off (cell run OHTH_screw seed 3), and CO-R met that hand over and over,
+    7 times in 11 s, each time 5-12 cm from where it was, until a protective stop.  The
+    predictor ignores the same samples (its ``min_confidence``)."""
     meet_rest: float = 0.01
     """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
     goal_tolerance: float = 0.005
@@ -665,13 +671,18 @@ class ExecutorCore:
         return hist[max(k, 0)][1]
 
     def on_hand(self, msg: dict, now_ns: int) -> None:
-        """hands/<side>: the newest detected hand position."""
+        """hands/<side>: the newest detected hand position.
+
+        A sample under ``hand_min_confidence`` (the glove partly hidden, by the gripper at
+        a hand-over) says the hand is still there, not where: it keeps the hand fresh at
+        the last confident position."""
         if not msg.get("detected", False):
             return
         stamp = int(msg["stamp_ns"])
         if self.hand_stamp is not None and stamp < self.hand_stamp:
             return
-        self.hand = np.asarray(msg["position"], float)
+        if float(msg.get("confidence", 1.0)) >= self.cfg.hand_min_confidence or self.hand is None:
+            self.hand = np.asarray(msg["position"], float)
         self.hand_stamp = stamp
         self._hand_history.append((stamp, self.hand))
         while len(self._hand_history) > 2 and stamp - self._hand_history[1][0] > 2 * self.cfg.release_hold_ns:
