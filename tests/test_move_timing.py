@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pickassist.executor_core.safety import SafetyConfig, dynamics_check
-from pickassist.executor_core.timing import straight_leg
+from pickassist.executor_core.timing import joint_segment, straight_leg
 from pickassist.robot import HOME_Q, UR5eArm, down_quat
 
 V, A = 3.14, 5.0  # the cell's joint limits (rad/s, rad/s^2)
@@ -102,3 +102,30 @@ def test_the_executor_core_loads_the_timing_library_when_it_is_imported():
     out = subprocess.run([sys.executable, "-c", "import sys, pickassist.executor_core.core; "
                           "print('toppra' in sys.modules)"], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+@pytest.mark.parametrize("dq,trapezoid", [([0.6, -0.3, 0.2, 0.1, 0.0, 0.05], False),
+                                          ([3.0, 1.0, 0.0, 0.0, 0.0, -0.5], True)])
+def test_a_joint_segment_is_the_time_optimal_trapezoid_on_its_line(dq, trapezoid):
+    q0 = np.array(HOME_Q, float)
+    q1 = q0 + np.array(dq)
+    v, a = 2.5, 4.0
+    t, q = joint_segment(q0, q1, 7, v, a)
+    span = float(np.max(np.abs(q1 - q0)))
+    expected = span / v + v / a if trapezoid else 2.0 * np.sqrt(span / a)  # the closed forms
+    assert t[0] == 7 and abs((t[-1] - 7) * 1e-9 - expected) < 1e-6
+    np.testing.assert_allclose(q[0], q0) and np.testing.assert_allclose(q[-1], q1)
+    s = (q - q0) @ (q1 - q0) / np.dot(q1 - q0, q1 - q0)  # on the line, forwards
+    np.testing.assert_allclose(q, q0 + s[:, None] * (q1 - q0), atol=1e-12)
+    assert np.all(np.diff(s) >= 0)
+    dt = np.diff(t) * 1e-9
+    vel = np.diff(q, axis=0) / dt[:, None]
+    acc = np.diff(vel, axis=0) / dt[1:, None]
+    assert np.abs(vel).max() <= v * (1 + 1e-6) and np.abs(acc).max() <= a * 1.01  # (ns rounding)
+    assert (np.abs(vel).max() > 0.99 * v) == trapezoid  # the top speed is reached or not
+    assert np.abs(vel[0]).max() < 0.1 and np.abs(vel[-1]).max() < 0.1  # rest to rest
+
+
+def test_a_joint_segment_that_goes_nowhere_holds_one_step():
+    t, q = joint_segment(HOME_Q, HOME_Q, 0, 2.5, 4.0)
+    assert list(t) == [0, 20_000_000] and np.allclose(q, [HOME_Q, HOME_Q])

@@ -56,7 +56,7 @@ from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
-from pickassist.executor_core.timing import straight_leg
+from pickassist.executor_core.timing import joint_segment, straight_leg
 from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
@@ -1109,13 +1109,13 @@ class ExecutorCore:
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.
 
-        The move is one or two minimum-jerk joint-space segments, q(s) = q0 + s (q1 - q0),
-        each of duration
-
-            T = max(0.3 s, 1.875 |dq| / (0.8 v_max), sqrt(5.77 |dq| / (0.8 a_max)))
-
-        (peak speed and acceleration of the min-jerk profile within 80 % of the limits),
-        each straight joint path swept against the table and the box like any plan.  The
+        The move is one or two straight joint-space segments, q(s) = q0 + s (q1 - q0), each
+        from rest to rest and time-optimal within ``limit_fraction`` of the joint limits
+        (:func:`~pickassist.executor_core.timing.joint_segment`; they were minimum-jerk,
+        T = max(0.3 s, 1.875 |dq| / (0.8 v_max), sqrt(5.77 |dq| / (0.8 a_max))), and a
+        covering's first plan, 0.6-0.7 rad from the arm, started to move it only 0.006 rad
+        in 120 ms), each straight joint path swept against the table and the box like any
+        plan.  The
         direct segment is tried first; if it is not clear, the TCP goes up first (by
         ``connect_lifts``, as a pick-and-place cell leaves a surface), then to the plan's
         start: a covering robot that holds the cloth beside the box and starts late would
@@ -1123,17 +1123,13 @@ class ExecutorCore:
         rejected, 10-20 mm from the box).  The plan is delayed by whatever the move needs
         beyond the plan's own start time.  Returns (None, details) when no move is clear.
         """
-        from pickassist.executor_core.plans import min_jerk
         from pickassist.executor_core.safety import sweep_clearance
 
         q0, q1 = self.follower.q, traj.q[0]
         if float(np.max(np.abs(q1 - q0))) < 0.02:
             return traj, {}
         vmax, amax = self._limits()
-
-        def duration(a, b):
-            dq = float(np.max(np.abs(b - a)))
-            return max(0.3, 1.875 * dq / (0.8 * vmax), float(np.sqrt(5.77 * dq / (0.8 * amax))))
+        f = self.cfg.limit_fraction
 
         routes = [[q0, q1]]
         for lift in self.cfg.connect_lifts:
@@ -1155,11 +1151,7 @@ class ExecutorCore:
         t_prev = now + 20_000_000
         t_parts, q_parts = [], []
         for i, (a, b) in enumerate(zip(route[:-1], route[1:])):
-            dur = duration(a, b)
-            n = max(2, int(np.ceil(dur / 0.02)) + 1)
-            u = np.linspace(0.0, 1.0, n)
-            t_c = t_prev + np.round(u * dur * 1e9).astype(np.int64)
-            q_c = a + min_jerk(u)[:, None] * (b - a)
+            t_c, q_c = joint_segment(a, b, t_prev, f * vmax, f * amax)
             if i:  # the via point is the previous segment's last sample
                 t_c, q_c = t_c[1:], q_c[1:]
             t_parts.append(t_c)

@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 toppra.setup_logging("WARNING")
 
-__all__ = ["straight_leg"]
+__all__ = ["joint_segment", "straight_leg"]
 
 _FREE = 1e6
 """A limit that never binds (the path parameter's own speed and acceleration)."""
@@ -112,3 +112,46 @@ def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float
     s = np.maximum.accumulate(s)  # the line is travelled forwards only
     times = int(t0_ns) + np.round(ts * 1e9).astype(np.int64)
     return times, p0 + s[:, None] * (p1 - p0), slerp(s).as_quat()
+
+
+def joint_segment(q0, q1, t0_ns: int, v_max: float, a_max: float, dt_s: float = 0.02):
+    """The fastest rest-to-rest move along the straight joint-space line from q0 to q1.
+
+    On q(s) = q0 + s (q1 - q0) the path speed and acceleration are bounded by the joint
+    that moves most, s_dot <= v_max / max|dq| and s_ddot <= a_max / max|dq|, so the
+    time-optimal profile is the trapezoid (or the triangle, when the top speed is never
+    reached) with those bounds:
+
+        T = 1 / s_dot_max + s_dot_max / s_ddot_max     if s_dot_max^2 / s_ddot_max < 1
+        T = 2 / sqrt(s_ddot_max)                       otherwise
+
+    Closed form, not TOPP-RA: on this path both give the same duration (0.775 s for a
+    0.6 rad move at 4 rad/s^2), and TOPP-RA took 13-18 ms of the control loop, at the
+    moment a first plan is taken.
+
+    Returns
+    -------
+    times_ns : ndarray int64 (N,)
+    q : ndarray (N, 6)
+    """
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    span = float(np.max(np.abs(q1 - q0)))
+    if span < 1e-9:
+        return int(t0_ns) + np.array([0, int(dt_s * 1e9)], dtype=np.int64), np.vstack([q0, q1])
+    sd, sdd = v_max / span, a_max / span
+    if sd * sd / sdd >= 1.0:  # triangle: accelerating half the way, to s_dot = sqrt(s_ddot)
+        sd = float(np.sqrt(sdd))
+        t_acc = sd / sdd
+        duration = 2.0 * t_acc
+    else:
+        t_acc = sd / sdd
+        duration = 1.0 / sd + t_acc
+    ts = np.linspace(0.0, duration, max(2, int(np.ceil(duration / dt_s)) + 1))
+    up = np.minimum(ts, t_acc)
+    down = np.clip(ts - (duration - t_acc), 0.0, t_acc)
+    # s(t): accelerate, cruise, decelerate (the cruise is empty on a triangle)
+    s = 0.5 * sdd * up**2 + sd * np.clip(ts - t_acc, 0.0, duration - 2.0 * t_acc) \
+        + (sd * down - 0.5 * sdd * down**2)
+    s[-1] = 1.0
+    times = int(t0_ns) + np.round(ts * 1e9).astype(np.int64)
+    return times, q0 + s[:, None] * (q1 - q0)
