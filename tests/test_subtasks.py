@@ -729,8 +729,10 @@ def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, 
     """The person's reach was over before the pick-up: HO starts with the newest plan
     ended (caught up, re-timed from now) and the hand resting at its end.  A plan with a
     long detour over the box (``detour_s`` per leg) would be caught up later than a move
-    straight to the hand, which is taken instead; a short one straight to the hand is
-    caught up as before (``None``)."""
+    straight to the hand, which is taken instead; a short one, from where the pick-up ends
+    half the way to the hand, is caught up as before and CO-R meets the hand from its end
+    (``None``: a plan all the way to a hand 52 cm off, as this test had before the moves
+    were time-optimal, is now slower caught up, 2.2 s, than met directly, 1.5 s)."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
     core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)

@@ -133,9 +133,10 @@ class ExecutorConfig:
     moves they replaced (0.4 m/s on average)."""
     limit_fraction: float = 0.85
     """Fraction of the joint velocity and acceleration limits the executor's own moves are
-    timed for (:func:`~pickassist.executor_core.timing.straight_leg`); the plan checks use
-    the full limits.  The checks re-solve the waypoints' IK and difference them: at 0.95
-    a pick-up's descent measured 4.9 of 5.0 rad/s^2."""
+    timed for (:func:`~pickassist.executor_core.timing`); the plan checks use the full
+    limits, on the waypoints' IK solved again and differenced, so the rest is their margin:
+    even at 0.85, the replayed hand-overs of a 40-run series had 0-4 own moves per run
+    found over a limit and re-timed 1.25 times slower."""
     gripper_speed: float = 0.10
     """Opening/closing rate of the gripper (m/s)."""
     grasp_squeeze: float = 0.004
@@ -216,9 +217,10 @@ class _Move(_Stage):
         self.label = label
         self.settle = settle
         """Done once the arm has settled at rest on the target; False: once it is within
-        the follower's ``settle_tol`` of it, where the next stage is another of the
-        executor's own moves or the gripper (the arm ends a time-optimal move 5-7 mrad
-        behind it, and creeping the rest of the way took 150-280 ms)."""
+        the follower's ``settle_tol`` of it (the arm ends a time-optimal move 5-7 mrad
+        behind it, and creeping the rest of the way took 150-280 ms), where what comes next
+        starts from there anyway: another own move, the gripper, or the hand-over after
+        the pick-up's lift."""
         self.leaving = leaving  # a move away: checked at "never closer than now" (see _move_to)
         self.on_start = on_start  # callable(core) once the move has started (e.g. open)
         self.target = target  # callable(core) -> (pos, quat) or None (not yet known)
@@ -1273,8 +1275,8 @@ class ExecutorCore:
             ob = quat if k == len(points) - 1 else oa  # the orientation changes on the last leg
             leg = straight_leg(self.arm, q, a, pt, oa, ob, t0, f * vmax, f * amax, self.cfg.tcp_speed)
             if leg is None:  # no IK on the way: the check below says where
-                leg = (*segment(a, pt, oa, ob, t0, max(0.5, 1.875 * float(np.linalg.norm(pt - a))
-                                                       / self.cfg.tcp_speed))[:3],)
+                leg = segment(a, pt, oa, ob, t0, max(0.5, 1.875 * float(np.linalg.norm(pt - a))
+                                                     / self.cfg.tcp_speed))[:3]
             legs.append((*leg, None))
             t0, a, oa, q = int(leg[0][-1]), pt, ob, self.arm.q
         self.arm.set_joints(self.follower.q)
