@@ -39,6 +39,11 @@ _FREE = 1e6
 """A limit that never binds (the path parameter's own speed and acceleration)."""
 
 
+def _hold(t0_ns: int, dt_s: float) -> np.ndarray:
+    """The times of a move that goes nowhere: two waypoints one sample apart."""
+    return int(t0_ns) + np.array([0, int(dt_s * 1e9)], dtype=np.int64)
+
+
 def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float,
                  tcp_speed: float, dt_s: float = 0.02, step_m: float = 0.01,
                  step_rad: float = 0.05):
@@ -80,6 +85,8 @@ def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float
     if not r_end.ok:
         return None
     span = float(np.max(np.abs(r_end.q - q0)))
+    if span < 1e-4 and length < 1e-4:  # nowhere to go
+        return _hold(t0_ns, dt_s), np.vstack([p0, p1]), np.vstack([o0, o1])
     n = max(3, int(np.ceil(max(length / step_m, span / step_rad))) + 1)
     ss = np.linspace(0.0, 1.0, n)
     qs = [q0]
@@ -89,9 +96,6 @@ def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float
             return None
         qs.append(r.q)
     qs = np.asarray(qs)
-    if span < 1e-4 and length < 1e-4:  # nowhere to go: a hold of one step
-        times = int(t0_ns) + np.array([0, int(dt_s * 1e9)], dtype=np.int64)
-        return times, np.vstack([p0, p1]), np.vstack([o0, o1])
     # path coordinates: the joints, the TCP's distance along the line, s itself
     coords = np.column_stack([qs, length * ss, ss])
     v_lim = np.array([v_max] * 6 + [tcp_speed, _FREE])
@@ -137,7 +141,7 @@ def joint_segment(q0, q1, t0_ns: int, v_max: float, a_max: float, dt_s: float = 
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
     span = float(np.max(np.abs(q1 - q0)))
     if span < 1e-9:
-        return int(t0_ns) + np.array([0, int(dt_s * 1e9)], dtype=np.int64), np.vstack([q0, q1])
+        return _hold(t0_ns, dt_s), np.vstack([q0, q1])
     sd, sdd = v_max / span, a_max / span
     if sd * sd / sdd >= 1.0:  # triangle: accelerating half the way, to s_dot = sqrt(s_ddot)
         sd = float(np.sqrt(sdd))
