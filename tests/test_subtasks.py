@@ -1035,3 +1035,36 @@ def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
     assert v is not None and v.reason == "unsettled" and v.details["lag_rad"] > 0.1, v
     patient = ExecutorCore(arm=arm)  # 3 s: time enough to get there, and the way is clear
     assert patient._blend_clearance(far_short_plan(patient), T0) is None
+
+
+def test_a_meeting_move_after_live_plans_stopped_coming_is_not_stopped_for_want_of_plans(arm):
+    """The hand-over follows a live plan (4 s long), and the plans stop coming 1 s into HO:
+    the watchdog stops the arm for the stale plan, and the resting hand is then met on the
+    executor's own move, which no plan will ever follow.  The watchdog watches only the
+    hand during it (replayed OHTH_screw seed 6: the meeting move was stopped, started and
+    stopped again every 10 ms, as the followed plan's own end was still ahead)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    events, diags, t, seq, ho_start = [], [], T0, 0, None
+    while t < T0 + 25_000_000_000 and not (core.completed and core.task is None):
+        core.step(t)
+        if core.subtask == "HO" and ho_start is None:
+            ho_start = t
+        if ho_start is not None and t < ho_start + 1_000_000_000 and (t // DT) % 10 == 0:
+            seq += 1
+            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, HO_POINT], t, [4.0])
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        for kind, m in core.drain():
+            (events if kind == "task_status" else diags).append(m)
+        t += DT
+    ev = [(e["subtask"], e["event"]) for e in events]
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
+    stops = [d for d in diags if d["code"] == "watchdog"]
+    assert stops and all("plan" in d["message"] for d in stops)  # the live plan went stale
+    assert ev.count(("HO", "meet_hand")) == 1 and ("HO", "meet_interrupted") not in ev, ev
+    assert all(d["stamp_ns"] < next(e["stamp_ns"] for e in events if e["event"] == "meet_hand")
+               for d in stops)

@@ -1294,6 +1294,10 @@ class ExecutorCore:
                 traj = JointTrajectory(v.times_ns, qs)
                 if not dry:  # dry: checked and returned, not started
                     self.follower.follow(traj, now, from_rest=True)
+                    # the executor's own move: no plan is coming for it, so the watchdog
+                    # watches the hand only (it stopped a meeting move every step because
+                    # the plan before it was live, replayed OHTH_screw seed 6)
+                    self._live_plan = False
                 return traj
             if v.reason not in ("velocity", "acceleration"):
                 break
