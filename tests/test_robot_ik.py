@@ -76,3 +76,17 @@ def test_the_nearest_of_the_closed_form_solutions_follows_the_seed(arm):
     np.testing.assert_allclose(arm.fk(down)[0], p, atol=1e-6)
     assert np.max(np.abs(arm.ik(p, o, seed=up).q - up)) < 1e-5
     assert np.max(np.abs(arm.ik(p, o, seed=down).q - down)) < 1e-5
+
+
+def test_a_solution_is_reused_only_for_the_very_same_pose(arm):
+    """The IK cache once keyed poses to 0.1 mm: a pose 0.05 mm off got the other pose's
+    joints, and the plan check's finite differences turned that into ~1 rad/s^2."""
+    p = np.array(CELL.handover_xyz, float)
+    o = down_quat()
+    a = arm.ik(p, o, seed=HOME_Q)
+    assert arm.ik(p.copy(), o.copy(), seed=a.q) is a  # the same pose, on its branch: cached
+    near = p + np.array([4e-5, 0.0, 0.0])  # the same 0.1 mm cell
+    b = arm.ik(near, o, seed=a.q)
+    assert b is not a and b.ok
+    pb, _ = arm.fk(b.q)
+    assert np.linalg.norm(pb - near) < 1e-6  # its own pose, not the cached neighbour's

@@ -315,11 +315,13 @@ class UR5eArm:
         target = np.asarray(position, dtype=float)
         want_o = None if orientation is None else np.asarray(orientation, dtype=float)
         seed = self._q if seed is None else np.asarray(seed, dtype=float)
-        # Re-stamped plans repeat their waypoints: reuse a solution found for the same pose
-        # (quantised to 0.1 mm and 1e-5 in the quaternion) if it lies on the seed's branch.
-        key = (tuple(np.round(target * 1e4).astype(np.int64)),
-               None if want_o is None else tuple(np.round(want_o * 1e5).astype(np.int64)),
-               pos_tol, rot_tol, analytic)
+        # Re-stamped and re-timed plans repeat their waypoints: reuse a solution found for
+        # the very same pose if it lies on the seed's branch.  Exactly the same: a key
+        # quantised to 0.1 mm handed out solutions of poses up to 0.07 mm away, and at the
+        # start of a move, where the waypoints of every candidate route crowd within a few
+        # mm of each other, the plan check's finite differences read that as up to ~1 rad/s^2
+        # of extra acceleration (moves refused at 5.02-5.9 against 5.0, then re-timed).
+        key = (target.tobytes(), None if want_o is None else want_o.tobytes(), pos_tol, rot_tol, analytic)
         hit = self._ik_cache.get(key)
         if hit is not None and np.max(np.abs(hit.q - seed)) < 0.5:
             self.set_joints(hit.q)
