@@ -1043,24 +1043,15 @@ def test_a_meeting_move_after_live_plans_stopped_coming_is_not_stopped_for_want_
     executor's own move, which no plan will ever follow.  The watchdog watches only the
     hand during it (replayed OHTH_screw seed 6: the meeting move was stopped, started and
     stopped again every 10 ms, as the followed plan's own end was still ahead)."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
-    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
-    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
-    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
-    events, diags, t, seq, ho_start = [], [], T0, 0, None
-    while t < T0 + 25_000_000_000 and not (core.completed and core.task is None):
-        core.step(t)
-        if core.subtask == "HO" and ho_start is None:
-            ho_start = t
-        if ho_start is not None and t < ho_start + 1_000_000_000 and (t // DT) % 10 == 0:
-            seq += 1
-            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, HO_POINT], t, [4.0])
-            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
-        if (t // DT) % 3 == 0:
-            core.on_hand(_hand_msg(t, hand(t, core)), t)
-        for kind, m in core.drain():
-            (events if kind == "task_status" else diags).append(m)
-        t += DT
+    ho = {}
+
+    def plan_until(t, core):  # the first second of HO
+        if core.subtask == "HO":
+            ho.setdefault("start", t)
+        return "start" in ho and t < ho["start"] + 1_000_000_000
+
+    events, diags, log, core = _handover_run(
+        arm, plan_until, lambda t, core: _waypoint_plan([core.tcp_position, HO_POINT], t, [4.0]))
     ev = [(e["subtask"], e["event"]) for e in events]
     assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
     stops = [d for d in diags if d["code"] == "watchdog"]
@@ -1068,3 +1059,140 @@ def test_a_meeting_move_after_live_plans_stopped_coming_is_not_stopped_for_want_
     assert ev.count(("HO", "meet_hand")) == 1 and ("HO", "meet_interrupted") not in ev, ev
     assert all(d["stamp_ns"] < next(e["stamp_ns"] for e in events if e["event"] == "meet_hand")
                for d in stops)
+
+
+def _pick_up(arm, cfg_changes=None, closed=False):
+    """PUO of the screwdriver alone (no hand): (time grasped, [(t, tcp)], events)."""
+    from dataclasses import replace
+
+    cfg = replace(ExecutorCore(arm=arm).cfg, **(cfg_changes or {}))
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185), config=cfg)
+    if closed:  # the gripper must open before the descent
+        core.gripper_width = core.gripper_target = 0.0
+    g0 = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", g0, 0.030), T0)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    t, log, events, grasped = T0, [], [], None
+    while grasped is None and t < T0 + 20_000_000_000:
+        core.step(t)
+        log.append((t, core.tcp_position.copy(), core.gripper_width))
+        for kind, m in core.drain():
+            if kind == "task_status":
+                events.append(m)
+                if m["event"] == "grasped":
+                    grasped = t
+        t += DT
+    return grasped, log, events, g0, core
+
+
+def test_the_pick_up_goes_through_the_corner_above_the_grasp_without_stopping(arm):
+    """The gripper is already wide enough: the approach and the descent are one move, its
+    corner above the grasp rounded; it comes down vertically and grasps sooner than
+    stopping at the corner (``corner_radius`` 0)."""
+    t_round, log, events, g0, core = _pick_up(arm)
+    t_sharp, log0, events0, _, _ = _pick_up(arm, {"corner_radius": 0.0})
+    assert t_round is not None and t_sharp is not None
+    assert (t_sharp - t_round) / 1e9 > 0.15, (t_round - T0, t_sharp - T0)
+    assert "descend" not in [e["event"] for e in events]
+    assert "descend" in [e["event"] for e in events0]  # from rest at the corner
+    ts = np.array([t for t, _, _ in log]) * 1e-9
+    p = np.array([q for _, q, _ in log])
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(ts)
+    corner = g0 + [0.0, 0.0, core.cfg.approach_height]
+    near = np.linalg.norm(p[:-1] - corner, axis=1) < 0.02
+    assert near.any() and speed[near].min() > 0.05  # through the corner, not to rest
+    low = p[:, 2] < g0[2] + core.cfg.approach_height - core.cfg.corner_radius
+    assert low.any() and np.linalg.norm(p[low, :2] - g0[:2], axis=1).max() < 0.002  # vertical
+
+
+def test_a_gripper_that_must_open_first_is_waited_for_above_the_grasp(arm):
+    grasped, log, events, g0, core = _pick_up(arm, closed=True)
+    assert grasped is not None
+    names = [e["event"] for e in events]
+    assert "descend" in names
+    at = next(e["stamp_ns"] for e in events if e["event"] == "descend")
+    k = next(i for i, (t, _, _) in enumerate(log) if t >= at)
+    # open to the grasp's width + 2 cm before the descent, and at the corner then
+    assert log[k][2] >= 0.030 + 0.02 - 1e-4
+    corner = g0 + [0.0, 0.0, core.cfg.approach_height]
+    assert np.linalg.norm(log[k][1] - corner) < 0.01
+    assert all(w >= 0.05 - 1e-4 for t, p, w in log[k:] if p[2] < corner[2] - 0.01 and t < grasped - 300_000_000)
+
+
+def _handover_run(arm, plan_until, plan_fn, reach_s=1.5, t_max_s=25.0):
+    """A screwdriver hand-over whose hand rests at HO_POINT from ``reach_s``;
+    ``plan_until(t, core)`` says whether the scripted predictor still sends plans
+    (``plan_fn(t, core)``)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, reach_s)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    events, diags, log, t, seq = [], [], [], T0, 0
+    while t < T0 + int(t_max_s * 1e9) and not (core.completed and core.task is None):
+        core.step(t)
+        log.append((t, core.subtask, core.follower.at_rest, core.tcp_position.copy()))
+        if plan_until(t, core) and (t // DT) % 10 == 0:
+            seq += 1
+            tt, pp, oo, _ = plan_fn(t, core)
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        for kind, m in core.drain():
+            (events if kind == "task_status" else diags).append(m)
+        t += DT
+    return events, diags, log, core
+
+
+def test_a_pick_up_after_the_person_is_done_lifts_on_to_the_hand_in_one_move(arm):
+    """The reach was over (and its plans) before the grasp: the lift goes on to the
+    resting hand without stopping; PUO ends once the tool is lifted into the corner, HO
+    when the move reaches the hand, and no plan is caught up."""
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    events, diags, log, core = _handover_run(
+        arm, lambda t, core: t < T0 + 500_000_000,
+        lambda t, core: _waypoint_plan([HO_POINT + [0.0, -0.1, 0.1], HO_POINT], t, [0.8]), reach_s=1.0)
+    ev = [(e["subtask"], e["event"]) for e in events]
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
+    assert ("PUO", "meet_hand") in ev and ("HO", "meet_hand") not in ev, ev
+    assert not any(d["code"] == "plan_caught_up" for d in diags)
+    grasped = next(e["stamp_ns"] for e in events if e["event"] == "grasped")
+    puo_done = next(e["stamp_ns"] for e in events if e["subtask"] == "PUO" and e["state"] == "done")
+    ho_done = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["state"] == "done")
+    z_done = next(p[2] for t, _, _, p in log if t >= puo_done)
+    assert z_done >= tool[2] + core.cfg.lift_height - core.cfg.corner_radius - 0.005
+    # moving all the way from the lift's start to the hand
+    assert not any(rest for t, _, rest, _ in log if grasped + 100_000_000 < t < ho_done - 300_000_000)
+    tcp_ho = next(p for t, _, _, p in log if t >= ho_done)
+    assert np.linalg.norm(tcp_ho - HO_POINT) < core.cfg.release_distance
+
+
+def test_a_hand_over_meets_the_resting_hand_once_the_newest_plan_has_ended(arm):
+    """Replayed OHTH_screw seed 9: HO started 0.17 s after the newest plan's end, with
+    the plans still within ``plans_gone_ns`` of coming: the outdated plan was caught up
+    (its detour, 4 s) instead of meeting the hand (1.1 s).  A plan that has ended and a
+    resting hand say the person is done without waiting for the plans to stop."""
+    over_box = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
+    state = {"grasped": None}
+
+    def plan_until(t, core):
+        if state["grasped"] is None and core.held_object is not None:
+            state["grasped"] = t
+        going = state["grasped"] is None or t < state["grasped"] + 400_000_000
+        if going:
+            state["last"] = t
+        return going
+
+    def detour(t, core):  # the reach's plan over the box, ending 0.3 s after its stamp
+        return _waypoint_plan([HO_POINT + [0.1, -0.2, 0.05], over_box, HO_POINT], t - 5_700_000_000, [3.0, 3.0])
+
+    events, diags, log, core = _handover_run(arm, plan_until, detour)
+    ev = [(e["subtask"], e["event"]) for e in events]
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
+    ho = [e for e in events if e["subtask"] == "HO"]
+    met = [e for e in ho if e["event"] == "meet_hand"]
+    # HO began with the plans not stopped (the last came under plans_gone_ns before), but
+    # its plan ended: the hand is met at once
+    assert ho[0]["stamp_ns"] - state["last"] < core.cfg.plans_gone_ns
+    assert ho[0]["stamp_ns"] > state["last"] + 300_000_000
+    assert len(met) == 1 and met[0]["stamp_ns"] == ho[0]["stamp_ns"], [(e["event"], e.get("detail")) for e in ho]
+    assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < 2.0

@@ -49,14 +49,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pickassist.bus.arrays import as_array
+from pickassist.bus.codec import DecodeError
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
-from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan, plan_arrays
+from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan,
+                                             dynamics_check, plan_arrays, sweep_clearance)
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
-from pickassist.executor_core.timing import joint_segment, straight_leg
+from pickassist.executor_core.tcp_path import TcpPath
+from pickassist.executor_core.timing import joint_segment, path_leg, straight_leg
 from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
@@ -131,6 +135,12 @@ class ExecutorConfig:
     tcp_speed: float = 0.75
     """Largest TCP speed of the executor's own moves (m/s): the peak of the minimum-jerk
     moves they replaced (0.4 m/s on average)."""
+    corner_radius: float = 0.05
+    """An own move through via points rounds each corner, from this far (m) before it to
+    this far after it (:mod:`~pickassist.executor_core.tcp_path`), and goes through it
+    without stopping; 0 stops at every corner.  (A rounded route the checks refused was
+    tried again with sharp corners at first: over 20 replayed hand-overs that passed none
+    of the 28 routes refused, and doubled their checks in the control loop.)"""
     limit_fraction: float = 0.85
     """Fraction of the joint velocity and acceleration limits the executor's own moves are
     timed for (:func:`~pickassist.executor_core.timing`); the plan checks use the full
@@ -249,6 +259,99 @@ class _Move(_Stage):
         return core.follower.done(now) if self.settle else core.follower.reached(now)
 
 
+class _ApproachDescend(_Stage):
+    """PUO's approach above the grasp and descent onto it.
+
+    One move, its corner above the grasp rounded (``corner_radius``), when the gripper is
+    already as wide as the grasp needs: it only closes toward that width on the way, so it
+    is never narrower than that on the descent.  Otherwise (it must open first) the
+    approach, the wait for the gripper, and the descent, each from rest to rest.  A 5 cm
+    rounding at the 10 cm approach height keeps the path within 1 cm of the vertical below
+    8.5 cm above the grasp: the fingers come down onto the object, not across it.
+    """
+
+    label = "approach"
+
+    def __init__(self, above, grasp, wait_ns: int, on_start):
+        self.above = above  # callable(core) -> (pos, quat) or None (no grasp yet)
+        self.grasp = grasp  # callable(core) -> (pos, quat), once ``above`` is known
+        self.wait_ns = wait_ns
+        self.on_start = on_start  # callable(core): the gripper's width for the grasp
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.step = "waiting"
+
+    def update(self, core, now):
+        if self.step == "waiting":
+            tgt = self.above(core)
+            if tgt is None:
+                if now - self.t0 > self.wait_ns:
+                    raise _Failed(f"approach: target not known after {self.wait_ns / 1e9:.1f} s")
+                return False
+            self.on_start(core)
+            wide = core.gripper_width >= core.gripper_target - 1e-4
+            if wide and core.cfg.corner_radius > 0.0:
+                g = self.grasp(core)
+                core._move_to(g[0], g[1], now, "approach", via=[tgt[0]], turn_first=True)
+                self.step = "descending"
+            else:
+                core._move_to(tgt[0], tgt[1], now, "approach")
+                self.step = "approaching"
+            return False
+        if self.step == "approaching":
+            if not core.follower.reached(now) or abs(core.gripper_width - core.gripper_target) > 1e-4:
+                return False
+            g = self.grasp(core)
+            core._event("descend", "the gripper is open: descending onto the grasp", now)
+            core._move_to(g[0], g[1], now, "descend")
+            self.step = "descending"
+            return False
+        return core.follower.reached(now)
+
+
+class _Lift(_Stage):
+    """PUO's lift of the grasped object.
+
+    Before a hand-over (HO next) whose person is done - the plans have stopped and the
+    hand rests - the lift goes on to the hand in one move, its corner at the lift height
+    rounded (:meth:`ExecutorCore._meet` with ``rise``); PUO ends once the object is lifted
+    into that corner and HO ends when the move does.  Otherwise, or if no such move
+    passes the checks, a straight lift of ``height``; HO then follows the plans.
+    """
+
+    label = "lift"
+
+    def __init__(self, height: float, on_to_hand: bool):
+        self.height = height
+        self.on_to_hand = on_to_hand
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.started = False
+        self.lifted_z: float | None = None  # the meeting move: PUO is done above this height
+
+    def update(self, core, now):
+        if not self.started:
+            self.started = True
+            cfg = core.cfg
+            if self.on_to_hand and core.person_done(now):
+                hand = core.fresh_hand(now)
+                z0 = float(core._tcp[2])
+                if core._meet(hand, now, rise=self.height) is not None:
+                    core._meeting_from_lift = core.follower.traj
+                    self.lifted_z = z0 + self.height - cfg.corner_radius
+                    core._event("meet_hand", f"the person is done: lifting and meeting the resting "
+                                             f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
+                                             f"away in one move", now)
+                    return False
+            core._move_to(core._tcp + self.height * np.array([0.0, 0.0, 1.0]), core._tcp_o, now, "lift")
+            return False
+        if self.lifted_z is not None:
+            return core._tcp[2] >= self.lifted_z or core.follower.reached(now)
+        return core.follower.reached(now)
+
+
 class _Gripper(_Stage):
     def __init__(self, label: str, width, attach: str | None = None, release: bool = False):
         self.label = label
@@ -297,6 +400,10 @@ class _FollowPlans(_Stage):
         self.meeting = False
         self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
         self.stalled_since: int | None = None
+        from_lift, core._meeting_from_lift = core._meeting_from_lift, None
+        if from_lift is not None and from_lift is core.follower.traj:
+            self.meeting = True  # PUO's lift is on its way to the resting hand (_Lift)
+            return
         if core._pending_plan is not None and core._plan_fits(core._pending_plan):
             arrived = core.follower.reached(now)  # the pick-up's lift, before a plan replaces it
             core._try_plan(core._pending_plan, now)
@@ -317,7 +424,7 @@ class _FollowPlans(_Stage):
         ended 0.1-3.7 s sooner in 10 of them and later in none."""
         caught = core.follower.traj
         if (caught is None or core._live_plan or self.accepted != 1 or not self.meet_resting_hand
-                or not core.plans_stopped(now) or not core.hand_resting(now) or not arrived):
+                or not core.person_done(now) or not arrived):
             return
         meet = self._meet_hand(core, core.fresh_hand(now), now, dry=True)
         # a followed plan ends at its goal (at_plan_goal), often well before its slow last
@@ -508,6 +615,7 @@ class ExecutorCore:
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
+        self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
@@ -524,6 +632,7 @@ class ExecutorCore:
         self._now: int | None = None
         self.completed: list[str] = []
         self._prepare_started = False
+        self._meeting_from_lift: JointTrajectory | None = None  # see _Lift
         self._queued_intent: str | None = None
         self.scene_measured = obstacle is not None  # an env/obstacle message (or a given box) has come
 
@@ -560,6 +669,11 @@ class ExecutorCore:
         stamp = int(msg.get("stamp_ns", 0))
         if self._newest_plan_ns is None or stamp > self._newest_plan_ns:
             self._newest_plan_ns = stamp
+            try:
+                t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
+                self._newest_plan_end_ns = int(t[-1]) if t.size else None
+            except (KeyError, DecodeError, ValueError, TypeError):
+                self._newest_plan_end_ns = None  # a bad plan is refused when it is checked
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
             if getattr(stage, "meeting", False):
@@ -749,6 +863,12 @@ class ExecutorCore:
         """Plans came, and the newest is older than ``plans_gone_ns``: the predictor's
         motion is over (unknown before the first plan: False)."""
         return self._newest_plan_ns is not None and now_ns - self._newest_plan_ns > self.cfg.plans_gone_ns
+
+    def person_done(self, now_ns: int) -> bool:
+        """The hand rests and no plan is going on: the newest plan has ended (the
+        predictor's own prediction of the motion is over) or the plans have stopped."""
+        ended = self._newest_plan_end_ns is not None and now_ns > self._newest_plan_end_ns
+        return (ended or self.plans_stopped(now_ns)) and self.hand_resting(now_ns)
 
     def hand_resting(self, now_ns: int) -> bool:
         """The hand has been observed for ``release_hold_ns`` and moved under ``meet_rest``."""
@@ -1027,7 +1147,8 @@ class ExecutorCore:
                 continue  # each rejection is on diag/executor
         return None
 
-    def _meet(self, hand: np.ndarray, now: int, dry: bool = False) -> JointTrajectory | None:
+    def _meet(self, hand: np.ndarray, now: int, dry: bool = False,
+              rise: float = 0.0) -> JointTrajectory | None:
         """Start a checked move that brings the tool to a resting hand (or only return it,
         ``dry``); None if none passes.
 
@@ -1037,13 +1158,15 @@ class ExecutorCore:
         A hand resting beside the box (hand-overs of the screw box: 5-6 cm from its corner)
         is reached only from there: the direct approach brings the gripper's fingers within
         the 2 cm margin (17.9 mm in a cell run).  Any point within ``release_distance`` of
-        the hand serves CO-R's release rule.
+        the hand serves CO-R's release rule.  ``rise``: the move first lifts the tool this
+        far straight up (PUO's lift going on to the hand, :class:`_Lift`).
         """
         cfg = self.cfg
-        d = hand - self._tcp
+        up = np.array([0.0, 0.0, 1.0])
+        top = self._tcp + rise * up  # where the move leaves the vertical
+        d = hand - top
         dist = float(np.linalg.norm(d))
         targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
-        up = np.array([0.0, 0.0, 1.0])
         box = self.scene.obstacle
         if box is not None:
             lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
@@ -1056,12 +1179,13 @@ class ExecutorCore:
         targets.append(hand + cfg.meet_side * up)
         # straight there, else over the top: the straight line from the object's place to a
         # hand beside the box passes low over the box's corner (fingers 17-20 mm from it)
-        lifted = [(), (np.array([self._tcp[0], self._tcp[1], max(self._tcp[2], hand[2]) + cfg.meet_lift]),)]
-        for via in lifted:
+        over = np.array([top[0], top[1], max(top[2], max(self._tcp[2], hand[2]) + cfg.meet_lift)])
+        lifted = [((top,) if rise > 0.0 else ()), (over,)]
+        for k, via in enumerate(lifted):
             for target in targets:
                 try:
                     traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry)
-                    if via and not dry:
+                    if k == 1 and not dry:
                         self._event("meet_over", f"meeting the hand over the top, "
                                                  f"{cfg.meet_lift * 100:.0f} cm above", now)
                     return traj
@@ -1239,14 +1363,17 @@ class ExecutorCore:
                 float(lim.acceleration.min()) * sc.acceleration_margin)
 
     def _move_to(self, pos, quat, now: int, label: str, via=(), leaving: bool = False,
-                 dry: bool = False) -> JointTrajectory:
+                 dry: bool = False, turn_first: bool = False) -> JointTrajectory:
         """Plan, check and start one of the executor's own moves (``dry``: only plan and
         check it); returns its joint trajectory, _Failed if rejected.
 
-        Straight legs of the TCP from where it is through the points ``via`` (same
-        orientation; it changes on the last leg) to ``pos``, each from rest to rest and
-        time-optimal within ``limit_fraction`` of the joint limits and ``tcp_speed``
-        (:func:`~pickassist.executor_core.timing.straight_leg`, TOPP-RA), and the whole
+        Straight legs of the TCP from where it is through the points ``via`` to ``pos``,
+        the orientation turning on the last leg (``turn_first``: on the first).  With
+        ``corner_radius`` the corners are rounded and the whole route is one move, timed
+        for the shortest time (:func:`~pickassist.executor_core.timing.path_leg`, TOPP-RA)
+        within ``limit_fraction`` of the joint limits and ``tcp_speed``; if the checks
+        refuse it, or without corners to round, each leg goes from rest to rest, timed the
+        same way (:func:`~pickassist.executor_core.timing.straight_leg`), and the whole is
         checked as one plan.  A plan over the speed or acceleration limits all the same is
         re-timed 1.25 times slower, twice at most.  A move ``leaving`` a place (the retreat
         after a release) is checked against the smaller of the 2 cm clearance and the one
@@ -1254,8 +1381,6 @@ class ExecutorCore:
         corner leaves the fingers 19.7 mm from it, and a retreat that must start at 2 cm
         could never start.
         """
-        from pickassist.executor_core.plans import concat_segments
-
         safety = self.cfg.safety
         if leaving:
             now_clear = min((d for d, _ in self.scene.clearances(
@@ -1267,41 +1392,68 @@ class ExecutorCore:
                                                            now_clear - 0.001))
 
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
+        return self._checked_move(points, quat, now, label, safety, self.cfg.corner_radius, dry,
+                                  turn_first)
+
+    def _checked_move(self, points, quat, now: int, label: str, safety, corner_radius: float,
+                      dry: bool, turn_first: bool) -> JointTrajectory:
+        """:meth:`_move_to`'s move through ``points``: rounded corners (one path, timed as
+        one move) or sharp ones (a straight leg from rest to rest between each two)."""
+        from pickassist.executor_core.plans import concat_segments
+
         vmax, amax = self._limits()
         f = self.cfg.limit_fraction
         start = now + 20_000_000  # a control step ahead
-        legs, t0, a, oa, q = [], start, self._tcp, self._tcp_o, self.follower.q
-        for k, pt in enumerate(points):
-            ob = quat if k == len(points) - 1 else oa  # the orientation changes on the last leg
-            leg = straight_leg(self.arm, q, a, pt, oa, ob, t0, f * vmax, f * amax, self.cfg.tcp_speed)
+        q = self.follower.q
+        if corner_radius > 0.0:
+            turns = [quat] * len(points) if turn_first else [self._tcp_o] * (len(points) - 1) + [quat]
+            path = TcpPath([self._tcp] + points, [self._tcp_o] + turns, corner_radius)
+            leg = path_leg(self.arm, q, path, start, f * vmax, f * amax, self.cfg.tcp_speed)
             if leg is None:  # no IK on the way: the check below says where
-                leg = segment(a, pt, oa, ob, t0, max(0.5, 1.875 * float(np.linalg.norm(pt - a))
-                                                     / self.cfg.tcp_speed))[:3]
-            legs.append((*leg, None))
-            t0, a, oa, q = int(leg[0][-1]), pt, ob, self.arm.q
+                leg = segment(self._tcp, points[-1], self._tcp_o, quat, start, max(
+                    0.5, 1.875 * path.length / self.cfg.tcp_speed))[:3]
+            legs = [(*leg, None)]
+        else:
+            legs, t0, a, oa = [], start, self._tcp, self._tcp_o
+            for k, pt in enumerate(points):
+                ob = quat if turn_first or k == len(points) - 1 else oa  # the leg the TCP turns on
+                leg = straight_leg(self.arm, q, a, pt, oa, ob, t0, f * vmax, f * amax, self.cfg.tcp_speed)
+                if leg is None:  # no IK on the way: the check below says where
+                    leg = segment(a, pt, oa, ob, t0, max(0.5, 1.875 * float(np.linalg.norm(pt - a))
+                                                         / self.cfg.tcp_speed))[:3]
+                legs.append((*leg, None))
+                t0, a, oa, q = int(leg[0][-1]), pt, ob, self.arm.q
         self.arm.set_joints(self.follower.q)
         t, p, o, _ = concat_segments(*legs)
-        for attempt in range(3):
-            self._internal_seq += 1
-            msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
-                               subtask=self.subtask)
-            v = check_plan(msg, self.follower.q, self.scene, now, safety, validate_schema=False)
-            self.last_verdict = v
-            if v.ok:
-                # start from the current joints exactly (the first waypoint is the current pose)
-                qs = v.joints.copy()
-                qs[0] = self.follower.q
-                traj = JointTrajectory(v.times_ns, qs)
-                if not dry:  # dry: checked and returned, not started
-                    self.follower.follow(traj, now, from_rest=True)
-                    # the executor's own move: no plan is coming for it, so the watchdog
-                    # watches the hand only (it stopped a meeting move every step because
-                    # the plan before it was live, replayed OHTH_screw seed 6)
-                    self._live_plan = False
-                return traj
-            if v.reason not in ("velocity", "acceleration"):
+        self._internal_seq += 1
+        msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
+                           subtask=self.subtask)
+        v = check_plan(msg, self.follower.q, self.scene, now, safety, validate_schema=False)
+        for attempt in range(2):
+            if v.reason not in ("velocity", "acceleration") or v.joints is None:
                 break
-            t = start + np.round((t - start) * 1.25).astype(np.int64)
+            # the same path slower: its joint solution is the same, so only the dynamics and
+            # then the sweep are checked again (as ExecutorCore._slowed does for plans)
+            t = start + np.round((v.times_ns - start) * 1.25).astype(np.int64)
+            bad = dynamics_check(t, v.joints, self.arm.limits, safety)
+            if bad is None:
+                bad = sweep_clearance(self.scene, v.joints, safety)
+                self.arm.set_joints(self.follower.q)
+            v = Verdict(bad is None, "ok" if bad is None else bad.reason,
+                        {"waypoints": len(t)} if bad is None else bad.details, times_ns=t, joints=v.joints)
+        self.last_verdict = v
+        if v.ok:
+            # start from the current joints exactly (the first waypoint is the current pose)
+            qs = v.joints.copy()
+            qs[0] = self.follower.q
+            traj = JointTrajectory(v.times_ns, qs)
+            if not dry:  # dry: checked and returned, not started
+                self.follower.follow(traj, now, from_rest=True)
+                # the executor's own move: no plan is coming for it, so the watchdog
+                # watches the hand only (it stopped a meeting move every step because
+                # the plan before it was live, replayed OHTH_screw seed 6)
+                self._live_plan = False
+            return traj
         self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
         raise _Failed(f"{label}: {v.describe()}")
 
@@ -1346,11 +1498,11 @@ class ExecutorCore:
                                                     core.arm.model.max_opening))
 
             return [
-                _Move("approach", above_grasp, wait_ns=cfg.grasp_timeout_ns, on_start=open_for_pick,
-                      settle=False),
-                _Move("descend", lambda c: above_grasp(c, 0.0), after_gripper=True, settle=False),
+                _ApproachDescend(above_grasp, lambda c: above_grasp(c, 0.0), cfg.grasp_timeout_ns,
+                                 open_for_pick),
                 _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
-                _Move("lift", (lambda c: lift(c, cfg.prepare_lift)) if prepare else lift, settle=False),
+                _Lift(cfg.prepare_lift if prepare else cfg.lift_height,
+                      on_to_hand=not prepare and "HO" in TASKS[task]),
             ]
         if subtask == "HO":
             return [_FollowPlans("follow", meet_resting_hand=True)]

@@ -1,16 +1,18 @@
-"""Time-optimal straight-line moves of the TCP, timed by TOPP-RA.
+"""Time-optimal moves of the TCP along a straight line or a path of lines with rounded
+corners (:mod:`~pickassist.executor_core.tcp_path`), timed by TOPP-RA.
 
 The executor's own moves (pick-up, meeting the hand, retreat, home) go in straight lines
-of the TCP.  Their joint path is fixed by the line, so only its timing is free: the
+of the TCP, through rounded corners where they have via points.  Their joint path is
+fixed by the TCP path, so only its timing is free: the
 fastest one within the joint limits is a time-optimal path parameterization (TOPP),
 solved here by TOPP-RA (Pham & Pham, "A New Approach to Time-Optimal Path
 Parameterization Based on Reachability Analysis", IEEE T-RO 34(3), 2018) through the
 ``toppra`` library.  The path q(s), s in [0, 1], is the cubic spline through inverse-
-kinematics solutions every ``step_m`` along the line; the constraints are
+kinematics solutions every ``step_m`` along the TCP path; the constraints are
 
     |q_j'(s) s_dot|                        <= f v_max,j      (joint speed)
     |q_j''(s) s_dot^2 + q_j'(s) s_ddot|    <= f a_max,j      (joint acceleration)
-    D s_dot                                <= v_tcp          (TCP speed, D the line's length)
+    D s_dot                                <= v_tcp          (TCP speed, D the path's length)
 
 the last as an extra path coordinate ``D s`` with only a speed limit.  The result rests
 at both ends and has piecewise-constant path acceleration, the trapezoid of Universal
@@ -29,11 +31,12 @@ import numpy as np
 import toppra
 import toppra.algorithm
 import toppra.constraint
-from scipy.spatial.transform import Rotation, Slerp
+
+from pickassist.executor_core.tcp_path import TcpPath
 
 toppra.setup_logging("WARNING")
 
-__all__ = ["joint_segment", "straight_leg"]
+__all__ = ["joint_segment", "path_leg", "straight_leg"]
 
 _FREE = 1e6
 """A limit that never binds (the path parameter's own speed and acceleration)."""
@@ -77,34 +80,48 @@ def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float
         with their times; None if a point of the line has no IK solution or TOPP-RA finds
         no parameterization (the caller's checks then report the move's fault).
     """
-    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    return path_leg(arm, q0, TcpPath([p0, p1], [o0, o1]), t0_ns, v_max, a_max, tcp_speed,
+                    dt_s=dt_s, step_m=step_m, step_rad=step_rad)
+
+
+def path_leg(arm, q0, path: TcpPath, t0_ns: int, v_max: float, a_max: float,
+             tcp_speed: float, dt_s: float = 0.02, step_m: float = 0.01,
+             step_rad: float = 0.05):
+    """The fastest rest-to-rest move of the TCP along ``path`` (a line, or legs whose
+    corners are rounded: :class:`~pickassist.executor_core.tcp_path.TcpPath`).
+
+    As :func:`straight_leg`, whose parameters these are, with the line replaced by the
+    path; ``D s`` of the TCP speed constraint is the arc length.  Through a rounded corner
+    the path speed is bounded only by the joint accelerations the curve's turn needs.
+    """
     q0 = np.asarray(q0, float)
-    length = float(np.linalg.norm(p1 - p0))
-    slerp = Slerp([0.0, 1.0], Rotation.from_quat(np.vstack([o0, o1])))
-    r_end = arm.ik(p1, o1, seed=q0)
+    length = path.length
+    p_end, o_end = path.position(1.0), path.orientation(1.0)
+    r_end = arm.ik(p_end, o_end, seed=q0)
     if not r_end.ok:
         return None
     span = float(np.max(np.abs(r_end.q - q0)))
     if span < 1e-4 and length < 1e-4:  # nowhere to go
-        return _hold(t0_ns, dt_s), np.vstack([p0, p1]), np.vstack([o0, o1])
+        return _hold(t0_ns, dt_s), np.vstack([path.position(0.0), p_end]), \
+            np.vstack([path.orientation(0.0), o_end])
     n = max(3, int(np.ceil(max(length / step_m, span / step_rad))) + 1)
     ss = np.linspace(0.0, 1.0, n)
     qs = [q0]
-    for s, o in zip(ss[1:], slerp(ss[1:]).as_quat()):
-        r = arm.ik(p0 + s * (p1 - p0), o, seed=qs[-1])
+    for p, o in zip(path.position(ss[1:]), path.orientation(ss[1:])):
+        r = arm.ik(p, o, seed=qs[-1])
         if not r.ok:
             return None
         qs.append(r.q)
     qs = np.asarray(qs)
-    # path coordinates: the joints, the TCP's distance along the line, s itself
+    # path coordinates: the joints, the TCP's arc length along the path, s itself
     coords = np.column_stack([qs, length * ss, ss])
     v_lim = np.array([v_max] * 6 + [tcp_speed, _FREE])
     a_lim = np.array([a_max] * 6 + [_FREE, _FREE])
-    path = toppra.SplineInterpolator(ss, coords)
+    spline = toppra.SplineInterpolator(ss, coords)
     problem = toppra.algorithm.TOPPRA(
         [toppra.constraint.JointVelocityConstraint(np.column_stack([-v_lim, v_lim])),
          toppra.constraint.JointAccelerationConstraint(np.column_stack([-a_lim, a_lim]))],
-        path, parametrizer="ParametrizeConstAccel")
+        spline, parametrizer="ParametrizeConstAccel")
     timed = problem.compute_trajectory(0.0, 0.0)
     if timed is None:
         return None
@@ -113,9 +130,9 @@ def straight_leg(arm, q0, p0, p1, o0, o1, t0_ns: int, v_max: float, a_max: float
     ts = np.linspace(0.0, duration, k)
     s = np.clip(timed(ts)[:, 7], 0.0, 1.0)
     s[0], s[-1] = 0.0, 1.0
-    s = np.maximum.accumulate(s)  # the line is travelled forwards only
+    s = np.maximum.accumulate(s)  # the path is travelled forwards only
     times = int(t0_ns) + np.round(ts * 1e9).astype(np.int64)
-    return times, p0 + s[:, None] * (p1 - p0), slerp(s).as_quat()
+    return times, path.position(s), path.orientation(s)
 
 
 def joint_segment(q0, q1, t0_ns: int, v_max: float, a_max: float, dt_s: float = 0.02):
