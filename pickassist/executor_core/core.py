@@ -313,8 +313,9 @@ class _ApproachDescend(_Stage):
 class _Lift(_Stage):
     """PUO's lift of the grasped object.
 
-    Before a hand-over (HO next) whose person is done - the plans have stopped and the
-    hand rests - the lift goes on to the hand in one move, its corner at the lift height
+    Before a hand-over (HO next) whose person is done (:meth:`ExecutorCore.person_done`:
+    the hand rests, and the newest plan has ended or the plans have stopped) the lift goes
+    on to the hand in one move, its corner at the lift height
     rounded (:meth:`ExecutorCore._meet` with ``rise``); PUO ends once the object is lifted
     into that corner and HO ends when the move does.  Otherwise, or if no such move
     passes the checks, a straight lift of ``height``; HO then follows the plans.
@@ -1043,6 +1044,7 @@ class ExecutorCore:
 
     def _end_task(self) -> None:
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
+        self._meeting_from_lift = None
         self.paused = False
         self._pending_plan = None
 
@@ -1371,10 +1373,10 @@ class ExecutorCore:
         the orientation turning on the last leg (``turn_first``: on the first).  With
         ``corner_radius`` the corners are rounded and the whole route is one move, timed
         for the shortest time (:func:`~pickassist.executor_core.timing.path_leg`, TOPP-RA)
-        within ``limit_fraction`` of the joint limits and ``tcp_speed``; if the checks
-        refuse it, or without corners to round, each leg goes from rest to rest, timed the
-        same way (:func:`~pickassist.executor_core.timing.straight_leg`), and the whole is
-        checked as one plan.  A plan over the speed or acceleration limits all the same is
+        within ``limit_fraction`` of the joint limits and ``tcp_speed``; with
+        ``corner_radius`` 0 each leg goes from rest to rest, timed the same way
+        (:func:`~pickassist.executor_core.timing.straight_leg`).  The whole is checked as
+        one plan.  A plan over the speed or acceleration limits all the same is
         re-timed 1.25 times slower, twice at most.  A move ``leaving`` a place (the retreat
         after a release) is checked against the smaller of the 2 cm clearance and the one
         the arm has now, but never below the live check's 1 cm: a hand-over at the box's
@@ -1405,15 +1407,15 @@ class ExecutorCore:
         f = self.cfg.limit_fraction
         start = now + 20_000_000  # a control step ahead
         q = self.follower.q
-        if corner_radius > 0.0:
+        legs = None
+        if corner_radius > 0.0:  # (a move without via points is one straight line either way)
             turns = [quat] * len(points) if turn_first else [self._tcp_o] * (len(points) - 1) + [quat]
             path = TcpPath([self._tcp] + points, [self._tcp_o] + turns, corner_radius)
             leg = path_leg(self.arm, q, path, start, f * vmax, f * amax, self.cfg.tcp_speed)
-            if leg is None:  # no IK on the way: the check below says where
-                leg = segment(self._tcp, points[-1], self._tcp_o, quat, start, max(
-                    0.5, 1.875 * path.length / self.cfg.tcp_speed))[:3]
-            legs = [(*leg, None)]
-        else:
+            # None: no IK somewhere on the path; the legs below find which and the check says
+            # where (on the same route: a fallback must not cut the route's corners)
+            legs = None if leg is None else [(*leg, None)]
+        if legs is None:
             legs, t0, a, oa = [], start, self._tcp, self._tcp_o
             for k, pt in enumerate(points):
                 ob = quat if turn_first or k == len(points) - 1 else oa  # the leg the TCP turns on
