@@ -1196,3 +1196,56 @@ def test_a_hand_over_meets_the_resting_hand_once_the_newest_plan_has_ended(arm):
     assert ho[0]["stamp_ns"] > state["last"] + 300_000_000
     assert len(met) == 1 and met[0]["stamp_ns"] == ho[0]["stamp_ns"], [(e["event"], e.get("detail")) for e in ho]
     assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < 2.0
+
+
+def _idle_then_pick(arm, idle_s, regrasp=None):
+    """Step an idle core for ``idle_s`` with the screwdriver's grasp known, then decide the
+    hand-over (after a new grasp ``regrasp``, if given) and step once: (core, checks run
+    in that step)."""
+    from pickassist.executor_core import core as core_module
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    g0 = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", g0, 0.030), T0)
+    t = T0
+    while t < T0 + int(idle_s * 1e9):
+        core.step(t)
+        t += DT
+    if regrasp is not None:
+        core.on_grasp(_grasp_msg("screwdriver", regrasp, 0.030), t)
+    calls = []
+    orig = core_module.check_plan
+
+    def counting(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
+
+    core_module.check_plan = counting
+    try:
+        core.on_intent({"decided": "OHTH_screwdriver"}, t)
+        core.step(t)
+    finally:
+        core_module.check_plan = orig
+    return core, len(calls), t
+
+
+def test_the_first_move_of_a_pick_up_is_prepared_while_idle(arm):
+    """Planned and checked while the executor waits at home: the intent starts it in the
+    same control step with no check run then, and it is the move planned at that moment."""
+    core, checks, t = _idle_then_pick(arm, 1.0)
+    assert core.first_moves_prepared == 1 and checks == 0
+    fresh, fresh_checks, t_fresh = _idle_then_pick(arm, 0.0)  # no idle step: planned now
+    assert fresh.first_moves_prepared == 0 and fresh_checks >= 1
+    a, b = core.follower.traj, fresh.follower.traj
+    np.testing.assert_array_equal(a.times_ns - t, b.times_ns - t_fresh)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-12)
+    assert a.times_ns[0] == t + 20_000_000  # a control step ahead, as a move planned now
+
+
+def test_a_prepared_first_move_is_not_used_once_the_grasp_has_changed(arm):
+    g1 = CELL.on_table(CELL.screwdriver_xy, 0.055) + np.array([0.01, 0.0, 0.0])
+    core, checks, t = _idle_then_pick(arm, 1.0, regrasp=g1)
+    assert core.first_moves_prepared == 0 and checks >= 1  # planned again, to the new grasp
+    end = core.arm.fk(core.follower.traj.q[-1])[0]
+    core.arm.set_joints(core.follower.q)
+    np.testing.assert_allclose(end, g1, atol=2e-3)  # (the merged move ends on the grasp)

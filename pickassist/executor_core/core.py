@@ -267,12 +267,15 @@ class _ApproachDescend(_Stage):
     is never narrower than that on the descent.  Otherwise (it must open first) the
     approach, the wait for the gripper, and the descent, each from rest to rest.  A 5 cm
     rounding at the 10 cm approach height keeps the path within 1 cm of the vertical below
-    8.5 cm above the grasp: the fingers come down onto the object, not across it.
+    8.5 cm above the grasp: the fingers come down onto the object, not across it.  The
+    first move is the one planned while the executor was idle if nothing it depends on
+    has changed since (:meth:`ExecutorCore._prepare_first_moves`).
     """
 
     label = "approach"
 
-    def __init__(self, above, grasp, wait_ns: int, on_start):
+    def __init__(self, obj: str, above, grasp, wait_ns: int, on_start):
+        self.obj = obj
         self.above = above  # callable(core) -> (pos, quat) or None (no grasp yet)
         self.grasp = grasp  # callable(core) -> (pos, quat), once ``above`` is known
         self.wait_ns = wait_ns
@@ -284,20 +287,13 @@ class _ApproachDescend(_Stage):
 
     def update(self, core, now):
         if self.step == "waiting":
-            tgt = self.above(core)
-            if tgt is None:
+            if self.above(core) is None:
                 if now - self.t0 > self.wait_ns:
                     raise _Failed(f"approach: target not known after {self.wait_ns / 1e9:.1f} s")
                 return False
+            merged = core._start_first_move(self.obj, now)
             self.on_start(core)
-            wide = core.gripper_width >= core.gripper_target - 1e-4
-            if wide and core.cfg.corner_radius > 0.0:
-                g = self.grasp(core)
-                core._move_to(g[0], g[1], now, "approach", via=[tgt[0]], turn_first=True)
-                self.step = "descending"
-            else:
-                core._move_to(tgt[0], tgt[1], now, "approach")
-                self.step = "approaching"
+            self.step = "descending" if merged else "approaching"
             return False
         if self.step == "approaching":
             if not core.follower.reached(now) or abs(core.gripper_width - core.gripper_target) > 1e-4:
@@ -549,6 +545,15 @@ class _WaitHand(_Stage):
         return now - self.near_since >= core.cfg.release_hold_ns
 
 
+_READY_AFTER_NS = 500_000_000
+"""First moves are prepared once the executor has been idle and at rest this long: an arm
+just come to rest still creeps onto its goal (1.8e-4 rad, settling over 0.2-0.3 s at
+home), and each step of that changed where the move would start from."""
+
+_READY_Q_TOL = 1e-4
+"""Largest joint difference (rad) from where a prepared first move was planned at which it
+is still made (a TCP offset of under 0.1 mm)."""
+
 DEFAULT_ACCELERATION_SCALE = 2.0
 """The URDF's joint acceleration limit is 2.5 rad/s^2, but human-speed paths need 3-5.5.
 A UR5e has no joint acceleration limit of its own, only torque limits; Universal Robots'
@@ -634,6 +639,11 @@ class ExecutorCore:
         self.completed: list[str] = []
         self._prepare_started = False
         self._meeting_from_lift: JointTrajectory | None = None  # see _Lift
+        self._ready_moves: dict = {}  # object -> (key, trajectory, merged, planned at, from joints)
+        self.first_moves_prepared = 0  # pick-ups started on a prepared first move
+        self._idle_since: int | None = None  # no task, at rest, since
+        self._pickable = sorted({TASK_OBJECT[t] for t, subs in TASKS.items() if subs[0] == "PUO"}
+                                - {self.cfg.prepare})
         self._queued_intent: str | None = None
         self.scene_measured = obstacle is not None  # an env/obstacle message (or a given box) has come
 
@@ -958,6 +968,12 @@ class ExecutorCore:
                     self._advance(now)
             except _Failed as exc:
                 self._fail(str(exc), now)
+        if stage is None and self.follower.at_rest and self._scene_ready():
+            self._idle_since = now if self._idle_since is None else self._idle_since
+            if now - self._idle_since >= _READY_AFTER_NS:
+                self._prepare_first_moves(now)
+        else:
+            self._idle_since = None
         # watchdog: stale plans or hands while a plan is being followed
         stage = self._stage()
         if (stage is not None and stage.needs_plans and not self.paused
@@ -1365,9 +1381,10 @@ class ExecutorCore:
                 float(lim.acceleration.min()) * sc.acceleration_margin)
 
     def _move_to(self, pos, quat, now: int, label: str, via=(), leaving: bool = False,
-                 dry: bool = False, turn_first: bool = False) -> JointTrajectory:
+                 dry: bool = False, turn_first: bool = False, report: bool = True) -> JointTrajectory:
         """Plan, check and start one of the executor's own moves (``dry``: only plan and
-        check it); returns its joint trajectory, _Failed if rejected.
+        check it); returns its joint trajectory, _Failed if rejected (on diag/executor
+        unless not ``report``).
 
         Straight legs of the TCP from where it is through the points ``via`` to ``pos``,
         the orientation turning on the last leg (``turn_first``: on the first).  With
@@ -1395,10 +1412,10 @@ class ExecutorCore:
 
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
         return self._checked_move(points, quat, now, label, safety, self.cfg.corner_radius, dry,
-                                  turn_first)
+                                  turn_first, report)
 
     def _checked_move(self, points, quat, now: int, label: str, safety, corner_radius: float,
-                      dry: bool, turn_first: bool) -> JointTrajectory:
+                      dry: bool, turn_first: bool, report: bool = True) -> JointTrajectory:
         """:meth:`_move_to`'s move through ``points``: rounded corners (one path, timed as
         one move) or sharp ones (a straight leg from rest to rest between each two)."""
         from pickassist.executor_core.plans import concat_segments
@@ -1443,7 +1460,8 @@ class ExecutorCore:
                 self.arm.set_joints(self.follower.q)
             v = Verdict(bad is None, "ok" if bad is None else bad.reason,
                         {"waypoints": len(t)} if bad is None else bad.details, times_ns=t, joints=v.joints)
-        self.last_verdict = v
+        if report:  # (a move prepared while idle is not the verdict anyone asked for)
+            self.last_verdict = v
         if v.ok:
             # start from the current joints exactly (the first waypoint is the current pose)
             qs = v.joints.copy()
@@ -1456,7 +1474,8 @@ class ExecutorCore:
                 # the plan before it was live, replayed OHTH_screw seed 6)
                 self._live_plan = False
             return traj
-        self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
+        if report:
+            self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
         raise _Failed(f"{label}: {v.describe()}")
 
     # --------------------------------------------------------------- sequences
@@ -1467,6 +1486,71 @@ class ExecutorCore:
         if g is None:
             return None
         return np.asarray(g["pose"]["position"], float), np.asarray(g["pose"]["orientation"], float)
+
+    def _pick_width(self, grasp: dict) -> float:
+        """The gripper's width on the approach to ``grasp``: its object's width + 2 cm."""
+        return float(np.clip(grasp["width"] + 0.02, 0.0, self.arm.model.max_opening))
+
+    def _first_move(self, grasp: dict, now: int, dry: bool, report: bool = True):
+        """PUO's first move to ``grasp`` (see :class:`_ApproachDescend`): (trajectory,
+        whether it goes on down onto the grasp); _Failed if refused."""
+        pos = np.asarray(grasp["pose"]["position"], float)
+        quat = np.asarray(grasp["pose"]["orientation"], float)
+        above = pos + np.array([0.0, 0.0, self.cfg.approach_height])
+        if self.gripper_width >= self._pick_width(grasp) - 1e-4 and self.cfg.corner_radius > 0.0:
+            return self._move_to(pos, quat, now, "approach", via=[above], turn_first=True, dry=dry,
+                                 report=report), True
+        return self._move_to(above, quat, now, "approach", dry=dry, report=report), False
+
+    def _first_move_key(self, grasp: dict) -> tuple:
+        """What PUO's first move depends on, besides the joints: the grasp, the gripper,
+        the box."""
+        box = self.scene.obstacle
+        p = grasp["pose"]
+        return (tuple(p["position"]), tuple(p["orientation"]), grasp["width"], self.gripper_width,
+                None if box is None else (box.center.tobytes(), box.size.tobytes()))
+
+    def _ready_move_holds(self, ready, grasp: dict) -> bool:
+        """A prepared first move (:meth:`_prepare_first_moves`) is still the one to make:
+        same grasp, gripper and box, and the arm within ``_READY_Q_TOL`` of where it was
+        planned from (an arm "at rest" still creeps by up to 1e-4 rad while it settles:
+        keyed on its exact joints, the move was planned again at every control step)."""
+        return (ready is not None and ready[0] == self._first_move_key(grasp)
+                and float(np.max(np.abs(ready[4] - self.follower.q))) <= _READY_Q_TOL)
+
+    def _prepare_first_moves(self, now: int) -> None:
+        """While idle and at rest, plan and check PUO's first move to each object a task
+        may pick up, one object per control step, again whenever its grasp, the box or the
+        arm changes.  When the intent comes, that move starts at once (a cell run: planning
+        it then kept robot/state from going out for 100-220 ms at the start of every
+        pick-up).  A move that fails is planned again, and reported, when it is needed."""
+        for obj in self._pickable:
+            g = self.grasps.get(obj)
+            if g is None or obj == self.held_object:
+                continue
+            if self._ready_move_holds(self._ready_moves.get(obj), g):
+                continue
+            try:
+                traj, merged = self._first_move(g, now, dry=True, report=False)
+            except _Failed:
+                traj, merged = None, False
+            self._ready_moves[obj] = (self._first_move_key(g), traj, merged, int(now), self.follower.q.copy())
+            return  # one plan per step: the loop keeps its rate
+
+    def _start_first_move(self, obj: str, now: int) -> bool:
+        """Start PUO's first move to the latched grasp: the one prepared while idle if it
+        still holds (shifted to start now), else planned now.  True if it goes on down."""
+        ready = self._ready_moves.pop(obj, None)
+        if self._ready_move_holds(ready, self._pick) and ready[1] is not None:
+            _, traj, merged, planned_at, _ = ready
+            qs = traj.q.copy()
+            qs[0] = self.follower.q  # from where the arm is exactly (at most _READY_Q_TOL off)
+            moved = JointTrajectory(traj.times_ns + (now - planned_at), qs)
+            self.follower.follow(moved, now, from_rest=True)
+            self._live_plan = False
+            self.first_moves_prepared += 1
+            return merged
+        return self._first_move(self._pick, now, dry=False)[1]
 
     def _latch_grasp(self, obj: str):
         if self._pick is None and obj in self.grasps:
@@ -1496,11 +1580,10 @@ class ExecutorCore:
             self._pick = None
             # the gripper opens while the arm approaches; the descent waits for it
             def open_for_pick(core):
-                core.gripper_target = float(np.clip(core._pick["width"] + 0.02, 0.0,
-                                                    core.arm.model.max_opening))
+                core.gripper_target = core._pick_width(core._pick)
 
             return [
-                _ApproachDescend(above_grasp, lambda c: above_grasp(c, 0.0), cfg.grasp_timeout_ns,
+                _ApproachDescend(obj, above_grasp, lambda c: above_grasp(c, 0.0), cfg.grasp_timeout_ns,
                                  open_for_pick),
                 _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
                 _Lift(cfg.prepare_lift if prepare else cfg.lift_height,
