@@ -34,7 +34,8 @@ __all__ = ["TcpPath"]
 
 
 class TcpPath:
-    """Straight legs between ``points`` with every inner corner rounded (radius ``blend``).
+    """Straight legs between ``points``, every inner corner rounded from ``blend`` before it
+    to ``blend`` after it.
 
     Parameters
     ----------
@@ -116,7 +117,8 @@ class TcpPath:
         return self._slerp(s).as_quat()
 
     def corner_distance(self) -> float:
-        """Largest distance (m) of the path from its corner points (0 with no corner)."""
+        """How far (m) the path passes from its corner points: the largest, over the
+        corners, of the path's least distance to the corner (0 with no corner)."""
         if len(self.points) < 3:
             return 0.0
         return max(float(np.min(np.linalg.norm(self._dense - p, axis=1))) for p in self.points[1:-1])
