@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pickassist.bus.codec import check
-from pickassist.executor_core.core import ExecutorCore
+from pickassist.executor_core.core import ExecutorConfig, ExecutorCore
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import check_plan
 from pickassist.geometry import CELL, obstacle_box
@@ -733,30 +733,17 @@ def test_an_outdated_plan_is_caught_up_or_the_hand_met_whichever_is_sooner(arm, 
     half the way to the hand, is caught up as before and CO-R meets the hand from its end
     (``None``: a plan all the way to a hand 52 cm off, as this test had before the moves
     were time-optimal, is now slower caught up, 2.2 s, than met directly, 1.5 s)."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
-    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
-    core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)  # _handover_run's screwdriver
     over_box = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
-    lifted = tool + [0.0, 0.0, core.cfg.lift_height]  # where the pick-up ends
+    lifted = tool + [0.0, 0.0, ExecutorConfig().lift_height]  # where the pick-up ends
     # the detour's hand rests at the hand-over point; the short plan goes half the way to
     # a hand 14 cm from the lift (CO-R meets it from there)
     rest = HO_POINT if detour_s else lifted + [0.14, 0.0, 0.0]
-    hand = _hand_towards(rest, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
-    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
-    events, diags, t, seq, ho_start = [], [], T0, 0, None
-    while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
-        core.step(t)
-        if t < T0 + 1_000_000_000 and (t // DT) % 10 == 0:  # the reach: plans come, then none
-            seq += 1
-            points, legs = ([HO_POINT + [0.1, -0.2, 0.05], over_box, HO_POINT], [detour_s, detour_s]) \
-                if detour_s else ([lifted, (lifted + rest) / 2.0], [0.6])
-            tt, pp, oo, _ = _waypoint_plan(points, t, legs)
-            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
-        if (t // DT) % 3 == 0:
-            core.on_hand(_hand_msg(t, hand(t, core)), t)
-        for kind, m in core.drain():
-            (events if kind == "task_status" else diags).append(m)
-        t += DT
+    points, legs = ([HO_POINT + [0.1, -0.2, 0.05], over_box, HO_POINT], [detour_s, detour_s]) \
+        if detour_s else ([lifted, (lifted + rest) / 2.0], [0.6])
+    events, diags, _, core = _handover_run(  # the reach: plans come for 1 s, then none
+        arm, lambda t, core: t < T0 + 1_000_000_000, lambda t, core: _waypoint_plan(points, t, legs),
+        rest=rest, t_max_s=20.0)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
     assert any(d["code"] == "plan_caught_up" for d in diags), diags
     ho = [e for e in events if e["subtask"] == "HO"]
@@ -1119,13 +1106,13 @@ def test_a_gripper_that_must_open_first_is_waited_for_above_the_grasp(arm):
     assert all(w >= 0.05 - 1e-4 for t, p, w in log[k:] if p[2] < corner[2] - 0.01 and t < grasped - 300_000_000)
 
 
-def _handover_run(arm, plan_until, plan_fn, reach_s=1.5, t_max_s=25.0):
-    """A screwdriver hand-over whose hand rests at HO_POINT from ``reach_s``;
+def _handover_run(arm, plan_until, plan_fn, reach_s=1.5, t_max_s=25.0, rest=HO_POINT):
+    """A screwdriver hand-over whose hand rests at ``rest`` from ``reach_s``;
     ``plan_until(t, core)`` says whether the scripted predictor still sends plans
     (``plan_fn(t, core)``)."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
-    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, reach_s)
+    hand = _hand_towards(rest, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, reach_s)
     core.on_intent({"decided": "OHTH_screwdriver"}, T0)
     events, diags, log, t, seq = [], [], [], T0, 0
     while t < T0 + int(t_max_s * 1e9) and not (core.completed and core.task is None):
