@@ -1411,13 +1411,13 @@ class ExecutorCore:
                                                            now_clear - 0.001))
 
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
-        return self._checked_move(points, quat, now, label, safety, self.cfg.corner_radius, dry,
-                                  turn_first, report)
+        return self._checked_move(points, quat, now, label, safety, dry, turn_first, report)
 
-    def _checked_move(self, points, quat, now: int, label: str, safety, corner_radius: float,
-                      dry: bool, turn_first: bool, report: bool = True) -> JointTrajectory:
-        """:meth:`_move_to`'s move through ``points``: rounded corners (one path, timed as
-        one move) or sharp ones (a straight leg from rest to rest between each two)."""
+    def _checked_move(self, points, quat, now: int, label: str, safety, dry: bool, turn_first: bool,
+                      report: bool = True) -> JointTrajectory:
+        """:meth:`_move_to`'s move through ``points``: rounded corners (``corner_radius``:
+        one path, timed as one move) or sharp ones (a straight leg from rest to rest
+        between each two)."""
         from pickassist.executor_core.plans import concat_segments
 
         vmax, amax = self._limits()
@@ -1425,9 +1425,9 @@ class ExecutorCore:
         start = now + 20_000_000  # a control step ahead
         q = self.follower.q
         legs = None
-        if corner_radius > 0.0:  # (a move without via points is one straight line either way)
+        if self.cfg.corner_radius > 0.0:  # (a move without via points is one straight line either way)
             turns = [quat] * len(points) if turn_first else [self._tcp_o] * (len(points) - 1) + [quat]
-            path = TcpPath([self._tcp] + points, [self._tcp_o] + turns, corner_radius)
+            path = TcpPath([self._tcp] + points, [self._tcp_o] + turns, self.cfg.corner_radius)
             leg = path_leg(self.arm, q, path, start, f * vmax, f * amax, self.cfg.tcp_speed)
             # None: no IK somewhere on the path; the legs below find which and the check says
             # where (on the same route: a fallback must not cut the route's corners)
