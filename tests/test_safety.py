@@ -11,6 +11,8 @@ from pickassist.executor_core.safety import (
     SafetyScene,
     Watchdog,
     check_plan,
+    pose_clearance,
+    sweep_clearance,
     sweep_samples,
 )
 from pickassist.robot import HOME_Q, UR5eArm, down_quat
@@ -131,6 +133,37 @@ def test_sweep_sampling_dense(scene):
     assert np.max(np.abs(np.diff(s, axis=0))) <= cfg.sweep_joint_step + 1e-12
     tcp = np.array([scene.arm.fk(q)[0] for q in s])
     assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= cfg.sweep_tcp_step * 1.05
+
+
+def test_a_sweep_from_the_end_gives_the_same_verdict_and_names_the_last_sample_too_close(scene):
+    """Across the box below its top and back above it: the forward sweep names the first
+    sample within the margin, the sweep from the end the last one; a clear path passes both
+    ways, and the waypoints' TCP positions given by the caller sample the path as forward
+    kinematics does."""
+    box, cfg = scene.obstacle, SafetyConfig()
+    x = box.center[0]
+    r = scene.arm.ik([x, -0.35, box.top_z - 0.03], down_quat(), seed=HOME_Q)
+    assert r.ok
+    ys = np.linspace(-0.35, 0.35, 36)
+    zs = np.where(np.abs(ys) < 0.25, box.top_z - 0.03, box.top_z + 0.15)
+    qs, q = [], r.q
+    for y, z in zip(ys, zs):
+        q = scene.arm.ik([x, y, z], down_quat(), seed=q).q
+        qs.append(q)
+    qs = np.array(qs)
+    first, last = sweep_clearance(scene, qs, cfg), sweep_clearance(scene, qs, cfg, from_end=True)
+    assert first is not None and last is not None
+    assert first.details["against"] == last.details["against"] == "obstacle"
+    assert first.details["sample"] < last.details["sample"] < first.details["samples"] - 1
+    samples = sweep_samples(scene.arm, qs, cfg)
+    assert pose_clearance(scene, samples[first.details["sample"]], cfg) is not None
+    assert pose_clearance(scene, samples[first.details["sample"] - 1], cfg) is None
+    assert pose_clearance(scene, samples[last.details["sample"] + 1], cfg) is None
+    tcp = [scene.arm.fk(q)[0] for q in qs]
+    assert np.array_equal(sweep_samples(scene.arm, qs, cfg, tcp=tcp), samples)
+    high = qs[zs > box.top_z]
+    assert sweep_clearance(scene, high[len(high) // 2:], cfg) is None
+    assert sweep_clearance(scene, high[len(high) // 2:], cfg, from_end=True) is None
 
 
 def test_watchdog():

@@ -817,10 +817,10 @@ def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(ar
     assert released["subtask"] == "CO-R"
 
 
-def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
-    """A person's hand resting at the box's corner (cell run OHTH_screw seed 3: 6 mm past
-    its +x face, 14 mm beside it, below its top): every straight approach from the screw
-    box's place passes low over the corner; the meeting move rises over it first."""
+def _hand_over_at_the_box_corner(arm):
+    """OHTH_screw with the person's hand resting at the box's corner (cell run OHTH_screw
+    seed 3: 6 mm past its +x face, 14 mm beside it, below its top) and plans that never
+    reach it: (events, diags)."""
     hand_end = np.array([0.256, -0.084, 0.918])
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
@@ -828,9 +828,44 @@ def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
     plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
     hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
     events, diags, _ = run(core, "OHTH_screw", "HO", plan_fn, hand, t_max_s=25)
+    return events, diags
+
+
+def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
+    """Every straight approach from the screw box's place to a hand at the box's corner
+    passes low over the corner; the meeting move rises over it first."""
+    events, diags = _hand_over_at_the_box_corner(arm)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     assert any(e["event"] == "meet_over" for e in events)
     assert not any(d["code"] == "protective_stop" for d in diags)
+
+
+def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
+    """A route is swept for clearance (its end pose first) before TOPP-RA times it: of the
+    routes tried to meet a hand at the box's corner, only the one taken is timed."""
+    import pickassist.executor_core.core as core_module
+
+    timed, meetings = [], []
+    real_time_path, real_meet = core_module.time_path, ExecutorCore._meet
+
+    def time_path(*args, **kwargs):
+        timed.append(1)
+        return real_time_path(*args, **kwargs)
+
+    def meet(self, *args, **kwargs):
+        before = len(timed)
+        traj = real_meet(self, *args, **kwargs)
+        meetings.append((len(timed) - before, traj is not None))
+        return traj
+
+    monkeypatch.setattr(core_module, "time_path", time_path)
+    monkeypatch.setattr(ExecutorCore, "_meet", meet)
+    events, diags = _hand_over_at_the_box_corner(arm)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
+    assert len(refused) >= 3, refused
+    assert any("at=the move's end" in d["message"] for d in refused)
+    assert (1, True) in meetings and all(n == 1 for n, ok in meetings if ok), meetings
 
 
 def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):

@@ -54,13 +54,14 @@ from pickassist.bus.codec import DecodeError
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan,
-                                             dynamics_check, plan_arrays, sweep_clearance)
+                                             dynamics_check, plan_arrays, pose_clearance,
+                                             sweep_clearance)
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
 from pickassist.executor_core.tcp_path import TcpPath
-from pickassist.executor_core.timing import joint_segment, path_leg, straight_leg
+from pickassist.executor_core.timing import joint_segment, path_joints, straight_leg, time_path
 from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
@@ -1392,8 +1393,9 @@ class ExecutorCore:
         for the shortest time (:func:`~pickassist.executor_core.timing.path_leg`, TOPP-RA)
         within ``limit_fraction`` of the joint limits and ``tcp_speed``; with
         ``corner_radius`` 0 each leg goes from rest to rest, timed the same way
-        (:func:`~pickassist.executor_core.timing.straight_leg`).  The whole is checked as
-        one plan.  A plan over the speed or acceleration limits all the same is
+        (:func:`~pickassist.executor_core.timing.straight_leg`).  A rounded route's joint
+        path is swept for clearance before it is timed; the whole is then checked as one
+        plan.  A plan over the speed or acceleration limits all the same is
         re-timed 1.25 times slower, twice at most.  A move ``leaving`` a place (the retreat
         after a release) is checked against the smaller of the 2 cm clearance and the one
         the arm has now, but never below the live check's 1 cm: a hand-over at the box's
@@ -1428,7 +1430,22 @@ class ExecutorCore:
         if self.cfg.corner_radius > 0.0:  # (a move without via points is one straight line either way)
             turns = [quat] * len(points) if turn_first else [self._tcp_o] * (len(points) - 1) + [quat]
             path = TcpPath([self._tcp] + points, [self._tcp_o] + turns, self.cfg.corner_radius)
-            leg = path_leg(self.arm, q, path, start, f * vmax, f * amax, self.cfg.tcp_speed)
+            # the end pose, then the path's sweep, before the timing: a route refused for
+            # clearance (most refusals: a hand beside the box) costs its IK and part of a
+            # sweep instead of TOPP-RA and the full check as well (~107 -> ~25 ms a route)
+            end = self.arm.ik(path.position(1.0), path.orientation(1.0), seed=q)
+            bad = pose_clearance(self.scene, end.q, safety) if end.ok else None
+            if bad is not None:
+                bad.details["at"] = "the move's end"
+            joints = path_joints(self.arm, q, path) if bad is None else None
+            if joints is not None:
+                bad = sweep_clearance(self.scene, joints[1], safety, from_end=True,
+                                      tcp=path.position(joints[0]))
+            self.arm.set_joints(self.follower.q)
+            if bad is not None:
+                return self._refused(bad, label, now, report)
+            leg = None if joints is None else time_path(path, *joints, start, f * vmax, f * amax,
+                                                         self.cfg.tcp_speed)
             # None: no IK somewhere on the path; the legs below find which and the check says
             # where (on the same route: a fallback must not cut the route's corners)
             legs = None if leg is None else [(*leg, None)]
@@ -1474,7 +1491,12 @@ class ExecutorCore:
                 # the plan before it was live, replayed OHTH_screw seed 6)
                 self._live_plan = False
             return traj
+        return self._refused(v, label, now, report)
+
+    def _refused(self, v: Verdict, label: str, now: int, report: bool):
+        """Raise _Failed for an own move refused by ``v`` (on diag/executor if ``report``)."""
         if report:
+            self.last_verdict = v
             self._diag("warning", "plan_rejected", f"{label}: {v.describe()}", now)
         raise _Failed(f"{label}: {v.describe()}")
 

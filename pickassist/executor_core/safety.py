@@ -324,16 +324,19 @@ def dynamics_check(t: np.ndarray, qs: np.ndarray, lim, cfg: SafetyConfig) -> Ver
     return None
 
 
-def sweep_samples(arm: UR5eArm, qs: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
+def sweep_samples(arm: UR5eArm, qs: np.ndarray, cfg: SafetyConfig, tcp=None) -> np.ndarray:
     """Joint configurations along the piecewise-linear joint path, densely enough.
 
     Between waypoints ``k`` and ``k+1`` the number of samples is
-    ``ceil(max(max|dq| / sweep_joint_step, |dp_tcp| / sweep_tcp_step))``.
+    ``ceil(max(max|dq| / sweep_joint_step, |dp_tcp| / sweep_tcp_step))``; ``tcp``: the
+    waypoints' TCP positions where the caller has them (else forward kinematics: 0.08 ms
+    a waypoint, 87 of a meeting's 301 ms of planning).
     """
+    tcp = [arm.fk(q)[0] for q in qs] if tcp is None else np.asarray(tcp, float)
     out = [qs[0]]
-    p_prev = arm.fk(qs[0])[0]
+    p_prev = tcp[0]
     for k in range(len(qs) - 1):
-        p_next = arm.fk(qs[k + 1])[0]
+        p_next = tcp[k + 1]
         m = max(np.max(np.abs(qs[k + 1] - qs[k])) / cfg.sweep_joint_step,
                 np.linalg.norm(p_next - p_prev) / cfg.sweep_tcp_step)
         m = max(1, int(np.ceil(m)))
@@ -343,15 +346,32 @@ def sweep_samples(arm: UR5eArm, qs: np.ndarray, cfg: SafetyConfig) -> np.ndarray
     return np.array(out)
 
 
-def sweep_clearance(scene: SafetyScene, qs: np.ndarray, cfg: SafetyConfig) -> Verdict | None:
-    """None if the swept path keeps ``min_clearance``; else the ``clearance`` verdict."""
-    samples = sweep_samples(scene.arm, qs, cfg)
-    for k, q in enumerate(samples):
-        c = scene.clearances(q, cfg, max_distance=cfg.min_clearance + 0.01)
-        for what, (d, link) in c.items():
-            if d < cfg.min_clearance:
-                return _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1),
-                               sample=k, samples=len(samples))
+def sweep_clearance(scene: SafetyScene, qs: np.ndarray, cfg: SafetyConfig,
+                    from_end: bool = False, tcp=None) -> Verdict | None:
+    """None if the swept path keeps ``min_clearance``; else the ``clearance`` verdict.
+
+    ``from_end``: the samples are looked at from the path's end backwards (the same verdict
+    on a clear path).  An executor's own move starts where the arm is, and the moves
+    refused are those that end beside the box: meeting a hand 5-6 cm from its corner (a
+    replayed OHTH_screw run), each of the 7 refused routes first came within the margin
+    in the last quarter of its samples, and two ended inside the box.
+    """
+    samples = sweep_samples(scene.arm, qs, cfg, tcp)
+    order = range(len(samples) - 1, -1, -1) if from_end else range(len(samples))
+    for k in order:
+        bad = pose_clearance(scene, samples[k], cfg)
+        if bad is not None:
+            bad.details.update(sample=k, samples=len(samples))
+            return bad
+    return None
+
+
+def pose_clearance(scene: SafetyScene, q, cfg: SafetyConfig) -> Verdict | None:
+    """None if the arm at joints ``q`` keeps ``min_clearance``; else the ``clearance`` verdict."""
+    c = scene.clearances(q, cfg, max_distance=cfg.min_clearance + 0.01)
+    for what, (d, link) in c.items():
+        if d < cfg.min_clearance:
+            return _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1))
     return None
 
 

@@ -36,7 +36,7 @@ from pickassist.executor_core.tcp_path import TcpPath
 
 toppra.setup_logging("WARNING")
 
-__all__ = ["joint_segment", "path_leg", "straight_leg"]
+__all__ = ["joint_segment", "path_joints", "path_leg", "straight_leg", "time_path"]
 
 _FREE = 1e6
 """A limit that never binds (the path parameter's own speed and acceleration)."""
@@ -93,18 +93,32 @@ def path_leg(arm, q0, path: TcpPath, t0_ns: int, v_max: float, a_max: float,
     As :func:`straight_leg`, whose parameters these are, with the line replaced by the
     path; ``D s`` of the TCP speed constraint is the arc length.  Through a rounded corner
     the path speed is bounded only by the joint accelerations the curve's turn needs.
+    It is :func:`path_joints` then :func:`time_path`.
+    """
+    joints = path_joints(arm, q0, path, step_m=step_m, step_rad=step_rad)
+    if joints is None:
+        return None
+    return time_path(path, *joints, t0_ns, v_max, a_max, tcp_speed, dt_s=dt_s)
+
+
+def path_joints(arm, q0, path: TcpPath, step_m: float = 0.01, step_rad: float = 0.05):
+    """The joint path of ``path``: IK solutions at path fractions ``ss`` (0 to 1), no two
+    more than ``step_m`` of the TCP or ``step_rad`` of a joint apart.
+
+    Returns
+    -------
+    (ss, qs) or None
+        ``ss`` (N,) and the joints (N, 6), the first row ``q0``; None if a point of the
+        path has no IK solution.  The arm is left at the last solution.
     """
     q0 = np.asarray(q0, float)
-    length = path.length
-    p_end, o_end = path.position(1.0), path.orientation(1.0)
-    r_end = arm.ik(p_end, o_end, seed=q0)
+    r_end = arm.ik(path.position(1.0), path.orientation(1.0), seed=q0)
     if not r_end.ok:
         return None
     span = float(np.max(np.abs(r_end.q - q0)))
-    if span < 1e-4 and length < 1e-4:  # nowhere to go
-        return _hold(t0_ns, dt_s), np.vstack([path.position(0.0), p_end]), \
-            np.vstack([path.orientation(0.0), o_end])
-    n = max(3, int(np.ceil(max(length / step_m, span / step_rad))) + 1)
+    if span < 1e-4 and path.length < 1e-4:  # nowhere to go
+        return np.array([0.0, 1.0]), np.vstack([q0, r_end.q])
+    n = max(3, int(np.ceil(max(path.length / step_m, span / step_rad))) + 1)
     ss = np.linspace(0.0, 1.0, n)
     qs = [q0]
     for p, o in zip(path.position(ss[1:]), path.orientation(ss[1:])):
@@ -112,7 +126,17 @@ def path_leg(arm, q0, path: TcpPath, t0_ns: int, v_max: float, a_max: float,
         if not r.ok:
             return None
         qs.append(r.q)
-    qs = np.asarray(qs)
+    return ss, np.asarray(qs)
+
+
+def time_path(path: TcpPath, ss: np.ndarray, qs: np.ndarray, t0_ns: int, v_max: float,
+              a_max: float, tcp_speed: float, dt_s: float = 0.02):
+    """TOPP-RA's timing of the joint path ``(ss, qs)`` of ``path`` (:func:`path_joints`):
+    (times_ns, positions, orientations) every ``dt_s``, or None if it finds none."""
+    length = path.length
+    if len(ss) == 2 and float(np.max(np.abs(qs[-1] - qs[0]))) < 1e-4 and length < 1e-4:
+        return _hold(t0_ns, dt_s), np.vstack([path.position(0.0), path.position(1.0)]), \
+            np.vstack([path.orientation(0.0), path.orientation(1.0)])
     # path coordinates: the joints, the TCP's arc length along the path, s itself
     coords = np.column_stack([qs, length * ss, ss])
     v_lim = np.array([v_max] * 6 + [tcp_speed, _FREE])
