@@ -64,6 +64,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from pickassist.models import TaskModel
+from pickassist.perception import TRUSTED_HAND_CONFIDENCE
 from pickassist.phase.suii import SUIITracker
 from pickassist.primitives.recognition import task_probabilities
 
@@ -127,7 +128,7 @@ class PredictorConfig:
     decided OCWC at 2 % of a covering sweep."""
     max_observation: int = 2000
     """Samples kept per motion; a longer motion is cut (it cannot be a demonstrated one)."""
-    min_confidence: float = 0.3
+    min_confidence: float = TRUSTED_HAND_CONFIDENCE
     """Hand samples with a lower confidence are ignored."""
     start_tolerance: float = 0.02
     """``r`` of the start gate (module docstring): standard deviation (m) of where a

@@ -7,6 +7,7 @@ import pybullet as pb
 import pytest
 
 from pickassist.bus.codec import check
+from pickassist.perception import TRUSTED_HAND_CONFIDENCE
 from pickassist.perception.frames import decode_frame
 from pickassist.perception.tracker import (DEFAULT_GLOVE_OFFSET, HandTracker, TrackerConfig, calibrate_offset,
                                            make_kcf)
@@ -161,12 +162,12 @@ def test_a_glove_split_by_an_occluder_is_one_glove(split):
         e = est[k]
         assert e.detected and not e.gated, k
         assert np.linalg.norm(e.position - truth[k]) <= 0.01, (k, e.position, truth[k])
-        assert e.confidence >= 0.3, k
+        assert e.confidence >= TRUSTED_HAND_CONFIDENCE, k
 
 
 def test_a_mostly_hidden_glove_is_reported_with_low_confidence(mostly_hidden):
     """The visible part's centroid is 2-3 cm off the palm: the tracker says so with a
-    confidence under the predictor's 0.3 instead of publishing it as a good position."""
+    confidence under TRUSTED_HAND_CONFIDENCE instead of publishing it as a good position."""
     msgs, truth = mostly_hidden
     _, est = _run(msgs)
     err = np.array([np.linalg.norm(e.position - t) for e, t in zip(est, truth)])
@@ -174,11 +175,11 @@ def test_a_mostly_hidden_glove_is_reported_with_low_confidence(mostly_hidden):
     hidden = np.array(list(HIDDEN))
     assert err[hidden].max() > 0.02  # the occlusion does bias the visible centroid
     bad = err > 0.02
-    assert np.all(conf[bad] < 0.3), list(zip(err[bad], conf[bad]))
+    assert np.all(conf[bad] < TRUSTED_HAND_CONFIDENCE), list(zip(err[bad], conf[bad]))
     assert all(est[k].visible < 0.8 for k in HIDDEN[:2])
     # before and after, the hand is tracked as usual
-    assert np.all(conf[:12] >= 0.3) and np.all(err[:12] <= 0.015)
-    assert conf[19] >= 0.3 and err[19] <= 0.015
+    assert np.all(conf[:12] >= TRUSTED_HAND_CONFIDENCE) and np.all(err[:12] <= 0.015)
+    assert conf[19] >= TRUSTED_HAND_CONFIDENCE and err[19] <= 0.015
 
 
 def test_a_jump_no_hand_can_make_is_gated(handover):
@@ -195,7 +196,7 @@ def test_a_jump_no_hand_can_make_is_gated(handover):
     assert np.linalg.norm(e.position - truth[15]) <= 0.02  # the prediction, not the jump
     assert np.linalg.norm(e.measured - truth[25]) <= 0.03  # what the frame showed
     after = [tr.step(decode_frame(m)) for m in msgs[16:]]
-    assert all(a.detected and not a.gated and a.confidence >= 0.3 for a in after)
+    assert all(a.detected and not a.gated and a.confidence >= TRUSTED_HAND_CONFIDENCE for a in after)
     err = np.linalg.norm(np.array([a.position for a in after]) - truth[16:], axis=1)
     assert np.median(err) <= 0.015, err
     assert tr.gated_count == 1 and not any(x.gated for x in est)

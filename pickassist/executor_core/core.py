@@ -64,6 +64,7 @@ from pickassist.executor_core.tcp_path import TcpPath
 from pickassist.executor_core.timing import joint_segment, path_joints, straight_leg, time_path
 from pickassist.errors import UserError
 from pickassist.geometry import CELL, Box
+from pickassist.perception import TRUSTED_HAND_CONFIDENCE
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
 from pickassist.robot.model import ARM_JOINT_NAMES
 
@@ -113,12 +114,12 @@ class ExecutorConfig:
     cell) and none once the motion has ended, so no plan is coming.  A hand-over's HO
     starts after the pick-up, 2-3 s after the person's reach ended (cell runs): it waited
     ``meet_after_ns`` for nothing."""
-    hand_min_confidence: float = 0.3
+    hand_min_confidence: float = TRUSTED_HAND_CONFIDENCE
     """A hand sample under this confidence keeps the hand's last confident position (see
     ``on_hand``): with the tool at the resting hand, the tracker's occluded samples (0-0.5)
     were 2.6-6.7 cm off (cell run OHTH_screw seed 3), and CO-R met that hand over and over,
     7 times in 11 s, each time 5-12 cm from where it was, until a protective stop.  The
-    predictor ignores the same samples (its ``min_confidence``)."""
+    predictor ignores the same samples (its ``min_confidence``, the same default)."""
     meet_rest: float = 0.01
     """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
     goal_tolerance: float = 0.005

@@ -124,7 +124,7 @@ class TrackerConfig:
     gate_quantile: float = 0.999
     """chi-square(3) quantile of the innovation gate (rule 6)."""
     gated_confidence: float = 0.1
-    """Confidence cap of a gated sample, under the predictor's ``min_confidence`` 0.3."""
+    """Confidence cap of a gated sample, under ``TRUSTED_HAND_CONFIDENCE`` (0.3)."""
     reset_after_s: float = 0.5
     """Disagreement with the filter (or a lost track) this long restarts it (rule 6)."""
     init_speed_std: float = 0.5
