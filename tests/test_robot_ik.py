@@ -90,3 +90,14 @@ def test_a_solution_is_reused_only_for_the_very_same_pose(arm):
     assert b is not a and b.ok
     pb, _ = arm.fk(b.q)
     assert np.linalg.norm(pb - near) < 1e-6  # its own pose, not the cached neighbour's
+
+
+def test_closed_form_tcp_positions_match_pybullet_and_leave_the_arm_where_it_was(arm):
+    rng = np.random.default_rng(3)
+    qs = HOME_Q + rng.normal(0.0, 0.6, (40, 6))
+    arm.set_joints(HOME_Q)
+    got = arm.tcp_positions(qs)
+    assert np.array_equal(arm.q, HOME_Q)
+    want = np.array([arm.fk(q)[0] for q in qs])
+    assert got.shape == (40, 3) and np.max(np.abs(got - want)) < 1e-6
+    assert arm.tcp_positions(HOME_Q).shape == (1, 3)

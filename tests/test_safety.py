@@ -159,8 +159,7 @@ def test_a_sweep_from_the_end_gives_the_same_verdict_and_names_the_last_sample_t
     assert pose_clearance(scene, samples[first.details["sample"]], cfg) is not None
     assert pose_clearance(scene, samples[first.details["sample"] - 1], cfg) is None
     assert pose_clearance(scene, samples[last.details["sample"] + 1], cfg) is None
-    tcp = [scene.arm.fk(q)[0] for q in qs]
-    assert np.array_equal(sweep_samples(scene.arm, qs, cfg, tcp=tcp), samples)
+    assert np.array_equal(sweep_samples(scene.arm, qs, cfg, tcp=scene.arm.tcp_positions(qs)), samples)
     high = qs[zs > box.top_z]
     assert sweep_clearance(scene, high[len(high) // 2:], cfg) is None
     assert sweep_clearance(scene, high[len(high) // 2:], cfg, from_end=True) is None

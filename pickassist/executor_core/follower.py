@@ -223,7 +223,7 @@ class JointFollower:
         self.qd = self.qd + dv
         self.q = self.q + self.qd * dt
         if self.traj is not None:
-            ref_speed = float(np.linalg.norm(self.reference(int(t_ns))[1]))
+            ref_speed = float(np.linalg.norm(v_ref))  # (the reference at t_ns, as above)
             cmd_speed = float(np.linalg.norm(self.qd))
             self.speed_scale = cmd_speed / ref_speed if ref_speed > 1e-6 else 1.0
         return self.q.copy()

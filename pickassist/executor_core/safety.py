@@ -329,21 +329,20 @@ def sweep_samples(arm: UR5eArm, qs: np.ndarray, cfg: SafetyConfig, tcp=None) -> 
 
     Between waypoints ``k`` and ``k+1`` the number of samples is
     ``ceil(max(max|dq| / sweep_joint_step, |dp_tcp| / sweep_tcp_step))``; ``tcp``: the
-    waypoints' TCP positions where the caller has them (else forward kinematics: 0.08 ms
-    a waypoint, 87 of a meeting's 301 ms of planning).
+    waypoints' TCP positions where the caller has them (else the closed-form forward
+    kinematics, :meth:`UR5eArm.tcp_positions`).
     """
-    tcp = [arm.fk(q)[0] for q in qs] if tcp is None else np.asarray(tcp, float)
-    out = [qs[0]]
-    p_prev = tcp[0]
-    for k in range(len(qs) - 1):
-        p_next = tcp[k + 1]
-        m = max(np.max(np.abs(qs[k + 1] - qs[k])) / cfg.sweep_joint_step,
-                np.linalg.norm(p_next - p_prev) / cfg.sweep_tcp_step)
-        m = max(1, int(np.ceil(m)))
-        for s in np.arange(1, m + 1) / m:
-            out.append(qs[k] + s * (qs[k + 1] - qs[k]))
-        p_prev = p_next
-    return np.array(out)
+    qs = np.asarray(qs, float)
+    if len(qs) < 2:
+        return qs.copy()
+    tcp = arm.tcp_positions(qs) if tcp is None else np.asarray(tcp, float)
+    dq = np.diff(qs, axis=0)
+    m = np.maximum(np.max(np.abs(dq), axis=1) / cfg.sweep_joint_step,
+                   np.linalg.norm(np.diff(tcp, axis=0), axis=1) / cfg.sweep_tcp_step)
+    m = np.maximum(1, np.ceil(m)).astype(int)
+    seg = np.repeat(np.arange(len(m)), m)  # the segment of each sample, and its step in it:
+    step = np.arange(len(seg)) - np.repeat(np.cumsum(m) - m, m) + 1
+    return np.vstack([qs[:1], qs[seg] + (step / m[seg])[:, None] * dq[seg]])
 
 
 def sweep_clearance(scene: SafetyScene, qs: np.ndarray, cfg: SafetyConfig,

@@ -170,6 +170,7 @@ class UR5eArm:
                 self.movable.append(j)
         self.arm_joints = [self.joint_index[n] for n in ARM_JOINT_NAMES]
         self.tcp = self.link_index[TCP_LINK]
+        self._link_names = {v: k for k, v in self.link_index.items()}
         self.limits = self.model.limits
         # position of each arm joint within pybullet's list of movable DoFs (IK output order)
         self._dof_of_arm = [self.movable.index(j) for j in self.arm_joints]
@@ -180,6 +181,7 @@ class UR5eArm:
         self._width = self.model.max_opening
         self._analytic = ur_analytic_ik.ur5e
         self._base_inv, self._tcp_in_flange_inv = self._analytic_frames()
+        self._base, self._tcp_in_flange = np.linalg.inv(self._base_inv), np.linalg.inv(self._tcp_in_flange_inv)
         self.set_joints(HOME_Q)
         self.set_gripper(self._width)
 
@@ -261,6 +263,19 @@ class UR5eArm:
         if q is not None:
             self.set_joints(q)
         return self.link_pose(TCP_LINK)
+
+    def tcp_positions(self, qs) -> np.ndarray:
+        """TCP positions (N, 3) at each row of joints ``qs`` (N, 6), in closed form.
+
+        The UR5e's forward kinematics (``ur_analytic_ik``) in the frames read from the URDF
+        (:meth:`_analytic_frames`), within 1e-7 m of :meth:`fk`; the arm is not moved.
+        8 us a configuration against 57-76 us for :meth:`fk` through pybullet, which the
+        swept clearance check called for every waypoint of every plan.
+        """
+        qs = np.atleast_2d(np.asarray(qs, dtype=float))
+        flange = np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
+        tcp = flange[:, :3, :3] @ self._tcp_in_flange[:3, 3] + flange[:, :3, 3]  # TCP in the UR base
+        return tcp @ self._base[:3, :3].T + self._base[:3, 3]
 
     def jacobian(self) -> np.ndarray:
         """6x6 geometric Jacobian of the TCP (linear rows first) at the current joints."""
@@ -442,7 +457,7 @@ class UR5eArm:
         dict of str to tuple
             Name -> ``(distance, robot link name)``; negative distance is penetration.
         """
-        names = {v: k for k, v in self.link_index.items()}
+        names = self._link_names
         skip_links = dict(skip_links) if skip_links else {}
         out = {}
         for name, body in others.items():
