@@ -664,12 +664,20 @@ def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(a
         core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
         core.step(t)
         t += DT
-    other = np.array([box.center[0], box.center[1] + 0.25, box.top_z])
+    # 4 cm below the box's top on its far side: the way over passes within 11-12 mm of it
+    # whether the newer plan is taken now or up to 100 ms later (at the top: 14 mm now, and
+    # clear 60 ms later, the arm risen further on the plan it follows)
+    other = np.array([box.center[0], box.center[1] + 0.25, box.top_z - 0.04])
     tt, pp, oo, _ = segment(other, other + [0.0, 0.05, 0.15], down_quat(), down_quat(), t, 1.5)
     plan = plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver")
     assert check_plan(plan, core.arm.ik(other, down_quat(), seed=core.follower.q).q, core.scene, t).ok
     core.arm.set_joints(core.follower.q)
-    v = core.on_plan(plan, t)
+    assert core.on_plan(plan, t).ok  # on its own; the motion into it is checked from now on
+    due = t + core.cfg.blend_check_ns
+    while t <= due:
+        core.step(t)
+        t += DT
+    v = core.last_verdict
     assert not v.ok and v.reason == "clearance" and v.details["segment"] == "blend into this plan", v
     assert core.follower.traj is followed and core.mode == "following"
 
@@ -1052,11 +1060,16 @@ def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
         q1 = q0 + np.array([0.8, -0.3, 0.3, 0.0, 0.0, 0.0])  # far away, and over in 0.1 s
         return JointTrajectory(np.array([T0, T0 + 100_000_000], dtype=np.int64), np.stack([q0, q1]))
 
+    def blend_verdict(core):
+        check = core._blend_check(far_short_plan(core), T0)
+        assert check.advance(check.adopt_ns)  # the last step before adoption finishes it
+        return check.verdict
+
     quick = ExecutorCore(arm=arm, config=replace(ExecutorConfig(), blend_settle_ns=100_000_000))
-    v = quick._blend_clearance(far_short_plan(quick), T0)
+    v = blend_verdict(quick)
     assert v is not None and v.reason == "unsettled" and v.details["lag_rad"] > 0.1, v
     patient = ExecutorCore(arm=arm)  # 3 s: time enough to get there, and the way is clear
-    assert patient._blend_clearance(far_short_plan(patient), T0) is None
+    assert blend_verdict(patient) is None
 
 
 def test_a_meeting_move_after_live_plans_stopped_coming_is_not_stopped_for_want_of_plans(arm):

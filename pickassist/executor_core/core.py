@@ -51,6 +51,7 @@ import numpy as np
 
 from pickassist.bus.arrays import as_array
 from pickassist.bus.codec import DecodeError
+from pickassist.executor_core.blend_check import BlendCheck
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan,
@@ -192,6 +193,19 @@ class ExecutorConfig:
     reference by a few mm wherever it lags (measured: 14-19 mm where plans had 20)."""
     blend_sim_step_ns: int = 20_000_000
     """Step of the follower simulation that checks the motion into a newer plan."""
+    blend_check_ns: int = 30_000_000
+    """A newer plan that comes while the arm follows one is taken this much later (rounded
+    up to whole control steps), and the motion into it is checked meanwhile, a share at
+    each control step (:mod:`~pickassist.executor_core.blend_check`): done at once, that
+    check held the control loop for 60-208 ms at a time in the live cell while the arm
+    moved."""
+    blend_drift_tol: float = 2e-3
+    """A plan whose blend was checked is not taken if the arm, when it is due, is further
+    than this (rad, max norm) from where the check predicted it (the control steps came at
+    other times than predicted)."""
+    control_step_ns: int = 10_000_000
+    """The control loop's period (the executor service's ``--rate-hz``), at which the blend
+    check predicts the arm."""
     blend_settle_ns: int = 3_000_000_000
     """The simulated motion into a newer plan goes on past the plan's end and the blend until
     the arm has settled on that end, for at most this long; a plan the arm would not settle
@@ -622,6 +636,11 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
+        self._blend: tuple | None = None
+        """(BlendCheck, plan message, its verdict, live) of a newer plan being checked."""
+        self._blend_next: tuple | None = None
+        """(plan message, its verdict, its joint trajectory, live): the newest plan waiting
+        for that check to end."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
         self._pick: dict | None = None
@@ -945,6 +964,9 @@ class ExecutorCore:
             for k in range(1, n):
                 self._step_once(prev + (gap * k) // n)
         self._step_once(now)
+        if self._blend is not None:  # this step's share of checking a newer plan
+            self._blend[0].advance(now)
+            self.arm.set_joints(self.follower.q)
 
     late_steps: int = 0
 
@@ -957,6 +979,8 @@ class ExecutorCore:
             self.pstop.update(self.follower.at_rest)
             self._kinematics()
             return
+        if self._blend is not None and now >= self._blend[0].adopt_ns:
+            self._take_blended(now)
         obj = self.cfg.prepare
         if (obj is not None and not self._prepare_started and self.task is None
                 and self.held_object is None and obj in self.grasps
@@ -1123,24 +1147,29 @@ class ExecutorCore:
         blending = not (self.paused or self.follower.traj is None
                         or (isinstance(stage, _FollowPlans) and stage.accepted == 0))
         if blending:
-            bad = self._blend_clearance(traj, now)
-            if bad is not None:
-                # the checked plan is fine, the way into it is not: keep following the plan
-                # being followed (checked the same way when it came)
-                v = Verdict(False, bad.reason, dict(bad.details, segment="blend into this plan"),
-                            v.times_ns, v.joints, v.gripper)
-                self.last_verdict = v
-                self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
-                return v
-        if not blending:
-            # starting to follow (not blending between plans): reach the plan's start on a
-            # checked joint path first, so the arm never cuts an unchecked corner to it
-            traj, why = self._connected(traj, now)
-            if traj is None:
-                v = Verdict(False, "clearance", why, v.times_ns, v.joints, v.gripper)
-                self.last_verdict = v
-                self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
-                return v
+            # taken a few control steps from now, once the motion into it is checked; while
+            # another plan's check runs, it waits for it (replaced by any newer plan that
+            # comes meanwhile): replacing the plan being checked, plans that come as often
+            # as the check takes were never taken
+            if self._blend is None:
+                self._blend = (self._blend_check(traj, now), msg, v, live)
+            else:
+                self._blend_next = (msg, v, traj, live)
+            return v
+        # starting to follow (not blending between plans): reach the plan's start on a
+        # checked joint path first, so the arm never cuts an unchecked corner to it
+        traj, why = self._connected(traj, now)
+        if traj is None:
+            v = Verdict(False, "clearance", why, v.times_ns, v.joints, v.gripper)
+            self.last_verdict = v
+            self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
+            return v
+        self._blend = self._blend_next = None  # (checks made for the motion before this one)
+        self._take_plan(msg, traj, live, now)
+        return v
+
+    def _take_plan(self, msg: dict, traj: JointTrajectory, live: bool, now: int) -> None:
+        """Follow ``traj`` (``msg``'s checked joint trajectory) from ``now``."""
         self._pending_plan = None
         self._live_plan = live
         self._live_plan_until = int(plan_arrays(msg)[0][-1])  # the plan's own end, before any slowing
@@ -1149,7 +1178,56 @@ class ExecutorCore:
         stage = self._stage()
         if isinstance(stage, _FollowPlans):
             stage.accepted += 1
-        return v
+
+    def _blend_check(self, traj: JointTrajectory, now: int) -> BlendCheck:
+        """The check of the motion into ``traj`` if it is taken ``blend_check_ns`` from
+        now (whole control steps after the follower's last one)."""
+        step = self.cfg.control_step_ns
+        last = self.follower.last_t_ns if self.follower.last_t_ns is not None else now
+        adopt = last + step * max(1, -(-(now - last + self.cfg.blend_check_ns) // step))
+        return BlendCheck(self.follower, traj, adopt, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
+                          step, self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
+
+    def _take_blended(self, now: int) -> None:
+        """The plan whose blend check is due (:attr:`_blend`): taken, or refused (its
+        blend is not clear) or dropped (the arm is not where the check assumed)."""
+        check, msg, v, live = self._blend
+        self._blend = None
+        if not self._wants_plan(msg):
+            self._blend_next = None
+            return
+        self._settle_blended(check, msg, v, live, now)
+        if self._blend is None and self._blend_next is not None:
+            msg, v, traj, live = self._blend_next
+            self._blend_next = None
+            if self._wants_plan(msg):
+                self._blend = (self._blend_check(traj, now), msg, v, live)
+
+    def _wants_plan(self, msg: dict) -> bool:
+        """A plan whose blend was checked is still for the subtask running, which follows plans."""
+        stage = self._stage()
+        return (stage is not None and stage.needs_plans and not getattr(stage, "meeting", False)
+                and self._plan_fits(msg))
+
+    def _settle_blended(self, check: BlendCheck, msg: dict, v: Verdict, live: bool, now: int) -> None:
+        """Take the plan ``check`` is for, or report why not."""
+        check.advance(check.adopt_ns)  # (what a late control step left of the work)
+        if self.follower.last_t_ns is not None and self.follower.last_t_ns < check.adopt_ns:
+            self.follower.step(check.adopt_ns)
+        if check.verdict is not None:
+            # the checked plan is fine, the way into it is not: keep following the plan
+            # being followed (checked the same way when it came)
+            bad = check.verdict
+            v = Verdict(False, bad.reason, dict(bad.details, segment="blend into this plan"),
+                        v.times_ns, v.joints, v.gripper)
+        else:
+            why = check.holds(self.follower, self.cfg.blend_drift_tol)
+            if why is None:
+                self._take_plan(msg, check.traj, live, check.adopt_ns)
+                return
+            v = Verdict(False, "outdated", {"why": why}, v.times_ns, v.joints, v.gripper)
+        self.last_verdict = v
+        self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
 
     def _meet_at(self, target: np.ndarray, now: int, dry: bool = False) -> JointTrajectory | None:
         """A checked move to ``target``, straight or over the top (``meet_lift``): started
@@ -1212,45 +1290,6 @@ class ExecutorCore:
                 except _Failed:
                     continue  # each rejection is on diag/executor
         return None
-
-    def _blend_clearance(self, traj: JointTrajectory, now: int) -> Verdict | None:
-        """The motion the arm would really make into ``traj``, swept for clearance.
-
-        Blending (``JointFollower.follow``) mixes the old and new references over
-        ``blend_s``, and the follower's speed and acceleration limits and its catch-up
-        feedback make the arm leave both checked paths when they differ at the same
-        instant (two plans slowed by different factors, or a plan that starts elsewhere
-        than the connecting move being followed): covering runs cut the box's corner and
-        came 4-8 mm from it.  A copy of the follower is stepped, at ``blend_sim_step_ns``,
-        from now to the new plan's end plus ``blend_s``, and on until it has settled there
-        (at most ``blend_settle_ns`` more); its joint path is swept like any plan's
-        (``sweep_clearance``).  None if clear.
-        """
-        import copy
-
-        from pickassist.executor_core.safety import sweep_clearance
-
-        sim = copy.deepcopy(self.follower)
-        sim.follow(traj, now)
-        step = self.cfg.blend_sim_step_ns
-        end = traj.end_ns + int(sim.cfg.blend_s * 1e9)
-        settle_by = end + self.cfg.blend_settle_ns
-        t, qs = now, [sim.q.copy()]
-        # on until the arm has settled on the plan's end: an arm that lags the plan is still
-        # converging on it after the blend, on a path of its own (a covering run: 0.7 rad
-        # from the end when the blend was over, and that unchecked rest came 8 mm from the box)
-        while t < end or (t < settle_by and not sim.done(t)):
-            t += step
-            qs.append(sim.step(t))
-        from dataclasses import replace
-
-        cfg = replace(self.cfg.safety, min_clearance=self.cfg.blend_min_clearance)
-        bad = sweep_clearance(self.scene, np.array(qs), cfg)
-        self.arm.set_joints(self.follower.q)
-        if bad is None and not sim.done(t):
-            return Verdict(False, "unsettled", {"settle_s": round((settle_by - traj.end_ns) / 1e9, 2),
-                                                "lag_rad": round(sim.lag, 3)})
-        return bad
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.

@@ -114,6 +114,9 @@ class JointFollower:
         """Joint error to the reference (rad, max norm) at the last step."""
         self.speed_scale = 1.0
         """Commanded speed over the reference speed at the last step (>1: catching up)."""
+        self.generation = 0
+        """Counts the commands (follow, stop, hold): a check made for the follower as it
+        was holds only while this is unchanged."""
 
     # ------------------------------------------------------------------ commands
     def follow(self, traj: JointTrajectory, now_ns: int, from_rest: bool = False) -> None:
@@ -138,15 +141,18 @@ class JointFollower:
             self._blend_t0 = int(now_ns)
         self.traj = traj
         self.stopping = False
+        self.generation += 1
 
     def stop(self) -> None:
         """Decelerate to rest at the acceleration limits and hold there."""
+        self.generation += 1
         self.stopping = True
         self.traj = None
         self._old = None
 
     def hold(self) -> None:
         """Drop any trajectory and hold the current joints (the arm must be at rest)."""
+        self.generation += 1
         self.traj = None
         self._old = None
         self.stopping = False
