@@ -62,3 +62,12 @@ def test_state_rate_and_rejected_plan(zenoh_router):
     finally:
         tester.stop()
         ex.service.stop()
+
+
+def test_the_core_predicts_the_arm_at_the_services_control_period(zenoh_router):
+    """The blend check steps its copy of the follower at the control loop's period."""
+    ex = ExecutorService(zenoh_router.client_config(), namespace="t_ex_rate", rate_hz=50.0)
+    try:
+        assert ex.core.cfg.control_step_ns == 20_000_000
+    finally:
+        ex.service.stop()

@@ -138,8 +138,8 @@ def test_sweep_sampling_dense(scene):
 def test_a_sweep_from_the_end_gives_the_same_verdict_and_names_the_last_sample_too_close(scene):
     """Across the box below its top and back above it: the forward sweep names the first
     sample within the margin, the sweep from the end the last one; a clear path passes both
-    ways, and the waypoints' TCP positions given by the caller sample the path as forward
-    kinematics does."""
+    ways, and the waypoints' TCP positions given by the caller sample the path as the arm's
+    own forward kinematics does."""
     box, cfg = scene.obstacle, SafetyConfig()
     x = box.center[0]
     r = scene.arm.ik([x, -0.35, box.top_z - 0.03], down_quat(), seed=HOME_Q)

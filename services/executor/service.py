@@ -19,6 +19,7 @@ import argparse
 import signal
 import threading
 import time
+from dataclasses import replace
 
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
@@ -48,6 +49,8 @@ class ExecutorService:
         if not 50.0 <= rate_hz <= 1000.0:
             raise UserError(f"--rate-hz {rate_hz} outside 50..1000")
         self.clock = clock
+        # the blend check predicts the arm at the control loop's own period
+        core_config = replace(core_config or ExecutorConfig(), control_step_ns=int(round(1e9 / rate_hz)))
         self.core = ExecutorCore(config=core_config)
         self.service = Service("executor", config, namespace, connect=connect)
         svc = self.service
