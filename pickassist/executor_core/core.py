@@ -594,6 +594,16 @@ def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
 
 
 # ------------------------------------------------------------------------------ core
+@dataclass(frozen=True)
+class _CheckedPlan:
+    """A plan that passed its own check and waits for the check of the blend into it."""
+
+    msg: dict
+    verdict: Verdict
+    traj: JointTrajectory
+    live: bool
+
+
 class ExecutorCore:
     """The robot controller's logic (see the module docstring).
 
@@ -636,11 +646,10 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
-        self._blend: tuple | None = None
-        """(BlendCheck, plan message, its verdict, live) of a newer plan being checked."""
-        self._blend_next: tuple | None = None
-        """(plan message, its verdict, its joint trajectory, live): the newest plan waiting
-        for that check to end."""
+        self._blend: tuple[BlendCheck, _CheckedPlan] | None = None
+        """A newer plan whose blend is being checked, and that check."""
+        self._blend_next: _CheckedPlan | None = None
+        """The newest plan waiting for that check to end."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
         self._pick: dict | None = None
@@ -1151,10 +1160,11 @@ class ExecutorCore:
             # another plan's check runs, it waits for it (replaced by any newer plan that
             # comes meanwhile): replacing the plan being checked, plans that come as often
             # as the check takes were never taken
+            plan = _CheckedPlan(msg, v, traj, live)
             if self._blend is None:
-                self._blend = (self._blend_check(traj, now), msg, v, live)
+                self._blend = (self._blend_check(traj, now), plan)
             else:
-                self._blend_next = (msg, v, traj, live)
+                self._blend_next = plan
             return v
         # starting to follow (not blending between plans): reach the plan's start on a
         # checked joint path first, so the arm never cuts an unchecked corner to it
@@ -1191,17 +1201,16 @@ class ExecutorCore:
     def _take_blended(self, now: int) -> None:
         """The plan whose blend check is due (:attr:`_blend`): taken, or refused (its
         blend is not clear) or dropped (the arm is not where the check assumed)."""
-        check, msg, v, live = self._blend
+        check, plan = self._blend
         self._blend = None
-        if not self._wants_plan(msg):
+        if not self._wants_plan(plan.msg):
             self._blend_next = None
             return
-        self._settle_blended(check, msg, v, live, now)
+        self._settle_blended(check, plan, now)
         if self._blend is None and self._blend_next is not None:
-            msg, v, traj, live = self._blend_next
-            self._blend_next = None
-            if self._wants_plan(msg):
-                self._blend = (self._blend_check(traj, now), msg, v, live)
+            plan, self._blend_next = self._blend_next, None
+            if self._wants_plan(plan.msg):
+                self._blend = (self._blend_check(plan.traj, now), plan)
 
     def _wants_plan(self, msg: dict) -> bool:
         """A plan whose blend was checked is still for the subtask running, which follows plans."""
@@ -1209,8 +1218,9 @@ class ExecutorCore:
         return (stage is not None and stage.needs_plans and not getattr(stage, "meeting", False)
                 and self._plan_fits(msg))
 
-    def _settle_blended(self, check: BlendCheck, msg: dict, v: Verdict, live: bool, now: int) -> None:
+    def _settle_blended(self, check: BlendCheck, plan: _CheckedPlan, now: int) -> None:
         """Take the plan ``check`` is for, or report why not."""
+        msg, v = plan.msg, plan.verdict
         check.advance(check.adopt_ns)  # (what a late control step left of the work)
         if self.follower.last_t_ns is not None and self.follower.last_t_ns < check.adopt_ns:
             self.follower.step(check.adopt_ns)
@@ -1223,7 +1233,7 @@ class ExecutorCore:
         else:
             why = check.holds(self.follower, self.cfg.blend_drift_tol)
             if why is None:
-                self._take_plan(msg, check.traj, live, check.adopt_ns)
+                self._take_plan(msg, plan.traj, plan.live, check.adopt_ns)
                 return
             v = Verdict(False, "outdated", {"why": why}, v.times_ns, v.joints, v.gripper)
         self.last_verdict = v
