@@ -83,3 +83,32 @@ def test_clearance_to_boxes(arm):
     finally:
         arm.set_gripper(arm.model.max_opening)
         pb.removeBody(b, physicsClientId=arm.cid)
+
+
+def test_joint_reach_bounds_how_far_a_joint_change_moves_the_arm_towards_anything(arm):
+    """clearance(q + dq) >= clearance(q) - sum_j r_j |dq_j| for the bound r of
+    ``joint_reach``, over random postures, joint changes and gripper openings, against a
+    box beside the arm; and the bound is that of the arm's size, not a loose one."""
+    r = arm.joint_reach()
+    assert r.shape == (6,) and np.all(np.diff(r) <= 0) and 1.0 < r[0] < 1.5 and 0.1 < r[5] < 0.3
+    rng = np.random.default_rng(7)
+    b = box_body(arm.cid, Box(np.array([0.1, 0.0, CELL.table_top_z + 0.15]), np.array([0.2, 0.3, 0.3])))
+    q_was = arm.q
+    try:
+        tight = []
+        for _ in range(300):
+            q = HOME_Q + rng.uniform(-1.0, 1.0, 6)
+            dq = rng.uniform(-0.05, 0.05, 6) * (rng.random(6) < 0.5)
+            arm.set_gripper(rng.uniform(0.0, arm.model.max_opening))
+            arm.set_joints(q)
+            d0 = arm.clearance({"b": b}, max_distance=2.0)["b"][0]
+            arm.set_joints(q + dq)
+            d1 = arm.clearance({"b": b}, max_distance=2.0)["b"][0]
+            moved = float(r @ np.abs(dq))
+            assert d1 >= d0 - moved - 1e-6, (q, dq, d0, d1, moved)
+            tight.append((d0 - d1) / moved if moved > 0 else 0.0)
+        assert max(tight) > 0.3  # some changes come within a third of the bound
+    finally:
+        arm.set_gripper(arm.model.max_opening)
+        arm.set_joints(q_was)
+        pb.removeBody(b, physicsClientId=arm.cid)

@@ -14,6 +14,7 @@ from pickassist.executor_core.safety import (
     pose_clearance,
     sweep_clearance,
     sweep_samples,
+    sweep_steps,
 )
 from pickassist.robot import HOME_Q, UR5eArm, down_quat
 
@@ -163,6 +164,48 @@ def test_a_sweep_from_the_end_gives_the_same_verdict_and_names_the_last_sample_t
     high = qs[zs > box.top_z]
     assert sweep_clearance(scene, high[len(high) // 2:], cfg) is None
     assert sweep_clearance(scene, high[len(high) // 2:], cfg, from_end=True) is None
+
+
+def _sweep_measured(scene, samples, cfg, order):
+    """(verdict, samples measured) of the sweep with conservative advancement."""
+    work, measured = sweep_steps(scene, samples, cfg, order), 0
+    while True:
+        try:
+            next(work)
+            measured += 1
+        except StopIteration as done:
+            return done.value, measured + (done.value is not None)
+
+
+def test_the_sweep_measures_a_part_of_the_samples_and_gives_the_verdict_of_measuring_each(scene):
+    """Paths across the box at heights from inside it to well above, both ways: the sweep
+    that lets each measured clearance vouch for the samples near it names the same sample,
+    link and distance as measuring every sample does, and measures fewer."""
+    box, cfg = scene.obstacle, SafetyConfig()
+    x = box.center[0]
+    ys = np.linspace(-0.35, 0.35, 36)
+    fewer = []
+    for dz in (-0.03, 0.0, 0.012, 0.02, 0.03, 0.06, 0.15):
+        q = scene.arm.ik([x, ys[0], box.top_z + 0.15], down_quat(), seed=HOME_Q).q
+        qs = []
+        for y in ys:
+            z = box.top_z + (dz if abs(y) < 0.25 else 0.15)
+            q = scene.arm.ik([x, y, z], down_quat(), seed=q).q
+            qs.append(q)
+        samples = sweep_samples(scene.arm, np.array(qs), cfg)
+        for order in (range(len(samples)), range(len(samples) - 1, -1, -1)):
+            every = next(((k, v) for k in order if (v := pose_clearance(scene, samples[k], cfg)) is not None), None)
+            verdict, measured = _sweep_measured(scene, samples, cfg, order)
+            if every is None:
+                assert verdict is None, (dz, verdict)
+            else:
+                k, v = every
+                assert verdict is not None and verdict.details["sample"] == k, (dz, k, verdict)
+                assert {f: verdict.details[f] for f in ("against", "link", "distance_mm")} == v.details
+            assert measured <= len(samples)
+            fewer.append((dz, every is None, round(measured / len(samples), 2)))
+    clear = [f for dz, ok, f in fewer if ok]
+    assert len(clear) >= 4 and max(clear) < 0.7 and min(clear) < 0.5, fewer  # 0.44-0.64
 
 
 def test_watchdog():

@@ -30,14 +30,13 @@ verdict and the same adoption, whatever the computer's speed.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import replace
 
 import numpy as np
 
 from pickassist.executor_core.follower import JointFollower, JointTrajectory
-from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, pose_clearance, sweep_samples
+from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, sweep_samples, sweep_steps
 
 __all__ = ["BlendCheck"]
 
@@ -76,15 +75,16 @@ class BlendCheck:
         self.finished = False
         self._scene, self._cfg = scene, replace(safety, min_clearance=min_clearance)
         self._control, self._sim_step, self._settle = int(control_step_ns), int(sim_step_ns), int(settle_ns)
-        self._sim = copy.deepcopy(follower)
+        self._sim = follower.copy()
         self._units_done = 0
         # a guess of the work, to share it out over the steps until adoption: the steps up
-        # to adoption, the simulated steps after it, and twice as many sweep samples (the
+        # to adoption, the simulated steps after it, and as many sweep samples measured (the
         # sweep's 1 cm / 0.02 rad spacing: 123-196 samples for 60-100 simulated steps,
-        # covering replays); what the guess misses, the last step before adoption does
+        # covering replays, of which 35-45 % are measured); what the guess misses, the last
+        # step before adoption does
         start = follower.last_t_ns if follower.last_t_ns is not None else self.adopt_ns
         after = max(0, traj.end_ns + int(follower.cfg.blend_s * 1e9) - self.adopt_ns) // self._sim_step
-        self._units_guess = (self.adopt_ns - start) // self._control + 3 * after + 1
+        self._units_guess = (self.adopt_ns - start) // self._control + 2 * after + 1
         self._work = self._run(start)
 
     def _run(self, start: int):
@@ -107,13 +107,9 @@ class BlendCheck:
             qs.append(sim.step(t))
             yield
         samples = sweep_samples(self._scene.arm, np.array(qs), self._cfg)
-        for k, q in enumerate(samples):
-            bad = pose_clearance(self._scene, q, self._cfg)
-            if bad is not None:
-                bad.details.update(sample=k, samples=len(samples))
-                self.verdict = bad
-                return
-            yield
+        self.verdict = yield from sweep_steps(self._scene, samples, self._cfg)
+        if self.verdict is not None:
+            return
         if not sim.done(t):
             self.verdict = Verdict(False, "unsettled", {"settle_s": round((settle_by - self.traj.end_ns) / 1e9, 2),
                                                         "lag_rad": round(sim.lag, 3)})

@@ -23,6 +23,8 @@ acceleration limits (the watchdog's smooth stop and the protective stop).
 
 from __future__ import annotations
 
+import bisect
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,18 +53,22 @@ class JointTrajectory:
     def end_ns(self) -> int:
         return int(self.times_ns[-1])
 
+    def __post_init__(self):
+        # the times as Python ints, for sample() (numpy scalars cost ~10x in its arithmetic)
+        object.__setattr__(self, "_t", [int(v) for v in self.times_ns])
+
     def sample(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Reference position and velocity (rad, rad/s) at ``t_ns`` (held at the ends)."""
-        t = self.times_ns
+        t = self._t
         if len(t) == 1 or t_ns <= t[0]:
             return self.q[0].copy(), np.zeros(6)
         if t_ns >= t[-1]:
             return self.q[-1].copy(), np.zeros(6)
-        k = int(np.searchsorted(t, t_ns, side="right") - 1)
+        k = bisect.bisect_right(t, t_ns) - 1
         dt = (t[k + 1] - t[k]) * 1e-9
         u = (t_ns - t[k]) * 1e-9 / dt
-        v = (self.q[k + 1] - self.q[k]) / dt
-        return self.q[k] + u * (self.q[k + 1] - self.q[k]), v
+        dq = self.q[k + 1] - self.q[k]
+        return self.q[k] + u * dq, dq / dt
 
     def gripper_at(self, t_ns: int) -> float | None:
         if self.gripper is None:
@@ -112,8 +118,8 @@ class JointFollower:
         self.last_t_ns: int | None = None
         self.lag = 0.0
         """Joint error to the reference (rad, max norm) at the last step."""
-        self.speed_scale = 1.0
-        """Commanded speed over the reference speed at the last step (>1: catching up)."""
+        self._v_ref: np.ndarray | None = None  # the reference speed at the last step
+        self._two_a_max = 2.0 * self.a_max
         self.generation = 0
         """Counts the commands (follow, stop, hold): a check made for the follower as it
         was holds only while this is unchanged."""
@@ -157,7 +163,22 @@ class JointFollower:
         self._old = None
         self.stopping = False
 
+    def copy(self) -> "JointFollower":
+        """An independent follower in the same state (to simulate ahead): its own joints,
+        speeds and counters; the trajectories, never written once made, are shared."""
+        other = copy.copy(self)
+        other.q, other.qd = self.q.copy(), self.qd.copy()
+        return other
+
     # -------------------------------------------------------------------- queries
+    @property
+    def speed_scale(self) -> float:
+        """Commanded speed over the reference speed at the last step (>1: catching up)."""
+        if self._v_ref is None:
+            return 1.0
+        ref_speed = float(np.linalg.norm(self._v_ref))
+        return float(np.linalg.norm(self.qd)) / ref_speed if ref_speed > 1e-6 else 1.0
+
     @property
     def at_rest(self) -> bool:
         return float(np.max(np.abs(self.qd))) < self.cfg.rest_speed
@@ -171,7 +192,7 @@ class JointFollower:
         if u >= 1.0:
             self._old = None
             return q_new, v_new
-        s = float(min_jerk(u))
+        s = u**3 * (10.0 - 15.0 * u + 6.0 * u**2) if u > 0.0 else 0.0  # min_jerk(u), on a float
         q_old, v_old = self._old.sample(t_ns)
         return (1.0 - s) * q_old + s * q_new, (1.0 - s) * v_old + s * v_new
 
@@ -203,33 +224,30 @@ class JointFollower:
             return self.q.copy()
         if self.traj is None:
             v_des = np.zeros(6)  # stop / hold
-            self.lag, self.speed_scale = 0.0, 1.0
+            self.lag, self._v_ref = 0.0, None
             if not self.stopping and np.all(np.abs(self.qd) <= self.a_max * dt):
                 self.qd[:] = 0.0  # within one step's deceleration of rest: hold exactly
                 return self.q.copy()
         else:
             q_ref, v_ref = self.reference(int(t_ns))
             err = q_ref - self.q
+            abs_err = np.abs(err)
             # feedback K_p e, but never faster than what can still stop within |e| at the
             # acceleration limit:  |v_fb| <= sqrt(2 a_max |e|)  (no overshoot when catching up)
-            fb = np.sign(err) * np.minimum(self.cfg.kp * np.abs(err),
-                                            np.sqrt(2.0 * self.a_max * np.abs(err)))
+            fb = np.sign(err) * np.minimum(self.cfg.kp * abs_err, np.sqrt(self._two_a_max * abs_err))
             v_des = v_ref + fb
-            self.lag = float(np.max(np.abs(err)))
+            self.lag = float(abs_err.max())
         # speed limit, keeping the direction: v * min(1, min_j vmax_j / |v_j|)
-        over = np.abs(v_des) / self.v_max
-        if over.max() > 1.0:
-            v_des = v_des / over.max()
+        over = float((np.abs(v_des) / self.v_max).max())
+        if over > 1.0:
+            v_des = v_des / over
         # acceleration limit on the change of velocity
         dv = v_des - self.qd
-        lim = self.a_max * dt
-        ratio = np.abs(dv) / lim
-        if ratio.max() > 1.0:
-            dv = dv / ratio.max()
+        ratio = float((np.abs(dv) / (self.a_max * dt)).max())
+        if ratio > 1.0:
+            dv = dv / ratio
         self.qd = self.qd + dv
         self.q = self.q + self.qd * dt
-        if self.traj is not None:
-            ref_speed = float(np.linalg.norm(v_ref))  # (the reference at t_ns, as above)
-            cmd_speed = float(np.linalg.norm(self.qd))
-            self.speed_scale = cmd_speed / ref_speed if ref_speed > 1e-6 else 1.0
+        # (speed_scale, from these, only when asked)
+        self._v_ref = v_ref if self.traj is not None else None
         return self.q.copy()

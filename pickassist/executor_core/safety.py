@@ -19,7 +19,11 @@
 10. ``clearance`` - the swept path, the joint-space interpolation the follower executes,
     sampled so that no joint moves more than ``sweep_joint_step`` and the TCP no more than
     ``sweep_tcp_step`` between samples, keeps every robot link at least ``min_clearance``
-    (2 cm) from the obstacle box and from the table.
+    (2 cm) from the obstacle box and from the table.  A sample's measured clearance ``d``
+    vouches for the samples after it while no point of the arm can have moved more than
+    ``d - min_clearance - sweep_tolerance`` (conservative advancement, with the joint reach
+    bound of :meth:`UR5eArm.joint_reach`): those are not measured, and the verdict is the
+    one measuring every sample would give.
 
 :class:`Watchdog` and :class:`ProtectiveStop` are pure state machines driven by the times
 passed in (DESIGN section 3: logic uses stamps, never the wall clock).
@@ -45,6 +49,10 @@ __all__ = [
     "Watchdog",
     "check_plan",
     "plan_arrays",
+    "pose_clearance",
+    "sweep_clearance",
+    "sweep_samples",
+    "sweep_steps",
     "table_box",
 ]
 
@@ -76,6 +84,15 @@ class SafetyConfig:
     acceleration_margin: float = 1.0
     sweep_joint_step: float = 0.02
     sweep_tcp_step: float = 0.01
+    sweep_lookahead: float = 0.08
+    """How far (m) a swept sample's clearance is measured (pybullet looks no further): the
+    more it sees, the more samples after it one measurement vouches for, and the dearer it
+    is.  Over the sweeps of two replayed runs (covering, fetching; 5472 and 3797 samples):
+    35 % and 43 % of the samples measured at 0.08 m, 148 and 114 us a measurement, against
+    every sample at 125 and 103 us with the 3 cm that deciding the margin alone needs; at
+    0.1 m, 33 % and 39 %, but 214 and 163 us."""
+    sweep_tolerance: float = 1e-3
+    """Slack (m) kept off what a measurement vouches for (the distance query's own error)."""
     quat_norm_tol: float = 1e-3
     table_skip_links: tuple[str, ...] = ("base_link", "base_link_inertia", "shoulder_link")
     """Links always next to the table top (the base stands on it)."""
@@ -357,21 +374,57 @@ def sweep_clearance(scene: SafetyScene, qs: np.ndarray, cfg: SafetyConfig,
     """
     samples = sweep_samples(scene.arm, qs, cfg, tcp)
     order = range(len(samples) - 1, -1, -1) if from_end else range(len(samples))
-    for k in order:
-        bad = pose_clearance(scene, samples[k], cfg)
+    work = sweep_steps(scene, samples, cfg, order)
+    while True:
+        try:
+            next(work)
+        except StopIteration as done:
+            return done.value
+
+
+def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, order=None):
+    """The swept check of ``samples`` (in ``order``; default first to last) as a generator
+    that yields after each sample it measures and returns the verdict (None: clear).
+
+    Conservative advancement: a sample measured at clearance ``d`` (up to
+    ``sweep_lookahead``) proves clear every later one that no point of the arm can be more
+    than ``d - min_clearance - sweep_tolerance`` away from, by the bound
+    ``sum_j r_j |dq_j|`` (:meth:`UR5eArm.joint_reach`) summed over the steps between
+    samples; the first sample it does not vouch for is measured, and vouches in its turn.  So a failing sample is always
+    measured, and the verdict (which sample, link, distance) is that of measuring all.
+    """
+    order = np.arange(len(samples)) if order is None else np.asarray(order, dtype=int)
+    # how far any point of the arm may have moved from the first sample to each, along the
+    # path: the bound summed over the steps between samples (no less than the bound of the
+    # two postures' difference, so it vouches for no more)
+    steps = np.abs(np.diff(samples[order], axis=0)) @ scene.arm.joint_reach()
+    along = np.concatenate([[0.0], np.cumsum(steps)])
+    look = max(cfg.sweep_lookahead, cfg.min_clearance + 0.01)
+    i = 0
+    while i < len(order):
+        k = int(order[i])
+        least, bad = _pose_check(scene, samples[k], cfg, look)
         if bad is not None:
             bad.details.update(sample=k, samples=len(samples))
             return bad
-    return None
+        # on to the first sample that may have come as far as this one's clearance vouches
+        vouched = least - cfg.min_clearance - cfg.sweep_tolerance
+        i = max(i + 1, int(np.searchsorted(along, along[i] + vouched, side="left")))
+        yield
 
 
 def pose_clearance(scene: SafetyScene, q, cfg: SafetyConfig) -> Verdict | None:
     """None if the arm at joints ``q`` keeps ``min_clearance``; else the ``clearance`` verdict."""
-    c = scene.clearances(q, cfg, max_distance=cfg.min_clearance + 0.01)
+    return _pose_check(scene, q, cfg, cfg.min_clearance + 0.01)[1]
+
+
+def _pose_check(scene: SafetyScene, q, cfg: SafetyConfig, look: float) -> tuple[float, Verdict | None]:
+    """(least clearance seen, up to ``look`` m; the ``clearance`` verdict or None)."""
+    c = scene.clearances(q, cfg, max_distance=look)
     for what, (d, link) in c.items():
         if d < cfg.min_clearance:
-            return _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1))
-    return None
+            return d, _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1))
+    return min(d for d, _ in c.values()), None
 
 
 class Watchdog:

@@ -178,6 +178,7 @@ class UR5eArm:
         self._q = HOME_Q.copy()
         self._q_set = np.full(6, np.nan)  # joints last written to pybullet
         self._ik_cache: dict = {}
+        self._reach: np.ndarray | None = None  # joint_reach(), once asked
         self._width = self.model.max_opening
         self._analytic = ur_analytic_ik.ur5e
         self._base_inv, self._tcp_in_flange_inv = self._analytic_frames()
@@ -276,6 +277,51 @@ class UR5eArm:
         flange = np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
         tcp = flange[:, :3, :3] @ self._tcp_in_flange[:3, 3] + flange[:, :3, 3]  # TCP in the UR base
         return tcp @ self._base[:3, :3].T + self._base[:3, 3]
+
+    def joint_reach(self) -> np.ndarray:
+        """Per arm joint, a bound (m) on how far any point of the links it moves lies from
+        its axis, in every posture and gripper opening: ``r_j`` of (6,).
+
+        A joint change ``dq`` then moves no point of the robot more than
+        ``sum_j r_j |dq_j|`` (each joint turns every point after it by ``|dq_j|`` about its
+        axis, on an arc at most ``r_j |dq_j|`` long; the arcs add up), which is what lets a
+        measured clearance vouch for nearby postures (conservative advancement:
+        :func:`~pickassist.executor_core.safety.sweep_clearance`).
+
+        The bound: a link's points lie within its radius (the farthest corner of its world
+        bounding box from its URDF frame) of its frame's origin, and that origin within the
+        frame-to-frame distances along the chain (fixed: every joint's axis passes through
+        its child frame's origin) of joint ``j``'s axis.  Both gripper openings are taken.
+        """
+        if self._reach is not None:
+            return self._reach.copy()
+        cid, body = self.cid, self.body
+        parent = {i: pb.getJointInfo(body, i, physicsClientId=cid)[16]
+                  for i in range(pb.getNumJoints(body, physicsClientId=cid))}
+        q_was, width_was = self._q.copy(), self._width
+        reach = np.zeros(6)
+        self.set_joints(HOME_Q)
+        for width in (0.0, self.model.max_opening):
+            self.set_gripper(width)
+            origin = {i: np.array(pb.getLinkState(body, i, computeForwardKinematics=True,
+                                                  physicsClientId=cid)[4]) for i in parent}
+            for link in parent:
+                lo, hi = (np.asarray(c) for c in pb.getAABB(body, link, physicsClientId=cid))
+                corners = np.array(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T
+                radius = float(np.max(np.linalg.norm(corners - origin[link], axis=1)))
+                along, i = 0.0, link  # frame-to-frame distance from the link up to each joint
+                while i != -1:
+                    if i in self.arm_joints:
+                        j = self.arm_joints.index(i)
+                        reach[j] = max(reach[j], along + radius)
+                    if parent[i] == -1:
+                        break
+                    along += float(np.linalg.norm(origin[i] - origin[parent[i]]))
+                    i = parent[i]
+        self.set_gripper(width_was)
+        self.set_joints(q_was)
+        self._reach = reach
+        return reach.copy()
 
     def jacobian(self) -> np.ndarray:
         """6x6 geometric Jacobian of the TCP (linear rows first) at the current joints."""
