@@ -682,6 +682,67 @@ def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(a
     assert core.follower.traj is followed and core.mode == "following"
 
 
+def _following_towards_the_box_side(arm, box):
+    """Fetching, the arm 0.2 s into a plan that ends 5 cm from the box's side towards the
+    robot, 4 cm below its top (clear of it)."""
+    core = ExecutorCore(arm=arm, obstacle=box)
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    face = box.center[0] - box.size[0] / 2
+    start = np.array([face - 0.20, box.center[1] - 0.10, box.top_z - 0.04])
+    end = np.array([face - 0.05, box.center[1] + 0.05, box.top_z - 0.04])
+    core.follower.q = arm.ik(start, down_quat(), seed=core.follower.q).q.copy()
+    core._kinematics()
+    tt, pp, oo, _ = segment(start, end, down_quat(), down_quat(), t + 20_000_000, 2.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    for _ in range(20):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert core.mode == "following" and not core.follower.at_rest
+    return core, t
+
+
+def _grown(box, dx, seq=2):
+    """The box measured ``|dx|`` longer in x, on the robot's side (dx < 0) or the far one."""
+    return {"detected": True, "center": [box.center[0] + dx / 2, box.center[1], box.center[2]],
+            "size": [box.size[0] + abs(dx), box.size[1], box.size[2]], "confidence": 1.0, "seq": seq}
+
+
+def test_a_new_box_the_followed_motion_would_come_too_near_stops_the_arm_smoothly(arm):
+    """A box measured 4 cm longer towards the arm while it follows a plan checked against
+    the old one: the rest of the motion would come within the margin of the new box, so
+    the arm stops smoothly at once (no protective stop, the task goes on) and follows the
+    next plan that is clear of the new box."""
+    box = obstacle_box(0.14, 0.185)
+    core, t = _following_towards_the_box_side(arm, box)
+    core.on_obstacle(_grown(box, -0.04), t)
+    assert core.scene.obstacle.size[0] == pytest.approx(box.size[0] + 0.04)  # taken
+    assert core.paused and core.follower.stopping
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "stopped_for_obstacle" and "obstacle" in d["message"] for d in diags), diags
+    while not core.follower.at_rest:
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert not core.pstop.active and core.task == "OHTR_screwdriver" and core.subtask == "FO"
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.0, -0.05, 0.08], down_quat(), down_quat(), t, 2.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=3, task="OHTR_screwdriver"), t).ok
+    assert core.mode == "following" and not core.paused
+
+
+def test_a_new_box_clear_of_the_followed_motion_changes_nothing(arm):
+    """The same box measured 4 cm longer on its far side: the motion stays clear of it and
+    goes on as it was."""
+    box = obstacle_box(0.14, 0.185)
+    core, t = _following_towards_the_box_side(arm, box)
+    followed = core.follower.traj
+    core.on_obstacle(_grown(box, +0.04), t)
+    assert core.scene.obstacle.size[0] == pytest.approx(box.size[0] + 0.04)
+    assert not core.paused and not core.follower.stopping and core.follower.traj is followed
+    assert not any(m["code"] == "stopped_for_obstacle" for k, m in core.drain() if k == "diagnostic")
+
+
 def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     """Every plan/robot of the hand-over is rejected (here: out of the workspace); once the
     person's hand rests at the hand-over point the executor brings the tool to it on its

@@ -36,9 +36,37 @@ from dataclasses import replace
 import numpy as np
 
 from pickassist.executor_core.follower import JointFollower, JointTrajectory
-from pickassist.executor_core.safety import SafetyConfig, SafetyScene, Verdict, sweep_samples, sweep_steps
+from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, sweep_clearance, sweep_samples,
+                                             sweep_steps)
 
-__all__ = ["BlendCheck"]
+__all__ = ["BlendCheck", "follow_through", "motion_clearance"]
+
+
+def follow_through(sim: JointFollower, t: int, step_ns: int, settle_ns: int):
+    """Step ``sim`` every ``step_ns`` from ``t`` through its trajectory (and any blend into
+    it) and on until it has settled on the end, at most ``settle_ns`` more; yields each
+    step's time.  On past the end: an arm that lags its plan is still converging on it
+    after the blend, on a path of its own (a covering run: 0.7 rad from the end when the
+    blend was over, and that unchecked rest came 8 mm from the box)."""
+    end = sim.traj.end_ns + int(sim.cfg.blend_s * 1e9)
+    settle_by = end + settle_ns
+    while t < end or (t < settle_by and not sim.done(t)):
+        t += step_ns
+        sim.step(t)
+        yield t
+
+
+def motion_clearance(follower: JointFollower, scene: SafetyScene, safety: SafetyConfig, min_clearance: float,
+                     step_ns: int, settle_ns: int) -> Verdict | None:
+    """The swept check (at ``min_clearance``) of the motion ``follower`` makes from its last
+    step on, simulated to its end as :func:`follow_through` does; None if it is clear.
+    The follower is not touched."""
+    sim = follower.copy()
+    qs = [sim.q.copy()]
+    for _ in follow_through(sim, sim.last_t_ns, step_ns, settle_ns):
+        qs.append(sim.q.copy())
+    cfg = replace(safety, min_clearance=min_clearance)
+    return sweep_clearance(scene, np.array(qs), cfg)
 
 
 class BlendCheck:
@@ -96,21 +124,16 @@ class BlendCheck:
             yield
         self.predicted_q = sim.q.copy()
         sim.follow(self.traj, self.adopt_ns)
-        end = self.traj.end_ns + int(sim.cfg.blend_s * 1e9)
-        settle_by = end + self._settle
         qs = [sim.q.copy()]
-        # on until the arm has settled on the plan's end: an arm that lags the plan is still
-        # converging on it after the blend, on a path of its own (a covering run: 0.7 rad
-        # from the end when the blend was over, and that unchecked rest came 8 mm from the box)
-        while t < end or (t < settle_by and not sim.done(t)):
-            t += self._sim_step
-            qs.append(sim.step(t))
+        for t in follow_through(sim, t, self._sim_step, self._settle):
+            qs.append(sim.q.copy())
             yield
         samples = sweep_samples(self._scene.arm, np.array(qs), self._cfg)
         self.verdict = yield from sweep_steps(self._scene, samples, self._cfg)
         if self.verdict is not None:
             return
         if not sim.done(t):
+            settle_by = self.traj.end_ns + int(sim.cfg.blend_s * 1e9) + self._settle
             self.verdict = Verdict(False, "unsettled", {"settle_s": round((settle_by - self.traj.end_ns) / 1e9, 2),
                                                         "lag_rad": round(sim.lag, 3)})
 

@@ -51,7 +51,7 @@ import numpy as np
 
 from pickassist.bus.arrays import as_array
 from pickassist.bus.codec import DecodeError
-from pickassist.executor_core.blend_check import BlendCheck
+from pickassist.executor_core.blend_check import BlendCheck, motion_clearance
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan,
@@ -811,6 +811,40 @@ class ExecutorCore:
                                     f"{size}) confidence {float(msg.get('confidence', 1.0)):.2f}, contains the "
                                     f"robot's {link} ({d * 1000:.0f} mm): measured with the arm; kept the "
                                     f"previous box", every=20)
+            if old is not None and self.scene.obstacle is box:
+                self._recheck_motion(seq, now_ns)
+
+    def _recheck_motion(self, seq, now: int) -> None:
+        """The box in use has changed while the arm follows plans (or meets a hand): what
+        it does was checked against the old box.  The motion it makes from here on
+        (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the blend check
+        simulates it) is checked against the new box at the blend's margin; if it is not
+        clear the arm stops smoothly and waits for a plan checked against the new box.
+        Plans waiting for their blend check were checked against the old box: dropped (the
+        next plan comes within ~0.1 s).
+
+        A covering run (OCWC seed 6, series 10 of issue 6): a box measured 3 cm longer
+        towards the robot (the cloth hanging from the gripper at its edge, confidence 0.37)
+        came while the arm followed a plan along that edge, checked against the box before;
+        270 ms later the live check found a finger pad 10 mm from the new box and latched a
+        protective stop, which ended the task.
+        """
+        stage = self._stage()
+        if (not isinstance(stage, _FollowPlans) or self.paused or self.follower.traj is None
+                or self.follower.stopping or self.pstop.active):
+            return
+        self._blend = self._blend_next = None
+        bad = motion_clearance(self.follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
+                               self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
+        self.arm.set_joints(self.follower.q)
+        if bad is None:
+            return
+        self.follower.stop()
+        self.paused = True
+        self._diag("warning", "stopped_for_obstacle",
+                   f"env/obstacle seq {seq}: the motion being followed would come {bad.details['distance_mm']} mm "
+                   f"from the {bad.details['against']} ({bad.details['link']}) with the new box: stopping "
+                   f"smoothly until a plan clear of it comes", now)
 
     def _keep_obstacle(self, old: Box, code: str, now_ns: int, why: str, every: int = 1) -> None:
         """Go back to the box in use; report it (the first time and then every ``every``)."""
