@@ -176,7 +176,7 @@ class UR5eArm:
         self._dof_of_arm = [self.movable.index(j) for j in self.arm_joints]
         self._colour_links()
         self._q = HOME_Q.copy()
-        self._q_set = np.full(6, np.nan)  # joints last written to pybullet
+        self._q_set_key = b""  # the bytes of the joints last written to pybullet
         self._ik_cache: dict = {}
         self._reach: np.ndarray | None = None  # joint_reach(), once asked
         self._width = self.model.max_opening
@@ -232,12 +232,13 @@ class UR5eArm:
     def set_joints(self, q) -> None:
         """Place the arm at joint angles ``q`` (rad), kinematically."""
         q = np.asarray(q, dtype=float)
-        if q.shape == self._q_set.shape and np.array_equal(q, self._q_set):
+        key = q.tobytes()  # (a byte compare: 0.4 us against array_equal's 6; the sweeps call this ~10^4 times a run)
+        if key == self._q_set_key:
             return
-        pb.resetJointStatesMultiDof(self.body, self.arm_joints, [[float(v)] for v in q],
+        pb.resetJointStatesMultiDof(self.body, self.arm_joints, q.reshape(6, 1).tolist(),
                                     physicsClientId=self.cid)
         self._q = q.copy()
-        self._q_set = self._q
+        self._q_set_key = key
 
     def set_gripper(self, width: float) -> None:
         """Open the pads ``width`` metres apart (clipped to the stroke)."""
