@@ -48,12 +48,12 @@ def test_the_work_is_shared_over_the_steps_and_gives_the_verdict_of_doing_it_at_
     sliced, whole = _check(scene, f, newer, adopt), _check(scene, f, newer, adopt)
     done = []
     for k in range(5):  # the control steps before adoption; the last one finishes the work
+        assert not sliced.finished
         sliced.advance(t + k * STEP)
         done.append(sliced._units_done)
     assert sliced.finished
     total = done[-1]
-    shares = np.diff([0] + done)
-    assert np.all(shares >= 0) and np.count_nonzero(shares) >= 3 and shares.max() < total / 2, done
+    assert all(b > a for a, b in zip(done, done[1:])) and done[0] < total / 3, done
     assert whole.advance(adopt) and whole._units_done == total
     assert (whole.verdict is None) == (sliced.verdict is None)
     assert np.array_equal(whole.predicted_q, sliced.predicted_q)

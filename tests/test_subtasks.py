@@ -324,15 +324,14 @@ def test_stale_plan_dropped_unsafe_plan_stops(arm):
         t += DT
     # an outdated plan (stamped 2 s ago) is dropped; the accepted one goes on
     old = plan_message(tt, pp, oo, stamp_ns=t - 2_000_000_000, seq=2, task="OHTR_screwdriver")
-    v, t = _plan_verdict(core, old, t)
-    assert v.reason == "stale"
+    assert core.on_plan(old, t).reason == "stale"
     core.step(t)
     assert core.mode == "following" and not core.follower.stopping
     # a plan into the box stops the motion smoothly
     box = core.scene.obstacle
     tt2, pp2, oo2, _ = segment(core.tcp_position, [box.center[0], 0.0, box.top_z - 0.04],
                                down_quat(), down_quat(), t, 3.0)
-    v, t = _plan_verdict(core, plan_message(tt2, pp2, oo2, stamp_ns=t, seq=3, task="OHTR_screwdriver"), t)
+    v = core.on_plan(plan_message(tt2, pp2, oo2, stamp_ns=t, seq=3, task="OHTR_screwdriver"), t)
     assert not v.ok and v.reason != "stale"
     assert core.mode == "paused" and core.follower.stopping
 
@@ -352,16 +351,6 @@ def test_plans_of_another_task_or_subtask_are_not_followed(arm):
     assert core.follower.traj is None or core.follower.done(t)
     assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=3, task="OHTR_screwdriver",
                                      subtask="FO"), t).ok
-
-
-def _plan_verdict(core, msg, t):
-    """(verdict, time after) of a plan: at once, or for one that comes while the arm
-    follows a plan, once its check, a share at each control step, is over."""
-    v = core.on_plan(msg, t)
-    while v is None and (core._blend is not None and core._blend[1] is msg or core._blend_next is msg):
-        core.step(t)
-        t += DT
-    return (core.last_verdict if v is None else v), t
 
 
 def _enter(core, task, subtask, t):
@@ -683,7 +672,7 @@ def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(a
     plan = plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver")
     assert check_plan(plan, core.arm.ik(other, down_quat(), seed=core.follower.q).q, core.scene, t).ok
     core.arm.set_joints(core.follower.q)
-    assert core.on_plan(plan, t) is None  # it and the motion into it are checked from now on
+    assert core.on_plan(plan, t).ok  # on its own; the motion into it is checked from now on
     due = t + core.cfg.blend_check_ns
     while t <= due:
         core.step(t)
@@ -717,43 +706,6 @@ def _grown(box, dx, seq=2):
     """The box measured ``|dx|`` longer in x, on the robot's side (dx < 0) or the far one."""
     return {"detected": True, "center": [box.center[0] + dx / 2, box.center[1], box.center[2]],
             "size": [box.size[0] + abs(dx), box.size[1], box.size[2]], "confidence": 1.0, "seq": seq}
-
-
-def test_a_newer_plan_is_checked_a_share_at_each_control_step_with_the_verdict_of_checking_it_at_once(arm):
-    """A plan that comes while the arm follows one: on_plan solves none of its inverse
-    kinematics (the plan's own check went into one call when it came: 15-24 ms live,
-    covering); the control steps until its adoption share the work of checking it and
-    the motion into it (none does half), and the plan taken has the joints checking it
-    at once gives."""
-    box = obstacle_box(0.14, 0.185)
-    core, t = _following_towards_the_box_side(arm, box)
-    here = core.tcp_position
-    tt, pp, oo, _ = segment(here, here + [-0.05, -0.10, 0.10], down_quat(), down_quat(), t + 20_000_000, 2.0)
-    msg = plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver")
-    at_once = check_plan(msg, core.follower.q, core.scene, t, core.cfg.safety, from_ns=t)
-    assert at_once.ok
-    core.arm.set_joints(core.follower.q)
-    solved, ik = [0], core.arm.ik
-
-    def counted(*a, **k):
-        solved[0] += 1
-        return ik(*a, **k)
-
-    core.arm.ik = counted
-    try:
-        assert core.on_plan(msg, t) is None and solved[0] == 0
-        check, shares = core._blend[0], []
-        while core._blend is not None:
-            before = check._units_done
-            core.step(t)
-            t += DT
-            shares.append(check._units_done - before)
-    finally:
-        del core.arm.ik
-    assert solved[0] == len(at_once.joints)
-    assert len(shares) >= 3 and np.count_nonzero(shares) >= 3 and max(shares) < sum(shares) / 2, shares
-    assert core.last_verdict.ok and np.array_equal(core.last_verdict.joints, at_once.joints)
-    assert np.array_equal(core.follower.traj.q, at_once.joints)
 
 
 def test_a_new_box_the_followed_motion_would_come_too_near_stops_the_arm_smoothly(arm):
@@ -1161,7 +1113,6 @@ def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
     ``blend_settle_ns`` gets the plan refused as ``unsettled``, not taken half-checked."""
     from dataclasses import replace
 
-    from pickassist.executor_core.blend_check import BlendCheck
     from pickassist.executor_core.core import ExecutorConfig
     from pickassist.executor_core.follower import JointTrajectory
 
@@ -1171,10 +1122,7 @@ def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
         return JointTrajectory(np.array([T0, T0 + 100_000_000], dtype=np.int64), np.stack([q0, q1]))
 
     def blend_verdict(core):
-        cfg = core.cfg
-        check = BlendCheck(core.follower, far_short_plan(core), T0 + 3 * cfg.control_step_ns, core.scene,
-                           cfg.safety, cfg.blend_min_clearance, cfg.control_step_ns, cfg.blend_sim_step_ns,
-                           cfg.blend_settle_ns)
+        check = core._blend_check(far_short_plan(core), T0)
         assert check.advance(check.adopt_ns)  # the last step before adoption finishes it
         return check.verdict
 

@@ -15,9 +15,7 @@ cell while the arm moved at up to 2 rad/s (covering, series 8 of issue 6).  A co
 must not go quiet while the arm moves.  So the check is a job, :class:`BlendCheck`:
 
 1. the plan is to be taken at ``adopt_ns``, a whole number of control steps ahead;
-2. the job checks the plan on its own (``plan_check``: inverse kinematics, limits,
-   sweep; the executor hands it in, and it was 15-24 ms of one call when the plan came,
-   live), predicts the arm until ``adopt_ns`` on what it follows now (the follower's copy,
+2. the job predicts the arm until then on what it follows now (the follower's copy,
    stepped at the control step, as the control loop steps the follower itself), then
    follows the new plan from there in simulation and sweeps that motion;
 3. each control step does a share of the work (:meth:`BlendCheck.advance`), and the last
@@ -38,8 +36,8 @@ from dataclasses import replace
 import numpy as np
 
 from pickassist.executor_core.follower import JointFollower, JointTrajectory
-from pickassist.executor_core.safety import (IK_WORK, SAMPLE_WORK, SafetyConfig, SafetyScene, Verdict,
-                                             sweep_clearance, sweep_samples, sweep_steps)
+from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, sweep_clearance, sweep_samples,
+                                             sweep_steps)
 
 __all__ = ["BlendCheck", "follow_through", "motion_clearance"]
 
@@ -78,9 +76,8 @@ class BlendCheck:
     ----------
     follower : JointFollower
         The arm's follower now (copied; the original is not touched).
-    traj : JointTrajectory or None
-        The newer plan's joint trajectory, checked on its own already; None: ``plan_check``
-        checks it first.
+    traj : JointTrajectory
+        The newer plan's joint trajectory (checked on its own already).
     adopt_ns : int
         When the plan is to be taken: ``follower.last_t_ns`` plus whole control steps.
     scene : SafetyScene
@@ -91,22 +88,12 @@ class BlendCheck:
     control_step_ns, sim_step_ns, settle_ns : int
         The control loop's step, the simulation's step after ``adopt_ns``, and how long
         past the plan's end and the blend the arm may take to settle.
-    plan_check : generator, optional
-        The newer plan's own check (:func:`~pickassist.executor_core.safety.check_plan_steps`,
-        and any re-timing of it), done first, a share at a time like the rest; the
-        :class:`Verdict` it returns is :attr:`plan_verdict`, and its joints the ``traj``.
-    plan_waypoints, plan_end_ns : int, optional
-        With ``plan_check``: the plan's waypoints and last time, for the guess of the work.
     """
 
     def __init__(self, follower: JointFollower, traj: JointTrajectory, adopt_ns: int,
                  scene: SafetyScene, safety: SafetyConfig, min_clearance: float,
-                 control_step_ns: int, sim_step_ns: int, settle_ns: int, plan_check=None,
-                 plan_waypoints: int = 0, plan_end_ns: int | None = None):
+                 control_step_ns: int, sim_step_ns: int, settle_ns: int):
         self.traj = traj
-        self.plan_verdict: Verdict | None = None
-        """With ``plan_check``: the plan's own verdict, once checked."""
-        self._plan_check = plan_check
         self.adopt_ns = int(adopt_ns)
         self.generation = follower.generation
         self.predicted_q: np.ndarray | None = None
@@ -118,27 +105,18 @@ class BlendCheck:
         self._control, self._sim_step, self._settle = int(control_step_ns), int(sim_step_ns), int(settle_ns)
         self._sim = follower.copy()
         self._units_done = 0
-        # a guess of the work (units: a simulated step 1, a measured swept sample 2, an IK 5),
-        # to share it out over the steps until adoption: the steps up to adoption, the
-        # simulated steps after it with half a measured sample each (the sweep's 1 cm /
-        # 0.02 rad spacing: 123-196 samples for 60-100 simulated steps, of which 28 % were
-        # measured, covering replays), and the plan's own check, an IK and a measured sample
-        # a waypoint (45 % of ~2 samples); what the guess misses, the last step before
-        # adoption does
+        # a guess of the work, to share it out over the steps until adoption: the steps up
+        # to adoption, the simulated steps after it, and as many sweep samples measured (the
+        # sweep's 1 cm / 0.02 rad spacing: 123-196 samples for 60-100 simulated steps,
+        # covering replays, of which 35-45 % are measured); what the guess misses, the last
+        # step before adoption does
         start = follower.last_t_ns if follower.last_t_ns is not None else self.adopt_ns
-        end_ns = traj.end_ns if traj is not None else int(plan_end_ns)
-        after = max(0, end_ns + int(follower.cfg.blend_s * 1e9) - self.adopt_ns) // self._sim_step
-        self._units_guess = ((self.adopt_ns - start) // self._control + (1 + SAMPLE_WORK // 2) * after
-                             + (IK_WORK + SAMPLE_WORK) * int(plan_waypoints) + 1)
+        after = max(0, traj.end_ns + int(follower.cfg.blend_s * 1e9) - self.adopt_ns) // self._sim_step
+        self._units_guess = (self.adopt_ns - start) // self._control + 2 * after + 1
         self._work = self._run(start)
 
     def _run(self, start: int):
-        """The job: yields its units of work as it goes (a bare ``yield``: one)."""
-        if self._plan_check is not None:
-            self.plan_verdict = v = yield from self._plan_check
-            if not v.ok:
-                return
-            self.traj = JointTrajectory(v.times_ns, v.joints, v.gripper)
+        """The job, one unit of work per ``yield``."""
         sim, t = self._sim, int(start)
         while t < self.adopt_ns:  # the arm until adoption, on what it follows now
             t = min(t + self._control, self.adopt_ns)
@@ -175,18 +153,18 @@ class BlendCheck:
             units = max(1, -(-(self._units_guess - self._units_done) // steps_left))
         while units > 0:
             try:
-                done = next(self._work) or 1
+                next(self._work)
             except StopIteration:
                 self.finished = True
                 break
-            self._units_done += done
-            units -= done
+            self._units_done += 1
+            units -= 1
         return self.finished
 
     def holds(self, follower: JointFollower, drift_tol: float) -> str | None:
         """None if the checked plan may be taken now by ``follower`` (stepped to
         ``adopt_ns``); else why not."""
-        if not self.finished or self.traj is None:
+        if not self.finished:
             return "its check was not finished"
         if follower.generation != self.generation:
             return "another plan was taken or the arm stopped meanwhile"

@@ -38,12 +38,8 @@ fresh plans and hand observations; if either goes stale the arm stops smoothly (
 speed or acceleration over the limits is followed on its path, slowed down by the
 smallest factor that passes every check (``slow_scales``).  A plan rejected as unsafe
 also stops the plan being followed; one rejected only as stale, or as too fast even
-slowed down, is dropped.  A plan that comes while the arm follows one is checked a share
-at each control step and taken (or refused) ``blend_check_ns`` later, with the motion into
-it (:class:`~pickassist.executor_core.blend_check.BlendCheck`).  A new obstacle box
-re-checks the motion being followed against it.  A live clearance below
-``live_min_clearance`` latches a protective stop (mode ``stopped``) that only
-:meth:`ExecutorCore.reset` clears.
+slowed down, is dropped.  A live clearance below ``live_min_clearance`` latches a
+protective stop (mode ``stopped``) that only :meth:`ExecutorCore.reset` clears.
 """
 
 from __future__ import annotations
@@ -59,8 +55,8 @@ from pickassist.executor_core.blend_check import BlendCheck, motion_clearance
 from pickassist.executor_core.follower import FollowerConfig, JointFollower, JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (SafetyConfig, SafetyScene, Verdict, Watchdog, check_plan,
-                                             check_plan_steps, dynamics_check, finish, plan_arrays,
-                                             pose_clearance, sweep_clearance)
+                                             dynamics_check, plan_arrays, pose_clearance,
+                                             sweep_clearance)
 from pickassist.executor_core.safety import ProtectiveStop
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
@@ -199,10 +195,10 @@ class ExecutorConfig:
     """Step of the follower simulation that checks the motion into a newer plan."""
     blend_check_ns: int = 30_000_000
     """A newer plan that comes while the arm follows one is taken this much later (rounded
-    up to whole control steps), and it and the motion into it are checked meanwhile, a
-    share at each control step (:mod:`~pickassist.executor_core.blend_check`): done at
-    once, those checks held the control loop for 60-208 ms at a time in the live cell
-    while the arm moved."""
+    up to whole control steps), and the motion into it is checked meanwhile, a share at
+    each control step (:mod:`~pickassist.executor_core.blend_check`): done at once, that
+    check held the control loop for 60-208 ms at a time in the live cell while the arm
+    moved."""
     blend_drift_tol: float = 2e-3
     """A plan whose blend was checked is not taken if the arm, when it is due, is further
     than this (rad, max norm) from where the check predicted it (the control steps came at
@@ -598,6 +594,16 @@ def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
 
 
 # ------------------------------------------------------------------------------ core
+@dataclass(frozen=True)
+class _CheckedPlan:
+    """A plan that passed its own check and waits for the check of the blend into it."""
+
+    msg: dict
+    verdict: Verdict
+    traj: JointTrajectory
+    live: bool
+
+
 class ExecutorCore:
     """The robot controller's logic (see the module docstring).
 
@@ -640,9 +646,9 @@ class ExecutorCore:
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
-        self._blend: tuple[BlendCheck, dict] | None = None
+        self._blend: tuple[BlendCheck, _CheckedPlan] | None = None
         """A newer plan whose blend is being checked, and that check."""
-        self._blend_next: dict | None = None
+        self._blend_next: _CheckedPlan | None = None
         """The newest plan waiting for that check to end."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
@@ -1151,27 +1157,12 @@ class ExecutorCore:
         self.outbox.append(("diagnostic", {"schema_version": 1, "stamp_ns": int(now), "service": "executor",
                                            "level": level, "code": code, "message": message[:4000]}))
 
-    def _try_plan(self, msg: dict, now: int) -> Verdict | None:
-        """Check a plan; on success follow it (blending), else report and keep still.
-
-        While the arm follows a plan a newer one is taken ``blend_check_ns`` later, once it
-        and the motion into it are checked a share at each control step
-        (:class:`BlendCheck`): None then, and its verdict comes at adoption
-        (:attr:`last_verdict`)."""
+    def _try_plan(self, msg: dict, now: int) -> Verdict:
+        """Check a plan; on success follow it (blending), else report and keep still."""
         self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
-        stage = self._stage()
-        if not (self.paused or self.follower.traj is None
-                or (isinstance(stage, _FollowPlans) and stage.accepted == 0)):
-            # while another plan's check runs, it waits for it (replaced by any newer plan
-            # that comes meanwhile): replacing the plan being checked, plans that come as
-            # often as the check takes were never taken
-            if self._blend is None:
-                self._blend = (self._blend_check(msg, now), msg)
-            else:
-                self._blend_next = msg
-            return None
         v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
         self.last_verdict = v
+        stage = self._stage()
         live = True
         if (not v.ok and v.reason == "stale" and isinstance(stage, _FollowPlans) and stage.accepted == 0
                 and now - int(msg["stamp_ns"]) <= self.cfg.catch_up_max_age_ns
@@ -1184,11 +1175,34 @@ class ExecutorCore:
             if slowed is not None:
                 v = slowed
         if not v.ok:
-            self._refuse(msg, v, now)
+            self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
+            if (v.reason not in ("stale", "velocity", "acceleration") and self.follower.traj is not None
+                    and not self.paused):
+                # nothing moves for a rejected plan: a plan found unsafe also stops the one being
+                # followed (smoothly).  A stale one is only outdated, and one too fast for the
+                # joint limits even slowed down says nothing about the plan being followed:
+                # the last accepted plan, checked when it came, goes on and the watchdog
+                # watches its freshness.
+                self.follower.stop()
+                self.paused = True
+            return v
+        traj = JointTrajectory(v.times_ns, v.joints, v.gripper)
+        blending = not (self.paused or self.follower.traj is None
+                        or (isinstance(stage, _FollowPlans) and stage.accepted == 0))
+        if blending:
+            # taken a few control steps from now, once the motion into it is checked; while
+            # another plan's check runs, it waits for it (replaced by any newer plan that
+            # comes meanwhile): replacing the plan being checked, plans that come as often
+            # as the check takes were never taken
+            plan = _CheckedPlan(msg, v, traj, live)
+            if self._blend is None:
+                self._blend = (self._blend_check(traj, now), plan)
+            else:
+                self._blend_next = plan
             return v
         # starting to follow (not blending between plans): reach the plan's start on a
         # checked joint path first, so the arm never cuts an unchecked corner to it
-        traj, why = self._connected(JointTrajectory(v.times_ns, v.joints, v.gripper), now)
+        traj, why = self._connected(traj, now)
         if traj is None:
             v = Verdict(False, "clearance", why, v.times_ns, v.joints, v.gripper)
             self.last_verdict = v
@@ -1196,29 +1210,6 @@ class ExecutorCore:
             return v
         self._blend = self._blend_next = None  # (checks made for the motion before this one)
         self._take_plan(msg, traj, live, now)
-        return v
-
-    def _refuse(self, msg: dict, v: Verdict, now: int) -> None:
-        """A plan that failed its own check: reported, and nothing moves for it."""
-        self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
-        if (v.reason not in ("stale", "velocity", "acceleration") and self.follower.traj is not None
-                and not self.paused):
-            # a plan found unsafe also stops the one being followed (smoothly).  A stale one
-            # is only outdated, and one too fast for the joint limits even slowed down says
-            # nothing about the plan being followed: the last accepted plan, checked when it
-            # came, goes on and the watchdog watches its freshness.
-            self.follower.stop()
-            self.paused = True
-
-    def _plan_steps(self, msg: dict, seed_q: np.ndarray, now: int, may_slow: bool):
-        """A newer plan's own check as work in shares (:func:`check_plan_steps` as of
-        ``now`` from ``seed_q``, then re-timed if too fast, as :meth:`_try_plan` does);
-        returns its verdict."""
-        v = yield from check_plan_steps(msg, seed_q, self.scene, now, self.cfg.safety, from_ns=now)
-        if not v.ok and v.reason in ("velocity", "acceleration") and may_slow:
-            slowed = yield from self._slowed_steps(msg, now, v)
-            if slowed is not None:
-                v = slowed
         return v
 
     def _take_plan(self, msg: dict, traj: JointTrajectory, live: bool, now: int) -> None:
@@ -1232,35 +1223,28 @@ class ExecutorCore:
         if isinstance(stage, _FollowPlans):
             stage.accepted += 1
 
-    def _blend_check(self, msg: dict, now: int) -> BlendCheck:
-        """The check of ``msg`` and of the motion into it if it is taken ``blend_check_ns``
-        from now (whole control steps after the follower's last one)."""
+    def _blend_check(self, traj: JointTrajectory, now: int) -> BlendCheck:
+        """The check of the motion into ``traj`` if it is taken ``blend_check_ns`` from
+        now (whole control steps after the follower's last one)."""
         step = self.cfg.control_step_ns
         last = self.follower.last_t_ns if self.follower.last_t_ns is not None else now
         adopt = last + step * max(1, -(-(now - last + self.cfg.blend_check_ns) // step))
-        try:  # (for the guess of the work only; a malformed plan is refused by its check)
-            times = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
-            waypoints, end = int(times.size), int(times[-1])
-        except (KeyError, IndexError, DecodeError, ValueError, TypeError):
-            waypoints, end = 0, adopt
-        work = self._plan_steps(msg, self.follower.q.copy(), now, isinstance(self._stage(), _FollowPlans))
-        return BlendCheck(self.follower, None, adopt, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
-                          step, self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns, plan_check=work,
-                          plan_waypoints=waypoints, plan_end_ns=end)
+        return BlendCheck(self.follower, traj, adopt, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
+                          step, self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
 
     def _take_blended(self, now: int) -> None:
-        """The plan whose check is due (:attr:`_blend`): taken, or refused (it or its blend
-        is not clear) or dropped (the arm is not where the check assumed)."""
-        check, msg = self._blend
+        """The plan whose blend check is due (:attr:`_blend`): taken, or refused (its
+        blend is not clear) or dropped (the arm is not where the check assumed)."""
+        check, plan = self._blend
         self._blend = None
-        if not self._wants_plan(msg):
+        if not self._wants_plan(plan.msg):
             self._blend_next = None
             return
-        self._settle_blended(check, msg, now)
+        self._settle_blended(check, plan, now)
         if self._blend is None and self._blend_next is not None:
-            msg, self._blend_next = self._blend_next, None
-            if self._wants_plan(msg):
-                self._try_plan(msg, now)
+            plan, self._blend_next = self._blend_next, None
+            if self._wants_plan(plan.msg):
+                self._blend = (self._blend_check(plan.traj, now), plan)
 
     def _wants_plan(self, msg: dict) -> bool:
         """A plan whose blend was checked is still for the subtask running, which follows plans."""
@@ -1268,27 +1252,22 @@ class ExecutorCore:
         return (stage is not None and stage.needs_plans and not getattr(stage, "meeting", False)
                 and self._plan_fits(msg))
 
-    def _settle_blended(self, check: BlendCheck, msg: dict, now: int) -> None:
+    def _settle_blended(self, check: BlendCheck, plan: _CheckedPlan, now: int) -> None:
         """Take the plan ``check`` is for, or report why not."""
+        msg, v = plan.msg, plan.verdict
         check.advance(check.adopt_ns)  # (what a late control step left of the work)
         if self.follower.last_t_ns is not None and self.follower.last_t_ns < check.adopt_ns:
             self.follower.step(check.adopt_ns)
-        v = check.plan_verdict
-        if not v.ok:
-            self.last_verdict = v
-            self._refuse(msg, v, now)
-            return
         if check.verdict is not None:
-            # the plan is fine, the way into it is not: keep following the plan being
-            # followed (checked the same way when it came)
+            # the checked plan is fine, the way into it is not: keep following the plan
+            # being followed (checked the same way when it came)
             bad = check.verdict
             v = Verdict(False, bad.reason, dict(bad.details, segment="blend into this plan"),
                         v.times_ns, v.joints, v.gripper)
         else:
             why = check.holds(self.follower, self.cfg.blend_drift_tol)
             if why is None:
-                self.last_verdict = v
-                self._take_plan(msg, check.traj, True, check.adopt_ns)
+                self._take_plan(msg, plan.traj, plan.live, check.adopt_ns)
                 return
             v = Verdict(False, "outdated", {"why": why}, v.times_ns, v.joints, v.gripper)
         self.last_verdict = v
@@ -1419,12 +1398,7 @@ class ExecutorCore:
         return JointTrajectory(times, np.vstack([q_c, traj.q[1:]]), g), {}
 
     def _slowed(self, msg: dict, now: int, first: Verdict) -> Verdict | None:
-        """:meth:`_slowed_steps` run to its end."""
-        return finish(self._slowed_steps(msg, now, first))
-
-    def _slowed_steps(self, msg: dict, now: int, first: Verdict):
-        """A plan too fast for the joint limits, followed on its path a little slower (a
-        generator of its work, returning the verdict).
+        """A plan too fast for the joint limits, followed on its path a little slower.
 
         Time scaling of a trajectory (Hollerbach 1984, "Dynamic scaling of manipulator
         trajectories"): with the times stretched about now,  t'_i = now + c (t_i - now),
@@ -1433,7 +1407,7 @@ class ExecutorCore:
         plan) is followed; the arm then lags the person a little, and the next plan,
         checked and slowed the same way, takes over.  None if none passes.
         """
-        from pickassist.executor_core.safety import dynamics_check, sweep_samples, sweep_steps
+        from pickassist.executor_core.safety import dynamics_check, sweep_clearance
 
         if first.joints is None or first.times_ns is None:
             return None
@@ -1445,8 +1419,7 @@ class ExecutorCore:
             times = now + np.round(c * (t - now).astype(float)).astype(np.int64)
             bad = dynamics_check(times, qs, lim, self.cfg.safety)
             if bad is None:
-                swept = yield from sweep_steps(self.scene, sweep_samples(self.arm, qs, self.cfg.safety),
-                                               self.cfg.safety)
+                swept = sweep_clearance(self.scene, qs, self.cfg.safety)
                 self.arm.set_joints(self.follower.q)
                 if swept is not None:
                     return swept  # slow enough, but not acceptable for another reason: say which

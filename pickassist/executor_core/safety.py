@@ -48,8 +48,6 @@ __all__ = [
     "Verdict",
     "Watchdog",
     "check_plan",
-    "check_plan_steps",
-    "finish",
     "plan_arrays",
     "pose_clearance",
     "sweep_clearance",
@@ -197,40 +195,10 @@ class PlanCheck:
     config: SafetyConfig = field(default_factory=SafetyConfig)
 
 
-IK_WORK = 5
-"""Work units (:func:`finish`, ``BlendCheck.advance``) of one waypoint's inverse kinematics
-(~360 us replayed; a swept sample measured is 2 units, ~150 us; a simulated follower step 1)."""
-SAMPLE_WORK = 2
-
-
-def finish(work):
-    """Run a generator of work (one that yields its units of work as it goes) to its end:
-    its return value."""
-    while True:
-        try:
-            next(work)
-        except StopIteration as done:
-            return done.value
-
-
 def check_plan(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns: int,
                config: SafetyConfig | None = None, validate_schema: bool = True,
                from_ns: int | None = None) -> Verdict:
     """Check one ``plan/robot`` message before any of it is executed.
-
-    :func:`check_plan_steps` run to its end; see there.
-    """
-    return finish(check_plan_steps(plan, state_q, scene, now_ns, config, validate_schema, from_ns))
-
-
-def check_plan_steps(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns: int,
-                     config: SafetyConfig | None = None, validate_schema: bool = True,
-                     from_ns: int | None = None):
-    """Check one ``plan/robot`` message before any of it is executed, as a generator that
-    yields its units of work as it goes (after each waypoint's inverse kinematics and each
-    swept sample it measures) and returns the :class:`Verdict`: the executor spreads it
-    over its control steps.  Everything it reads is given when it is called; the arm's
-    pybullet joints may be set by others between its steps (each IK is seeded explicitly).
 
     Parameters
     ----------
@@ -325,7 +293,6 @@ def check_plan_steps(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns
                                orientation_error_deg=round(float(np.degrees(r.orientation_error)), 2))
             qs[i] = r.q
             seed = r.q
-            yield IK_WORK
         # 7. joint position limits
         lim = arm.limits
         bad = (qs < lim.lower) | (qs > lim.upper)
@@ -339,7 +306,7 @@ def check_plan_steps(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns
             # (ExecutorCore._slowed) without solving it again
             return Verdict(False, bad.reason, bad.details, times_ns=t, joints=qs, gripper=g)
         # 10. swept clearance
-        v = yield from sweep_steps(scene, sweep_samples(arm, qs, cfg), cfg)
+        v = sweep_clearance(scene, qs, cfg)
         if v is not None:
             return v
     finally:
@@ -407,13 +374,17 @@ def sweep_clearance(scene: SafetyScene, qs: np.ndarray, cfg: SafetyConfig,
     """
     samples = sweep_samples(scene.arm, qs, cfg, tcp)
     order = range(len(samples) - 1, -1, -1) if from_end else range(len(samples))
-    return finish(sweep_steps(scene, samples, cfg, order))
+    work = sweep_steps(scene, samples, cfg, order)
+    while True:
+        try:
+            next(work)
+        except StopIteration as done:
+            return done.value
 
 
 def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, order=None):
     """The swept check of ``samples`` (in ``order``; default first to last) as a generator
-    that yields after each sample it measures (its units of work) and returns the verdict
-    (None: clear).
+    that yields after each sample it measures and returns the verdict (None: clear).
 
     Conservative advancement: a sample measured at clearance ``d`` (up to
     ``sweep_lookahead``) proves clear every later one that no point of the arm can be more
@@ -439,7 +410,7 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
         # on to the first sample that may have come as far as this one's clearance vouches
         vouched = least - cfg.min_clearance - cfg.sweep_tolerance
         i = max(i + 1, int(np.searchsorted(along, along[i] + vouched, side="left")))
-        yield SAMPLE_WORK
+        yield
 
 
 def pose_clearance(scene: SafetyScene, q, cfg: SafetyConfig) -> Verdict | None:
