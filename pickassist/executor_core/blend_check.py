@@ -60,7 +60,9 @@ def motion_clearance(follower: JointFollower, scene: SafetyScene, safety: Safety
                      step_ns: int, settle_ns: int) -> Verdict | None:
     """The swept check (at ``min_clearance``) of the motion ``follower`` makes from its last
     step on, simulated to its end as :func:`follow_through` does; None if it is clear.
-    The follower is not touched."""
+    The follower is not touched; one never stepped, or following nothing, makes no motion."""
+    if follower.last_t_ns is None or follower.traj is None:
+        return None
     sim = follower.copy()
     qs = [sim.q.copy()]
     for _ in follow_through(sim, sim.last_t_ns, step_ns, settle_ns):

@@ -831,8 +831,8 @@ class ExecutorCore:
         """
         stage = self._stage()
         if (not isinstance(stage, _FollowPlans) or self.paused or self.follower.traj is None
-                or self.follower.stopping or self.pstop.active):
-            return
+                or self.follower.stopping or self.follower.at_rest or self.pstop.active):
+            return  # (an arm at rest goes nowhere: the live check watches it once it moves)
         self._blend = self._blend_next = None
         bad = motion_clearance(self.follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
                                self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
