@@ -390,8 +390,9 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
     ``sweep_lookahead``) proves clear every later one that no point of the arm can be more
     than ``d - min_clearance - sweep_tolerance`` away from, by the bound
     ``sum_j r_j |dq_j|`` (:meth:`UR5eArm.joint_reach`) summed over the steps between
-    samples; the first sample it does not vouch for is measured, and vouches in its turn.  So a failing sample is always
-    measured, and the verdict (which sample, link, distance) is that of measuring all.
+    samples; the first sample it does not vouch for is measured, and vouches in its turn.
+    So a failing sample is always measured, and the verdict (which sample, link,
+    distance) is that of measuring all.
     """
     order = np.arange(len(samples)) if order is None else np.asarray(order, dtype=int)
     # how far any point of the arm may have moved from the first sample to each, along the
