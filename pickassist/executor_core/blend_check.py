@@ -134,9 +134,8 @@ class BlendCheck:
         self.verdict = yield from sweep_steps(self._scene, samples, self._cfg)
         if self.verdict is not None:
             return
-        if not sim.done(t):
-            settle_by = self.traj.end_ns + int(sim.cfg.blend_s * 1e9) + self._settle
-            self.verdict = Verdict(False, "unsettled", {"settle_s": round((settle_by - self.traj.end_ns) / 1e9, 2),
+        if not sim.done(t):  # (follow_through gave up blend_s + settle_ns past the plan's end)
+            self.verdict = Verdict(False, "unsettled", {"settle_s": round(sim.cfg.blend_s + self._settle / 1e9, 2),
                                                         "lag_rad": round(sim.lag, 3)})
 
     def advance(self, now_ns: int) -> bool:

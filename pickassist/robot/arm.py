@@ -287,7 +287,7 @@ class UR5eArm:
         ``sum_j r_j |dq_j|`` (each joint turns every point after it by ``|dq_j|`` about its
         axis, on an arc at most ``r_j |dq_j|`` long; the arcs add up), which is what lets a
         measured clearance vouch for nearby postures (conservative advancement:
-        :func:`~pickassist.executor_core.safety.sweep_clearance`).
+        :func:`~pickassist.executor_core.safety.sweep_steps`).
 
         The bound: a link's points lie within its radius (the farthest corner of its world
         bounding box from its URDF frame) of its frame's origin, and that origin within the
