@@ -1262,6 +1262,27 @@ def test_a_pick_up_after_the_person_is_done_lifts_on_to_the_hand_in_one_move(arm
     assert np.linalg.norm(tcp_ho - HO_POINT) < core.cfg.release_distance
 
 
+@pytest.mark.parametrize("left_m, one_move", [(0.02, True), (0.12, False)])
+def test_a_resting_hand_whose_plan_has_little_left_is_done_though_the_plan_runs_on(arm, left_m, one_move):
+    """Replayed hand-overs: at the lift the hand had rested for 0.3 s while the newest
+    plan's timing ran on (0.02-0.40 s, 0.1-4.9 cm left), and the lift stopped before HO
+    met the hand.  With under ``done_plan_left`` of the plan left, the person is done:
+    the lift goes on to the hand in one move.  With more left the person may be pausing
+    mid-reach: the lift goes straight up, as before."""
+    def slow_end(t, core):  # each plan ends 4 s after it was sent
+        near = HO_POINT + np.array([0.0, 0.0, left_m])
+        return _waypoint_plan([HO_POINT + [0.0, -0.1, 0.1], near, HO_POINT], t - 800_000_000, [0.8, 4.0])
+
+    events, diags, log, core = _handover_run(arm, lambda t, core: t < T0 + 3_000_000_000, slow_end,
+                                             reach_s=1.0)
+    assert core.cfg.done_plan_left > 0.02 and core.cfg.done_plan_left < 0.12
+    ev = [(e["subtask"], e["event"]) for e in events]
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
+    lift = next(e["stamp_ns"] for e in events if e["event"] == "lift")
+    assert core.hand_stamp is not None and lift > T0 + 1_500_000_000  # the hand has rested 0.3 s
+    assert (("PUO", "meet_hand") in ev) == one_move, ev
+
+
 def test_a_hand_over_meets_the_resting_hand_once_the_newest_plan_has_ended(arm):
     """Replayed OHTH_screw seed 9: HO started 0.17 s after the newest plan's end, with
     the plans still within ``plans_gone_ns`` of coming: the outdated plan was caught up

@@ -129,6 +129,13 @@ class ExecutorConfig:
     a plan's last stretch is the primitive's slow convergence, slowed further to the joint
     limits (a covering run: 1.9 cm from its end when the person stopped, 5 mm 0.30 s
     later, settled 0.69 s later).  The arm goes on to settle on the plan's end."""
+    done_plan_left: float = 0.05
+    """The person is done (:meth:`ExecutorCore.person_done`) once the hand rests and the
+    newest plan's TCP has less than this (m) left to go, though its timing runs on: the
+    predictor's plan often ends after the person.  Replayed hand-overs (10 + 10 cell runs):
+    at the pick-up's lift the hand had rested for 0.3 s in all 20, and in 5 the plan ran on
+    0.02-0.40 s, with 0.1-4.9 cm left; the lift went straight up, stopped, and met the hand
+    0.63 s later.  (The one run whose plan had 7.6 cm left recognised the wrong object.)"""
     release_distance: float = 0.05
     release_hold_ns: int = 300_000_000
     release_timeout_ns: int = 30_000_000_000
@@ -652,6 +659,7 @@ class ExecutorCore:
         """The newest plan waiting for that check to end."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
+        self._newest_plan_path: tuple[np.ndarray, np.ndarray] | None = None  # its times, TCP points
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
@@ -712,9 +720,12 @@ class ExecutorCore:
             self._newest_plan_ns = stamp
             try:
                 t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
+                p = np.asarray(as_array(msg["positions"]), dtype=float).reshape(-1, 3)
                 self._newest_plan_end_ns = int(t[-1]) if t.size else None
+                self._newest_plan_path = (t, p) if t.size and len(p) == t.size else None
             except (KeyError, DecodeError, ValueError, TypeError):
-                self._newest_plan_end_ns = None  # a bad plan is refused when it is checked
+                # a bad plan is refused when it is checked
+                self._newest_plan_end_ns, self._newest_plan_path = None, None
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
             if getattr(stage, "meeting", False):
@@ -941,9 +952,23 @@ class ExecutorCore:
 
     def person_done(self, now_ns: int) -> bool:
         """The hand rests and no plan is going on: the newest plan has ended (the
-        predictor's own prediction of the motion is over) or the plans have stopped."""
+        predictor's own prediction of the motion is over), or the plans have stopped, or
+        what is left of the newest plan moves the TCP less than ``done_plan_left``."""
         ended = self._newest_plan_end_ns is not None and now_ns > self._newest_plan_end_ns
-        return (ended or self.plans_stopped(now_ns)) and self.hand_resting(now_ns)
+        return ((ended or self.plans_stopped(now_ns) or self.plan_left(now_ns) < self.cfg.done_plan_left)
+                and self.hand_resting(now_ns))
+
+    def plan_left(self, now_ns: int) -> float:
+        """How far (m) the newest plan's TCP goes from where it is at ``now_ns``: the
+        largest distance to its later waypoints (0 once it has ended, inf with no plan)."""
+        if self._newest_plan_path is None:
+            return np.inf
+        t, p = self._newest_plan_path
+        if now_ns >= t[-1]:
+            return 0.0
+        k = int(np.searchsorted(t, now_ns, side="right"))
+        here = np.array([np.interp(now_ns, t, p[:, j]) for j in range(3)])
+        return float(np.max(np.linalg.norm(p[k:] - here, axis=1)))
 
     def hand_resting(self, now_ns: int) -> bool:
         """The hand has been observed for ``release_hold_ns`` and moved under ``meet_rest``."""
