@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, ExecutorCore, cell_config
+from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
+from pickassist.executor_core.core import ExecutorCore
 from pickassist.geometry import Box
 from pickassist.recording.reader import iter_messages
 

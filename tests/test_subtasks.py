@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from pickassist.bus.codec import check
-from pickassist.executor_core.core import ExecutorConfig, ExecutorCore
+from pickassist.executor_core.config import ExecutorConfig
+from pickassist.executor_core.core import ExecutorCore
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import check_plan
 from pickassist.geometry import CELL, obstacle_box
@@ -941,7 +942,7 @@ def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):
     """After a hand-over at the box's corner the fingers were 19.7 mm from it: a move that
     leaves is checked at the clearance the arm has now (never below the live 1 cm), any
     other move at the full 2 cm."""
-    from pickassist.executor_core.core import _Failed
+    from pickassist.executor_core.stages import _Failed
 
     box = obstacle_box(0.14, 0.185)
     core = ExecutorCore(arm=arm, obstacle=box)
@@ -1077,7 +1078,7 @@ def test_a_box_that_shrinks_during_a_task_is_not_taken(arm):
 def test_in_the_cell_no_task_starts_before_the_scene_is_measured(arm):
     """cell_config: the preparation and a decided intent wait for the first env/obstacle
     (detected or not); the intent then starts, with the box in the checks."""
-    from pickassist.executor_core.core import cell_config
+    from pickassist.executor_core.config import cell_config
 
     core = ExecutorCore(arm=arm, config=cell_config(prepare="cloth"))
     handle = CELL.on_table(CELL.covering_start[:2] + np.asarray(CELL.covering_robot_offset)[:2], 0.04)
@@ -1096,7 +1097,7 @@ def test_in_the_cell_no_task_starts_before_the_scene_is_measured(arm):
 
 
 def test_an_obstacle_message_without_a_box_also_counts_as_measured(arm):
-    from pickassist.executor_core.core import cell_config
+    from pickassist.executor_core.config import cell_config
 
     core = ExecutorCore(arm=arm, config=cell_config())
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
@@ -1113,7 +1114,7 @@ def test_a_blend_the_arm_would_not_settle_from_in_time_is_refused(arm):
     ``blend_settle_ns`` gets the plan refused as ``unsettled``, not taken half-checked."""
     from dataclasses import replace
 
-    from pickassist.executor_core.core import ExecutorConfig
+    from pickassist.executor_core.config import ExecutorConfig
     from pickassist.executor_core.follower import JointTrajectory
 
     def far_short_plan(core):

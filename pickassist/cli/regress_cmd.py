@@ -89,7 +89,7 @@ def executor(args) -> int:
     if not res.messages:
         raise UserError(f"{args.recording}: no messages to replay ({res.problem or 'empty recording'})")
     with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
-        from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE
+        from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE
         from pickassist.executor_replay import replay_executor
 
         scale = DEFAULT_ACCELERATION_SCALE if args.acceleration_scale is None else args.acceleration_scale

@@ -7,7 +7,7 @@ Subscribes ``task/intent``, ``plan/robot``, ``grasp/pose``, ``env/obstacle`` and
 protective stops to ``diag/executor``.
 
 Joint accelerations are limited to 5 rad/s^2 by default (``--acceleration-scale``, see
-:data:`pickassist.executor_core.core.DEFAULT_ACCELERATION_SCALE`); joint speeds to the URDF's 3.14 rad/s.
+:data:`pickassist.executor_core.config.DEFAULT_ACCELERATION_SCALE`); joint speeds to the URDF's 3.14 rad/s.
 
 The protective stop never clears itself: an operator resets it by sending SIGUSR1 to the
 process (``kill -USR1 <pid>``), which is accepted only with the arm at rest.
@@ -24,7 +24,8 @@ from dataclasses import replace
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
-from pickassist.executor_core.core import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, ExecutorCore, cell_config
+from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
+from pickassist.executor_core.core import ExecutorCore
 from pickassist.executor_core.tasks import OBJECTS
 
 __all__ = ["DEFAULT_ACCELERATION_SCALE", "ExecutorService", "main"]

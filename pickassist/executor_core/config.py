@@ -1,0 +1,191 @@
+"""The executor's configuration: timing, distances and limits, and the cell's values.
+
+:class:`ExecutorConfig` holds every figure the executor core works with
+(:mod:`~pickassist.executor_core.core`), each with the measurement that set it;
+:func:`cell_config` is the configuration the executor service runs with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from pickassist.errors import UserError
+from pickassist.executor_core.follower import FollowerConfig
+from pickassist.executor_core.safety import SafetyConfig
+from pickassist.geometry import CELL
+from pickassist.perception import TRUSTED_HAND_CONFIDENCE
+
+__all__ = ["DEFAULT_ACCELERATION_SCALE", "ExecutorConfig", "cell_config"]
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Timing, distances and limits of the executor (SI units; times in ns)."""
+
+    plan_timeout_ns: int = 500_000_000
+    """Watchdog: largest plan age while following plans."""
+    hand_timeout_ns: int = 500_000_000
+    """Watchdog: largest hand-observation age while following plans."""
+    grasp_timeout_ns: int = 15_000_000_000
+    """How long PUO waits for a grasp candidate of its object (the grasp service's first
+    result can take several seconds after the cell starts)."""
+    plan_wait_timeout_ns: int = 20_000_000_000
+    """How long HO/FO/OC wait for a first acceptable plan."""
+    catch_up_max_age_ns: int = 15_000_000_000
+    """A plan-following subtask that starts after the newest plan's time has passed (the
+    person was faster than the robot's pick-up) follows that plan's path re-timed from now,
+    if the plan is at most this old and the hand is still being observed."""
+    catch_up_scales: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0)
+    """Time scales tried for a re-timed plan, fastest first; the first one that passes every
+    check is followed."""
+    slow_scales: tuple[float, ...] = (1.1, 1.25, 1.5, 2.0, 2.8)
+    """Time stretch factors tried, smallest first, for a plan/robot whose only fault is a
+    joint speed or acceleration over the limits (see ``ExecutorCore._slowed``)."""
+    meet_distance: float = 0.15
+    """CO-R of a hand-over: a resting hand this close (m) to the TCP but not within the
+    release distance is met by the TCP (see ``_WaitHand``)."""
+    meet_gap: float = 0.02
+    meet_lift: float = 0.10
+    """Height (m) above the higher of tool and hand that a meeting move may pass through."""
+    meet_side: float = 0.04
+    """Distance (m) from a resting hand of the meeting points beside, above and diagonally
+    above-beside it (within CO-R's 5 cm release distance)."""
+    meet_after_ns: int = 1_500_000_000
+    """HO: how long without an acceptable plan before a resting hand is met directly."""
+    plans_gone_ns: int = 600_000_000
+    """… or at once, the first time, if the newest plan/robot is older than this: the
+    predictor publishes a plan for every hand sample of a motion (every 60-110 ms in the
+    cell) and none once the motion has ended, so no plan is coming.  A hand-over's HO
+    starts after the pick-up, 2-3 s after the person's reach ended (cell runs): it waited
+    ``meet_after_ns`` for nothing."""
+    hand_min_confidence: float = TRUSTED_HAND_CONFIDENCE
+    """A hand sample under this confidence keeps the hand's last confident position (see
+    ``on_hand``): with the tool at the resting hand, the tracker's occluded samples (0-0.5)
+    were 2.6-6.7 cm off (cell run OHTH_screw seed 3), and CO-R met that hand over and over,
+    7 times in 11 s, each time 5-12 cm from where it was, until a protective stop.  The
+    predictor ignores the same samples (its ``min_confidence``, the same default)."""
+    meet_rest: float = 0.01
+    """A hand that moved less than this (m) over ``release_hold_ns`` rests."""
+    goal_tolerance: float = 0.005
+    """HO and OC end once the person's hand rests and the TCP is this close (m) to the end
+    of the plan being followed (a goal tolerance, as ROS's FollowJointTrajectory has one):
+    a plan's last stretch is the primitive's slow convergence, slowed further to the joint
+    limits (a covering run: 1.9 cm from its end when the person stopped, 5 mm 0.30 s
+    later, settled 0.69 s later).  The arm goes on to settle on the plan's end."""
+    done_plan_left: float = 0.05
+    """The person is done (:meth:`ExecutorCore.person_done`) once the hand rests and the
+    newest plan's TCP has less than this (m) left to go, though its timing runs on: the
+    predictor's plan often ends after the person.  Replayed hand-overs (10 + 10 cell runs):
+    at the pick-up's lift the hand had rested for 0.3 s in all 20, and in 5 the plan ran on
+    0.02-0.40 s, with 0.1-4.9 cm left; the lift went straight up, stopped, and met the hand
+    0.63 s later.  (The one run whose plan had 7.6 cm left recognised the wrong object.)"""
+    release_distance: float = 0.05
+    release_hold_ns: int = 300_000_000
+    release_timeout_ns: int = 30_000_000_000
+    approach_height: float = 0.10
+    lift_height: float = 0.12
+    retreat_back: float = 0.10
+    tcp_speed: float = 0.75
+    """Largest TCP speed of the executor's own moves (m/s): the peak of the minimum-jerk
+    moves they replaced (0.4 m/s on average)."""
+    corner_radius: float = 0.05
+    """An own move through via points rounds each corner, from this far (m) before it to
+    this far after it (:mod:`~pickassist.executor_core.tcp_path`), and goes through it
+    without stopping; 0 stops at every corner.  (A rounded route the checks refused was
+    tried again with sharp corners at first: over 20 replayed hand-overs that passed none
+    of the 28 routes refused, and doubled their checks in the control loop.)"""
+    limit_fraction: float = 0.85
+    """Fraction of the joint velocity and acceleration limits the executor's own moves are
+    timed for (:func:`~pickassist.executor_core.timing`); the plan checks use the full
+    limits, on the waypoints' IK solved again and differenced, so the rest is their margin:
+    even at 0.85, the replayed hand-overs of a 40-run series had 0-4 own moves per run
+    found over a limit and re-timed 1.25 times slower."""
+    gripper_speed: float = 0.10
+    """Opening/closing rate of the gripper (m/s)."""
+    grasp_squeeze: float = 0.004
+    """Close this much below the object's width (m)."""
+    fetch_close_width: float = 0.026
+    """Width the gripper closes to on a tool presented by the person (FO)."""
+    put_down_height: float = 0.06
+    """TCP height above the table top when putting the screwdriver down (PD)."""
+    live_min_clearance: float = 0.01
+    """Clearance (m) below which a protective stop latches during motion."""
+    covering_offset: tuple[float, float, float] = CELL.covering_robot_offset
+    min_obstacle_confidence: float = 0.5
+    """An env/obstacle box below this confidence with the arm inside it is taken for the
+    arm measured as an obstacle (see ``ExecutorCore.on_obstacle``)."""
+    obstacle_shrink_ratio: float = 0.5
+    """During a task a box is not taken if it lies inside the one the checks use (its centre
+    does) with less than this fraction of its volume: a box does not shrink while it is
+    being covered or worked beside; the camera's view of it does (a covering run: the
+    cloth over a 0.30 m box measured as 0.034 m and 0.005 m slivers at its far end, taken,
+    and the arm passed 4 mm over the real box's corner)."""
+    prepare: str | None = None
+    """An object to pick up and hold before any task (``"cloth"``: the robot takes its edge
+    of the cloth as soon as grasp/pose shows it, so that robot and person hold the cloth
+    together when the person starts covering; a later PUO of that object is then done)."""
+    wait_for_obstacle: bool = False
+    """Start no task (neither the preparation nor a decided intent) before the first
+    ``env/obstacle`` message, detected or not: until the scene has been measured the
+    clearance checks have no box to check against.  A decided intent waits and starts
+    then.  On in the cell (:func:`cell_config`): a cell run whose obstacle service was
+    starved of CPU published its first box 0.65 s into the person's covering; the plans
+    accepted before it went through the box and the live check stopped the arm."""
+    prepare_lift: float = 0.03
+    """How far the prepared object is lifted (m): the cloth's edge just off the table."""
+    connect_lifts: tuple[float, ...] = (0.06, 0.12)
+    """Heights (m) the TCP may rise first on the move onto a plan's start when the direct
+    move is not clear (see ``ExecutorCore._connected``)."""
+    blend_min_clearance: float = 0.015
+    """Clearance (m) the simulated motion into a newer plan keeps: between the plans' own
+    2 cm (``SafetyConfig.min_clearance``, on their reference paths) and the live check's
+    protective stop at ``live_min_clearance``, because the arm's real path leaves the
+    reference by a few mm wherever it lags (measured: 14-19 mm where plans had 20)."""
+    blend_sim_step_ns: int = 20_000_000
+    """Step of the follower simulation that checks the motion into a newer plan."""
+    blend_check_ns: int = 30_000_000
+    """A newer plan that comes while the arm follows one is taken this much later (rounded
+    up to whole control steps), and the motion into it is checked meanwhile, a share at
+    each control step (:mod:`~pickassist.executor_core.blend_check`): done at once, that
+    check held the control loop for 60-208 ms at a time in the live cell while the arm
+    moved."""
+    blend_drift_tol: float = 2e-3
+    """A plan whose blend was checked is not taken if the arm, when it is due, is further
+    than this (rad, max norm) from where the check predicted it (the control steps came at
+    other times than predicted)."""
+    control_step_ns: int = 10_000_000
+    """The control loop's period (the executor service's ``--rate-hz``), at which the blend
+    check predicts the arm."""
+    blend_settle_ns: int = 3_000_000_000
+    """The simulated motion into a newer plan goes on past the plan's end and the blend until
+    the arm has settled on that end, for at most this long; a plan the arm would not settle
+    on by then is refused (``unsettled``): the rest of its motion would go unchecked."""
+    max_step_ns: int = 20_000_000
+    """Longest single control step; a longer gap between calls is made up in sub-steps."""
+    late_report_ns: int = 100_000_000
+    """A gap between control steps longer than this is reported (``control_late``)."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    follower: FollowerConfig = field(default_factory=FollowerConfig)
+
+
+DEFAULT_ACCELERATION_SCALE = 2.0
+"""The URDF's joint acceleration limit is 2.5 rad/s^2, but human-speed paths need 3-5.5.
+A UR5e has no joint acceleration limit of its own, only torque limits; Universal Robots'
+ROS 2 driver gives MoveIt 5.0 rad/s^2 on every joint, "chosen conservatively to work in
+most use cases" (UniversalRobots/Universal_Robots_ROS2_Driver,
+ur_moveit_config/config/joint_limits.yaml), far below the 40 rad/s^2 the controller
+accepts for ``movej`` (ur_rtde's UR_JOINT_ACCELERATION_MAX).  The default scale 2.0
+uses that 5.0 rad/s^2."""
+
+
+def cell_config(acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
+                prepare: str | None = None) -> ExecutorConfig:
+    """The executor service's configuration: the URDF's acceleration limits times
+    ``acceleration_scale`` (0.1 to 10, else UserError) for the plan checks and the
+    follower alike."""
+    if not 0.1 <= acceleration_scale <= 10.0:
+        raise UserError(f"--acceleration-scale {acceleration_scale} outside 0.1..10")
+    base = ExecutorConfig()
+    return replace(base, safety=replace(base.safety, acceleration_margin=acceleration_scale),
+                   follower=replace(base.follower, acceleration_fraction=acceleration_scale),
+                   prepare=prepare, wait_for_obstacle=True)

@@ -1,0 +1,361 @@
+"""The stages a subtask is carried out in, each a small state machine stepped by time.
+
+:meth:`ExecutorCore._stages_for <pickassist.executor_core.core.ExecutorCore>` lists a
+subtask's stages (DESIGN section 5: PUO is approach and descent, close, lift; HO follows
+the plans; CO-R waits for the hand, releases, retreats); the core starts each in turn and
+calls its ``update`` at every control step until it says it is finished.  A stage drives
+the arm only through the core (its own checked moves, the follower, the gripper target),
+so every motion still passes the core's safety checks.  Internal to the executor core.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from pickassist.executor_core.core import ExecutorCore
+
+
+class _Failed(Exception):
+    """A stage could not be carried out (the reason goes to task/status and diag)."""
+
+
+# ----------------------------------------------------------------------------- stages
+class _Stage:
+    label = "stage"
+    needs_plans = False
+
+    def start(self, core: "ExecutorCore", now: int) -> None:
+        self.t0 = now
+
+    def update(self, core: "ExecutorCore", now: int) -> bool:
+        """True when finished; raises _Failed."""
+        raise NotImplementedError
+
+
+class _Move(_Stage):
+    """Time-optimal straight-line move of the TCP to a target pose computed at start."""
+
+    def __init__(self, label: str, target, wait_ns: int = 0, after_gripper: bool = False,
+                 on_start=None, leaving: bool = False, settle: bool = True):
+        self.label = label
+        self.settle = settle
+        """Done once the arm has settled at rest on the target; False: once it is within
+        the follower's ``settle_tol`` of it (the arm ends a time-optimal move 5-7 mrad
+        behind it, and creeping the rest of the way took 150-280 ms), where what comes next
+        starts from there anyway: another own move, the gripper, or the hand-over after
+        the pick-up's lift."""
+        self.leaving = leaving  # a move away: checked at "never closer than now" (see _move_to)
+        self.on_start = on_start  # callable(core) once the move has started (e.g. open)
+        self.target = target  # callable(core) -> (pos, quat) or None (not yet known)
+        self.wait_ns = wait_ns
+        self.after_gripper = after_gripper  # start only once the gripper reached its target
+        self.started = False
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.started = False
+
+    def update(self, core, now):
+        if not self.started:
+            if self.after_gripper and abs(core.gripper_width - core.gripper_target) > 1e-4:
+                return False
+            tgt = self.target(core)
+            if tgt is None:
+                if now - self.t0 > self.wait_ns:
+                    raise _Failed(f"{self.label}: target not known after {self.wait_ns / 1e9:.1f} s")
+                return False
+            core._move_to(tgt[0], tgt[1], now, self.label, leaving=self.leaving)
+            self.started = True
+            if self.on_start is not None:
+                self.on_start(core)
+            return False
+        return core.follower.done(now) if self.settle else core.follower.reached(now)
+
+
+class _ApproachDescend(_Stage):
+    """PUO's approach above the grasp and descent onto it.
+
+    One move, its corner above the grasp rounded (``corner_radius``), when the gripper is
+    already as wide as the grasp needs: it only closes toward that width on the way, so it
+    is never narrower than that on the descent.  Otherwise (it must open first) the
+    approach, the wait for the gripper, and the descent, each from rest to rest.  A 5 cm
+    rounding at the 10 cm approach height keeps the path within 1 cm of the vertical below
+    8.5 cm above the grasp: the fingers come down onto the object, not across it.  The
+    first move is the one planned while the executor was idle if nothing it depends on
+    has changed since (:meth:`ExecutorCore._prepare_first_moves`).
+    """
+
+    label = "approach"
+
+    def __init__(self, obj: str, above, grasp, wait_ns: int, on_start):
+        self.obj = obj
+        self.above = above  # callable(core) -> (pos, quat) or None (no grasp yet)
+        self.grasp = grasp  # callable(core) -> (pos, quat), once ``above`` is known
+        self.wait_ns = wait_ns
+        self.on_start = on_start  # callable(core): the gripper's width for the grasp
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.step = "waiting"
+
+    def update(self, core, now):
+        if self.step == "waiting":
+            if self.above(core) is None:
+                if now - self.t0 > self.wait_ns:
+                    raise _Failed(f"approach: target not known after {self.wait_ns / 1e9:.1f} s")
+                return False
+            merged = core._start_first_move(self.obj, now)
+            self.on_start(core)
+            self.step = "descending" if merged else "approaching"
+            return False
+        if self.step == "approaching":
+            if not core.follower.reached(now) or abs(core.gripper_width - core.gripper_target) > 1e-4:
+                return False
+            g = self.grasp(core)
+            core._event("descend", "the gripper is open: descending onto the grasp", now)
+            core._move_to(g[0], g[1], now, "descend")
+            self.step = "descending"
+            return False
+        return core.follower.reached(now)
+
+
+class _Lift(_Stage):
+    """PUO's lift of the grasped object.
+
+    Before a hand-over (HO next) whose person is done (:meth:`ExecutorCore.person_done`:
+    the hand rests, and the newest plan has ended or the plans have stopped) the lift goes
+    on to the hand in one move, its corner at the lift height
+    rounded (:meth:`ExecutorCore._meet` with ``rise``); PUO ends once the object is lifted
+    into that corner and HO ends when the move does.  Otherwise, or if no such move
+    passes the checks, a straight lift of ``height``; HO then follows the plans.
+    """
+
+    label = "lift"
+
+    def __init__(self, height: float, on_to_hand: bool):
+        self.height = height
+        self.on_to_hand = on_to_hand
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.started = False
+        self.lifted_z: float | None = None  # the meeting move: PUO is done above this height
+
+    def update(self, core, now):
+        if not self.started:
+            self.started = True
+            cfg = core.cfg
+            if self.on_to_hand and core.person_done(now):
+                hand = core.fresh_hand(now)
+                z0 = float(core._tcp[2])
+                if core._meet(hand, now, rise=self.height) is not None:
+                    core._meeting_from_lift = core.follower.traj
+                    self.lifted_z = z0 + self.height - cfg.corner_radius
+                    core._event("meet_hand", f"the person is done: lifting and meeting the resting "
+                                             f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
+                                             f"away in one move", now)
+                    return False
+            core._move_to(core._tcp + self.height * np.array([0.0, 0.0, 1.0]), core._tcp_o, now, "lift")
+            return False
+        if self.lifted_z is not None:
+            return core._tcp[2] >= self.lifted_z or core.follower.reached(now)
+        return core.follower.reached(now)
+
+
+class _Gripper(_Stage):
+    def __init__(self, label: str, width, attach: str | None = None, release: bool = False):
+        self.label = label
+        self.width = width  # callable(core) -> float
+        self.attach = attach
+        self.release = release
+
+    def start(self, core, now):
+        super().start(core, now)
+        core.gripper_target = float(np.clip(self.width(core), 0.0, core.arm.model.max_opening))
+
+    def update(self, core, now):
+        if abs(core.gripper_width - core.gripper_target) > 1e-4:
+            return False
+        if self.attach:
+            core.held_object = self.attach
+            core._event("grasped", f"holding {self.attach}", now)
+        if self.release and core.held_object is not None:
+            core._event("released", f"released {core.held_object}", now)
+            core.held_object = None
+            core._released_ns = now
+        return True
+
+
+class _FollowPlans(_Stage):
+    """Follow plan/robot messages of the current task until the last one has ended."""
+
+    needs_plans = True
+
+    def __init__(self, label: str, finish_on_hand: bool = False, meet_resting_hand: bool = False,
+                 partner_offset=None):
+        self.label = label
+        self.finish_on_hand = finish_on_hand
+        self.meet_resting_hand = meet_resting_hand
+        """With no plan being followed for ``meet_after_ns`` (none acceptable, or stopped by
+        the watchdog and none since), a resting hand is met on the executor's own checked
+        move (the person is done; no newer plan is coming)."""
+        self.partner_offset = partner_offset
+        """Covering: the tool goes to the hand shifted by this (the cloth's far edge), not
+        to the hand itself."""
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.accepted = 0
+        self.near_since: int | None = None
+        self.meeting = False
+        self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
+        self.stalled_since: int | None = None
+        from_lift, core._meeting_from_lift = core._meeting_from_lift, None
+        if from_lift is not None and from_lift is core.follower.traj:
+            self.meeting = True  # PUO's lift is on its way to the resting hand (_Lift)
+            return
+        if core._pending_plan is not None and core._plan_fits(core._pending_plan):
+            arrived = core.follower.reached(now)  # the pick-up's lift, before a plan replaces it
+            core._try_plan(core._pending_plan, now)
+            self._meet_if_quicker(core, now, arrived)
+
+    def _meet_hand(self, core, hand, now, dry=False):
+        """The executor's own checked move to a resting hand (covering: to the hand shifted
+        by ``partner_offset``), started or only planned (``dry``); None if none passes."""
+        if self.partner_offset is not None:
+            return core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=dry)
+        return core._meet(hand, now, dry=dry)
+
+    def _meet_if_quicker(self, core, now, arrived: bool):
+        """The newest plan was caught up (it had ended: the person was faster than the
+        pick-up), no plan is coming and the hand rests: meet the hand directly instead if
+        that is done sooner.  The caught-up plan is re-timed up to 2.8 times slower (cell run
+        OHTH_screw seed 1: HO took 5.9 s on it).  Replayed over 32 recorded hand-overs, HO
+        ended 0.1-3.7 s sooner in 10 of them and later in none."""
+        caught = core.follower.traj
+        if (caught is None or core._live_plan or self.accepted != 1 or not self.meet_resting_hand
+                or not core.person_done(now) or not arrived):
+            return
+        meet = self._meet_hand(core, core.fresh_hand(now), now, dry=True)
+        # a followed plan ends at its goal (at_plan_goal), often well before its slow last
+        # stretch; the meeting move once it has settled on its end
+        caught_ns = core.goal_reached_ns(caught)
+        if meet is None or meet.end_ns >= caught_ns:
+            return
+        core.follower.hold()  # (nearly) at rest, and the caught-up plan has not moved it yet
+        core.follower.follow(meet, now, from_rest=True)
+        self.meeting = True
+        core._event("meet_hand", f"meeting the resting hand: done {(meet.end_ns - now) / 1e9:.1f} s from now, "
+                                 f"the outdated plan caught up {(caught_ns - now) / 1e9:.1f} s", now)
+
+    def update(self, core, now):
+        if self.meeting:
+            if not core.paused:  # CO-R's release waits for the hand to be near anyway
+                return core.follower.reached(now)
+            # stopped on the way (the watchdog: the hand samples went stale): the arm is not
+            # at the hand, so the subtask is not done (cell run OCWC seed 0: the covering
+            # counted as laid 57 cm short, and CO-R waited for good); the hand is met again
+            # once it is seen resting
+            if not core.follower.at_rest:
+                return False
+            self.meeting, self.meet_tried, self.t0 = False, False, now
+            core._event("meet_interrupted", "the move to the hand was stopped on the way: "
+                                            "meeting it again when it is seen resting", now)
+        stalled = self.accepted == 0 or (core.paused and core.follower.at_rest)
+        self.stalled_since = (self.stalled_since or now) if stalled else None
+        waited = stalled and (now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
+                              or (not self.meet_tried and core.plans_stopped(now)))
+        if (waited and self.meet_resting_hand
+                and (core.follower.done(now) or core.paused) and core.hand_resting(now)):
+            self.meet_tried = True
+            hand = core.fresh_hand(now)
+            d = hand - core.tcp_position
+            dist = float(np.linalg.norm(d))
+            met = (self.partner_offset is not None or dist > core.cfg.meet_gap) \
+                and self._meet_hand(core, hand, now)
+            if met:
+                core.paused = False
+                core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
+                                         f"{dist * 100:.0f} cm away", now)
+                self.meeting = True
+                return False
+            self.t0 = now  # reported on diag/executor; wait for plans again
+        if self.accepted == 0:
+            if now - self.t0 > core.cfg.plan_wait_timeout_ns:
+                raise _Failed(f"{self.label}: no acceptable plan within "
+                              f"{core.cfg.plan_wait_timeout_ns / 1e9:.0f} s")
+            return False
+        if self.finish_on_hand:
+            hand = core.fresh_hand(now)
+            near = hand is not None and np.linalg.norm(hand - core.tcp_position) < core.cfg.release_distance
+            self.near_since = (self.near_since or now) if near else None
+            if near and now - self.near_since >= core.cfg.release_hold_ns:
+                core.follower.stop()
+                return core.follower.at_rest
+        if not self.finish_on_hand and not core.paused and core.at_plan_goal(now):
+            return True  # (FO grasps the tool at the hand: it ends on the hand or settled)
+        return not core.paused and core.follower.done(now)
+
+
+class _Holding(_Stage):
+    """PUO of an object already held (prepared): done at once."""
+
+    label = "holding"
+
+    def update(self, core, now):
+        core._event("holding", f"already holding {core.held_object}", now)
+        return True
+
+
+class _WaitHand(_Stage):
+    """CO-R rule: the hand within 5 cm of a partner point for 0.3 s.
+
+    With ``meet`` (a hand-over): the hand-over plan ends where the predictor expected the
+    hand; a hand that rests (moved under ``meet_rest`` in ``release_hold_ns``) within
+    ``meet_distance`` of the TCP but not within the release distance is met - the TCP
+    moves, on a checked move like any other, to ``meet_gap`` short of it.  A rejected
+    meeting move is reported and the rule waits as before.
+    """
+
+    def __init__(self, label: str, partner, meet: bool = False):
+        self.label = label
+        self.partner = partner  # callable(core) -> point
+        self.meet = meet
+
+    def start(self, core, now):
+        super().start(core, now)
+        self.near_since: int | None = None
+        self.met_at: np.ndarray | None = None
+
+    def _meet(self, core, now, hand) -> None:
+        cfg = core.cfg
+        if not core.follower.done(now) or not core.hand_resting(now):
+            return
+        if self.met_at is not None and np.linalg.norm(hand - self.met_at) < cfg.meet_rest:
+            return  # met this hand already (or tried to)
+        d = hand - core.tcp_position
+        dist = float(np.linalg.norm(d))
+        if not cfg.release_distance <= dist <= cfg.meet_distance:
+            return
+        self.met_at = hand.copy()
+        if core._meet(hand, now):
+            core._event("meet_hand", f"hand rests {dist * 100:.1f} cm from the tool: meeting it", now)
+        # else reported on diag/executor; wait as before
+
+    def update(self, core, now):
+        if now - self.t0 > core.cfg.release_timeout_ns:
+            raise _Failed(f"{self.label}: the hand did not come within "
+                          f"{core.cfg.release_distance * 100:.0f} cm")
+        hand = core.fresh_hand(now)
+        near = hand is not None and np.linalg.norm(hand - self.partner(core)) < core.cfg.release_distance
+        if not near:
+            self.near_since = None
+            if self.meet and hand is not None:
+                self._meet(core, now, hand)
+            return False
+        if self.near_since is None:
+            self.near_since = now
+        return now - self.near_since >= core.cfg.release_hold_ns
