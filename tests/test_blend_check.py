@@ -46,6 +46,7 @@ def test_the_work_is_shared_over_the_steps_and_gives_the_verdict_of_doing_it_at_
     newer = _line(f.q, HOME_Q + [0.9, -0.2, 0.2, 0, 0, 0], t, 1.5)
     adopt = t + 5 * STEP
     sliced, whole = _check(scene, f, newer, adopt), _check(scene, f, newer, adopt)
+    scene.memory.clear()  # (each measures the same; the memory would spare the second)
     done = []
     for k in range(5):  # the control steps before adoption; the last one finishes the work
         assert not sliced.finished
@@ -54,6 +55,7 @@ def test_the_work_is_shared_over_the_steps_and_gives_the_verdict_of_doing_it_at_
     assert sliced.finished
     total = done[-1]
     assert all(b > a for a, b in zip(done, done[1:])) and done[0] < total / 3, done
+    scene.memory.clear()
     assert whole.advance(adopt) and whole._units_done == total
     assert (whole.verdict is None) == (sliced.verdict is None)
     assert np.array_equal(whole.predicted_q, sliced.predicted_q)

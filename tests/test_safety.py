@@ -195,6 +195,7 @@ def test_the_sweep_measures_a_part_of_the_samples_and_gives_the_verdict_of_measu
         samples = sweep_samples(scene.arm, np.array(qs), cfg)
         for order in (range(len(samples)), range(len(samples) - 1, -1, -1)):
             every = next(((k, v) for k in order if (v := pose_clearance(scene, samples[k], cfg)) is not None), None)
+            scene.memory.clear()  # (the path's own vouching; the memory's is the test below)
             verdict, measured = _sweep_measured(scene, samples, cfg, order)
             if every is None:
                 assert verdict is None, (dz, verdict)
@@ -206,6 +207,59 @@ def test_the_sweep_measures_a_part_of_the_samples_and_gives_the_verdict_of_measu
             fewer.append((dz, every is None, round(measured / len(samples), 2)))
     clear = [f for dz, ok, f in fewer if ok]
     assert len(clear) >= 4 and max(clear) < 0.7 and min(clear) < 0.5, fewer  # 0.44-0.64
+
+
+def _across_the_box(scene, dz, dx=0.0):
+    """Sweep samples of a path across the box, ``dz`` over its top in the middle."""
+    box = scene.obstacle
+    ys = np.linspace(-0.35, 0.35, 36)
+    x = box.center[0] + dx
+    q = scene.arm.ik([x, ys[0], box.top_z + 0.15], down_quat(), seed=HOME_Q).q
+    qs = []
+    for y in ys:
+        q = scene.arm.ik([x, y, box.top_z + (dz if abs(y) < 0.25 else 0.15)], down_quat(), seed=q).q
+        qs.append(q)
+    return sweep_samples(scene.arm, np.array(qs), SafetyConfig())
+
+
+def _verdict_of_each(scene, samples, cfg):
+    return next((v for k in range(len(samples)) if (v := pose_clearance(scene, samples[k], cfg)) is not None), None)
+
+
+def test_clearances_remembered_vouch_for_a_nearby_path_and_go_when_the_box_changes(scene):
+    """The plans of a motion come every 60-110 ms, each going much where the one before
+    went: a sweep after another nearby measures fewer samples, with the verdict of
+    measuring each; a path into the box still fails where it fails; and a new box
+    forgets what was measured against the old one."""
+    cfg, box = SafetyConfig(), scene.obstacle
+    scene.memory.clear()
+    first = _across_the_box(scene, 0.04)
+    assert _sweep_measured(scene, first, cfg, range(len(first)))[0] is None
+    near = _across_the_box(scene, 0.045, dx=0.004)
+    remembered = _sweep_measured(scene, near, cfg, range(len(near)))
+    scene.memory.clear()
+    fresh = _sweep_measured(scene, near, cfg, range(len(near)))
+    assert remembered[0] is None and fresh[0] is None and _verdict_of_each(scene, near, cfg) is None
+    assert remembered[1] < 0.7 * fresh[1], (remembered[1], fresh[1], len(near))  # 42 of 72
+
+    # into the box after a clear pass over it: the failing sample is measured all the same
+    _sweep_measured(scene, first, cfg, range(len(first)))
+    low = _across_the_box(scene, 0.012, dx=0.002)
+    verdict = _sweep_measured(scene, low, cfg, range(len(low)))[0]
+    every = _verdict_of_each(scene, low, cfg)
+    assert every is not None and verdict is not None
+    assert {f: verdict.details[f] for f in ("against", "link", "distance_mm")} == every.details
+
+    # the box grows up into the clear path: nothing measured against the old box vouches
+    _sweep_measured(scene, first, cfg, range(len(first)))
+    taller = obstacle_box(0.14, 0.185 + 0.04)
+    try:
+        scene.set_obstacle(taller)
+        assert _verdict_of_each(scene, first, cfg) is not None
+        verdict = _sweep_measured(scene, first, cfg, range(len(first)))[0]
+        assert verdict is not None and verdict.details["distance_mm"] == _verdict_of_each(scene, first, cfg).details["distance_mm"]
+    finally:
+        scene.set_obstacle(box)
 
 
 def test_watchdog():

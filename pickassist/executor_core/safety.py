@@ -40,6 +40,7 @@ from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import UR5eArm, box_body
 
 __all__ = [
+    "ClearanceMemory",
     "PlanCheck",
     "dynamics_check",
     "ProtectiveStop",
@@ -132,6 +133,53 @@ class Verdict:
         return f"plan rejected: {self.reason}" + (f" ({extra})" if extra else "")
 
 
+class ClearanceMemory:
+    """Clearances measured in the scene as it is, to vouch for postures near them.
+
+    A posture ``q_m`` measured at clearance ``d_m`` bounds the clearance of any posture
+    ``q`` with the same gripper opening from below by ``d_m - r . |q - q_m|`` (``r`` the
+    joint reach bound, :meth:`UR5eArm.joint_reach`, as in :func:`sweep_steps`).  The
+    plans of a motion come every 60-110 ms and each goes much where the one before went;
+    their sweeps (and the blend checks' simulated motions) measure again what the
+    previous ones measured.  Entries are kept per gripper opening and per set of table
+    links skipped, the newest ``size``; :meth:`SafetyScene.set_obstacle` forgets them all.
+    """
+
+    def __init__(self, size: int = 256):
+        self.size = int(size)
+        self._q: dict[tuple, np.ndarray] = {}
+        self._d: dict[tuple, np.ndarray] = {}
+        self._n: dict[tuple, int] = {}
+        self.vouched = 0  # samples a sweep did not measure thanks to the memory (a statistic)
+
+    def clear(self) -> None:
+        self._q.clear()
+        self._d.clear()
+        self._n.clear()
+
+    def add(self, key: tuple, q: np.ndarray, least: float) -> None:
+        """Remember that the arm at ``q`` (opening and skipped links ``key``) keeps ``least``."""
+        if key not in self._q:
+            self._q[key] = np.zeros((self.size, 6))
+            self._d[key] = np.full(self.size, -np.inf)
+            self._n[key] = 0
+        i = self._n[key] % self.size  # a ring: the newest ``size``
+        self._q[key][i] = q
+        self._d[key][i] = least
+        self._n[key] += 1
+
+    def bounds(self, key: tuple, samples: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """The best lower bound on the clearance at each of ``samples`` (N, 6) the memory
+        gives (-inf: none), all at once (one sample at a time cost 33 us each against 512
+        entries, a third of the measurement it saves; all at once ~0.6 ms a sweep)."""
+        qs = self._q.get(key)
+        if qs is None:
+            return np.full(len(samples), -np.inf)
+        n = min(self._n[key], self.size)
+        far = np.abs(samples[:, None, :] - qs[None, :n, :]) @ reach  # (N, n)
+        return np.max(self._d[key][None, :n] - far, axis=1)
+
+
 class SafetyScene:
     """What the checks test against: the executor's own pybullet arm, the table, the box.
 
@@ -150,10 +198,12 @@ class SafetyScene:
         self._table_body = box_body(arm.cid, self.table)
         self.obstacle: Box | None = None
         self._obstacle_body: int | None = None
+        self.memory = ClearanceMemory()
         self.set_obstacle(obstacle)
 
     def set_obstacle(self, box: Box | None) -> None:
-        """Replace the obstacle box (None removes it)."""
+        """Replace the obstacle box (None removes it); the clearances remembered go."""
+        self.memory.clear()
         if self._obstacle_body is not None:
             pb.removeBody(self._obstacle_body, physicsClientId=self.arm.cid)
             self._obstacle_body = None
@@ -391,26 +441,36 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
     than ``d - min_clearance - sweep_tolerance`` away from, by the bound
     ``sum_j r_j |dq_j|`` (:meth:`UR5eArm.joint_reach`) summed over the steps between
     samples; the first sample it does not vouch for is measured, and vouches in its turn.
-    So a failing sample is always measured, and the verdict (which sample, link,
-    distance) is that of measuring all.
+    A sample the path does not vouch for may be vouched for by a posture measured before
+    in the same scene (:class:`ClearanceMemory`, the same bound).  So a failing sample is
+    always measured, and the verdict (which sample, link, distance) is that of measuring
+    all.
     """
     order = np.arange(len(samples)) if order is None else np.asarray(order, dtype=int)
-    # how far any point of the arm may have moved from the first sample to each, along the
-    # path: the bound summed over the steps between samples (no less than the bound of the
-    # two postures' difference, so it vouches for no more)
-    steps = np.abs(np.diff(samples[order], axis=0)) @ scene.arm.joint_reach()
-    along = np.concatenate([[0.0], np.cumsum(steps)])
+    reach = scene.arm.joint_reach()
+    # how far any point of the arm may move from each sample to the next, along the path:
+    # the bound of the step (summed, no less than that of two postures' difference)
+    steps = np.abs(np.diff(samples[order], axis=0)) @ reach
     look = max(cfg.sweep_lookahead, cfg.min_clearance + 0.01)
-    i = 0
-    while i < len(order):
-        k = int(order[i])
+    need = cfg.min_clearance + cfg.sweep_tolerance  # a lower bound above this vouches
+    memory = scene.memory
+    key = (scene.arm.gripper_width, tuple(cfg.table_skip_links))
+    remembered = memory.bounds(key, samples[order], reach)
+    lower = -np.inf  # the best lower bound on the current sample's clearance
+    for i, k in enumerate(order):
+        if i:
+            lower -= float(steps[i - 1])
+        if lower <= need < remembered[i]:
+            memory.vouched += 1
+            lower = float(remembered[i])
+        if lower > need:
+            continue
         least, bad = _pose_check(scene, samples[k], cfg, look)
         if bad is not None:
-            bad.details.update(sample=k, samples=len(samples))
+            bad.details.update(sample=int(k), samples=len(samples))
             return bad
-        # on to the first sample that may have come as far as this one's clearance vouches
-        vouched = least - cfg.min_clearance - cfg.sweep_tolerance
-        i = max(i + 1, int(np.searchsorted(along, along[i] + vouched, side="left")))
+        memory.add(key, samples[k], least)
+        lower = least
         yield
 
 
