@@ -6,7 +6,6 @@ import copy
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -91,11 +90,13 @@ def test_services_on_the_bus(zenoh_router, frames):
         pub_intent.publish({"stamp_ns": frames[0]["truth"]["stamp_ns"], "inputs": [{"key": "hands/right", "seq": 0}],
                             "probabilities": {"OHTH_screwdriver": 0.9}, "decided": "OHTH_screwdriver"})
         assert wait_until(lambda: grasp.task == "OHTH_screwdriver", 5)
-        for f in frames:
+        # one frame at a time: the tracker takes the newest frame (a latest-value ring), so
+        # frames 50 ms apart lost one whenever a frame took longer (the suite under load:
+        # 5 hands of 6 frames)
+        for k, f in enumerate(frames):
             pub_hand.publish(copy.deepcopy(f["hand"]))
-            time.sleep(0.05)
+            assert wait_until(lambda: len(c.get("hand")) > k, 20), (k, len(c.get("hand")))
         pub_scene.publish(copy.deepcopy(frames[-1]["scene"]))
-        assert wait_until(lambda: len(c.get("hand")) >= len(frames), 20), len(c.get("hand"))
         assert wait_until(lambda: c.get("obstacle") and c.get("grasp"), 30)
         # hands/right follows the truth
         last = c.get("hand")[-1]
