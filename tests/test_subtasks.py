@@ -744,6 +744,58 @@ def test_a_new_box_clear_of_the_followed_motion_changes_nothing(arm):
     assert not any(m["code"] == "stopped_for_obstacle" for k, m in core.drain() if k == "diagnostic")
 
 
+def _approaching_the_screwdriver(arm):
+    """A hand-over's pick-up 0.25 s into its approach (the executor's own move)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    t = T0
+    for _ in range(25):
+        core.step(t)
+        t += DT
+    assert core.subtask == "PUO" and not core.follower.at_rest
+    return core, tool, t
+
+
+def _box_msg(center, size, seq):
+    return {"detected": True, "center": [float(v) for v in center], "size": [float(v) for v in size],
+            "confidence": 1.0, "seq": seq}
+
+
+@pytest.mark.parametrize("moved_back", [True, False])
+def test_a_new_box_in_the_way_of_an_own_move_stops_it_and_the_move_goes_on_checked_against_it(arm, moved_back):
+    """A box comes down over the screwdriver while the arm approaches it (the pick-up is
+    the executor's own move, checked against the box before): the arm stops smoothly at
+    once, with no protective stop, instead of going on into it; at rest the approach is
+    planned again against the box in use.  The box moved back off the tool: the pick-up
+    goes on and grasps the tool.  The box still there: the approach is refused and PUO
+    fails, saying why."""
+    core, tool, t = _approaching_the_screwdriver(arm)
+    old = core.scene.obstacle
+    core.on_obstacle(_box_msg(tool + [0.0, 0.0, 0.04], [0.12, 0.12, 0.2], seq=2), t)
+    assert core.scene.obstacle is not old and core.follower.stopping
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "stopped_for_obstacle" and "approach move" in d["message"] for d in diags), diags
+    if moved_back:
+        core.on_obstacle(_box_msg(old.center, old.size, seq=3), t)
+        assert np.allclose(core.scene.obstacle.center, old.center)
+    events = []
+    for _ in range(600):
+        core.step(t)
+        t += DT
+        events += [m for k, m in core.drain() if k == "task_status"]
+        if core.held_object is not None or core.task is None:
+            break
+    assert not core.pstop.active, core.pstop.reason
+    if moved_back:
+        assert core.held_object == "screwdriver" and core.subtask == "PUO", [e["event"] for e in events]
+    else:
+        failed = [e for e in events if e["state"] == "failed"]
+        assert core.task is None and failed and failed[0]["subtask"] == "PUO"
+        assert "approach" in failed[0]["detail"] and "clearance" in failed[0]["detail"], failed[0]["detail"]
+
+
 def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     """Every plan/robot of the hand-over is rejected (here: out of the workspace); once the
     person's hand rests at the hand-over point the executor brings the tool to it on its

@@ -164,6 +164,7 @@ class ExecutorCore:
         self.completed: list[str] = []
         self._prepare_started = False
         self._meeting_from_lift: JointTrajectory | None = None  # see _Lift
+        self._interrupted: _Stage | None = None  # an own move stopped for a new box (_recheck_motion)
         self._ready_moves: dict = {}  # object -> (key, trajectory, merged, planned at, from joints)
         self.first_moves_prepared = 0  # pick-ups started on a prepared first move
         self._idle_since: int | None = None  # no task, at rest, since
@@ -313,13 +314,16 @@ class ExecutorCore:
                 self._recheck_motion(seq, now_ns)
 
     def _recheck_motion(self, seq, now: int) -> None:
-        """The box in use has changed while the arm follows plans (or meets a hand): what
-        it does was checked against the old box.  The motion it makes from here on
+        """The box in use has changed while the arm moves: what it does was checked against
+        the old box.  The motion it makes from here on
         (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the blend check
         simulates it) is checked against the new box at the blend's margin; if it is not
-        clear the arm stops smoothly and waits for a plan checked against the new box.
-        Plans waiting for their blend check were checked against the old box: dropped (the
-        next plan comes within ~0.1 s).
+        clear the arm stops smoothly.  Following plans (or meeting a hand in HO/OC), it
+        waits for a plan checked against the new box; plans waiting for their blend check
+        were checked against the old box: dropped (the next plan comes within ~0.1 s).  On
+        one of the executor's own moves (pick-up, put-down, retreat, CO-R's meeting move),
+        the stage makes its move again from where the arm came to rest, checked against
+        the new box (``_Stage.resume``), and fails if that is refused.
 
         A covering run (OCWC seed 6, series 10 of issue 6): a box measured 3 cm longer
         towards the robot (the cloth hanging from the gripper at its edge, confidence 0.37)
@@ -328,21 +332,30 @@ class ExecutorCore:
         protective stop, which ended the task.
         """
         stage = self._stage()
-        if (not isinstance(stage, _FollowPlans) or self.paused or self.follower.traj is None
-                or self.follower.stopping or self.follower.at_rest or self.pstop.active):
+        if (stage is None or self.paused or self.follower.traj is None or self.follower.stopping
+                or self.follower.at_rest or self.pstop.active):
             return  # (an arm at rest goes nowhere: the live check watches it once it moves)
-        self._blend = self._blend_next = None
+        follows_plans = isinstance(stage, _FollowPlans)
+        if follows_plans:
+            self._blend = self._blend_next = None
         bad = motion_clearance(self.follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
                                self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
         self.arm.set_joints(self.follower.q)
         if bad is None:
             return
         self.follower.stop()
-        self.paused = True
-        self._diag("warning", "stopped_for_obstacle",
-                   f"env/obstacle seq {seq}: the motion being followed would come {bad.details['distance_mm']} mm "
-                   f"from the {bad.details['against']} ({bad.details['link']}) with the new box: stopping "
-                   f"smoothly until a plan clear of it comes", now)
+        near = (f"would come {bad.details['distance_mm']} mm from the {bad.details['against']} "
+                f"({bad.details['link']}) with the new box")
+        if follows_plans:
+            self.paused = True
+            self._diag("warning", "stopped_for_obstacle",
+                       f"env/obstacle seq {seq}: the motion being followed {near}: stopping smoothly until "
+                       f"a plan clear of it comes", now)
+        else:
+            self._interrupted = stage
+            self._diag("warning", "stopped_for_obstacle",
+                       f"env/obstacle seq {seq}: the {stage.label} move {near}: stopping smoothly, then "
+                       f"moving on from there on a move checked against it", now)
 
     def _keep_obstacle(self, old: Box, code: str, now_ns: int, why: str, every: int = 1) -> None:
         """Go back to the box in use; report it (the first time and then every ``every``)."""
@@ -543,9 +556,18 @@ class ExecutorCore:
             self._prepare_started = True
             self._start_task(PREPARE_PREFIX + obj, now)
         stage = self._stage()
+        if self._interrupted is not None and self._interrupted is not stage:
+            self._interrupted = None  # (the subtask ended meanwhile)
         if stage is not None:
             try:
-                if stage.update(self, now):
+                if self._interrupted is stage:
+                    # stopping for a new box: the stage's move goes on, checked against it,
+                    # once the arm is at rest (until then the stage would take the stop
+                    # for its arrival)
+                    if self.follower.at_rest:
+                        self._interrupted = None
+                        stage.resume(self, now)
+                elif stage.update(self, now):
                     self._advance(now)
             except _Failed as exc:
                 self._fail(str(exc), now)

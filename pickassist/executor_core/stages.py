@@ -34,6 +34,12 @@ class _Stage:
         """True when finished; raises _Failed."""
         raise NotImplementedError
 
+    def resume(self, core: "ExecutorCore", now: int) -> None:
+        """The arm was stopped on this stage's move for a new obstacle box
+        (:meth:`ExecutorCore._recheck_motion`) and is at rest: move on from here on a move
+        checked against it; raises _Failed if there is none."""
+        raise _Failed(f"{self.label}: stopped for a new obstacle box")
+
 
 class _Move(_Stage):
     """Time-optimal straight-line move of the TCP to a target pose computed at start."""
@@ -68,11 +74,14 @@ class _Move(_Stage):
                     raise _Failed(f"{self.label}: target not known after {self.wait_ns / 1e9:.1f} s")
                 return False
             core._move_to(tgt[0], tgt[1], now, self.label, leaving=self.leaving)
-            self.started = True
+            self.started, self.goal = True, tgt
             if self.on_start is not None:
                 self.on_start(core)
             return False
         return core.follower.done(now) if self.settle else core.follower.reached(now)
+
+    def resume(self, core, now):
+        core._move_to(self.goal[0], self.goal[1], now, self.label, leaving=self.leaving)
 
 
 class _ApproachDescend(_Stage):
@@ -121,6 +130,13 @@ class _ApproachDescend(_Stage):
             return False
         return core.follower.reached(now)
 
+    def resume(self, core, now):
+        if self.step == "waiting":
+            return
+        above = self.above(core)  # back above the grasp first, then down as from the approach
+        core._move_to(above[0], above[1], now, "approach")
+        self.step = "approaching"
+
 
 class _Lift(_Stage):
     """PUO's lift of the grasped object.
@@ -147,6 +163,7 @@ class _Lift(_Stage):
     def update(self, core, now):
         if not self.started:
             self.started = True
+            self.top = core._tcp + self.height * np.array([0.0, 0.0, 1.0])
             cfg = core.cfg
             if self.on_to_hand and core.person_done(now):
                 hand = core.fresh_hand(now)
@@ -158,11 +175,16 @@ class _Lift(_Stage):
                                              f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
                                              f"away in one move", now)
                     return False
-            core._move_to(core._tcp + self.height * np.array([0.0, 0.0, 1.0]), core._tcp_o, now, "lift")
+            core._move_to(self.top, core._tcp_o, now, "lift")
             return False
         if self.lifted_z is not None:
             return core._tcp[2] >= self.lifted_z or core.follower.reached(now)
         return core.follower.reached(now)
+
+    def resume(self, core, now):
+        # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
+        self.lifted_z, core._meeting_from_lift = None, None
+        core._move_to(self.top, core._tcp_o, now, "lift")
 
 
 class _Gripper(_Stage):
@@ -344,6 +366,9 @@ class _WaitHand(_Stage):
         if core._meet(hand, now):
             core._event("meet_hand", f"hand rests {dist * 100:.1f} cm from the tool: meeting it", now)
         # else reported on diag/executor; wait as before
+
+    def resume(self, core, now):
+        self.met_at = None  # the meeting move was stopped: the resting hand is met again
 
     def update(self, core, now):
         if now - self.t0 > core.cfg.release_timeout_ns:
