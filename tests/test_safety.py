@@ -236,7 +236,9 @@ def test_clearances_remembered_vouch_for_a_nearby_path_and_go_when_the_box_chang
     first = _across_the_box(scene, 0.04)
     assert _sweep_measured(scene, first, cfg, range(len(first)))[0] is None
     near = _across_the_box(scene, 0.045, dx=0.004)
+    vouched = scene.memory.vouched
     remembered = _sweep_measured(scene, near, cfg, range(len(near)))
+    assert scene.memory.vouched > vouched
     scene.memory.clear()
     fresh = _sweep_measured(scene, near, cfg, range(len(near)))
     assert remembered[0] is None and fresh[0] is None and _verdict_of_each(scene, near, cfg) is None

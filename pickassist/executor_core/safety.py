@@ -170,8 +170,9 @@ class ClearanceMemory:
 
     def bounds(self, key: tuple, samples: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """The best lower bound on the clearance at each of ``samples`` (N, 6) the memory
-        gives (-inf: none), all at once (one sample at a time cost 33 us each against 512
-        entries, a third of the measurement it saves; all at once ~0.6 ms a sweep)."""
+        gives (-inf: none), all at once: one sample at a time cost 33 us each against 512
+        entries, a third of the measurement it saves; all at once, ~0.5 ms a sweep against
+        256 (replayed covering runs)."""
         qs = self._q.get(key)
         if qs is None:
             return np.full(len(samples), -np.inf)
