@@ -705,8 +705,8 @@ def _following_towards_the_box_side(arm, box):
 
 def _grown(box, dx, seq=2):
     """The box measured ``|dx|`` longer in x, on the robot's side (dx < 0) or the far one."""
-    return {"detected": True, "center": [box.center[0] + dx / 2, box.center[1], box.center[2]],
-            "size": [box.size[0] + abs(dx), box.size[1], box.size[2]], "confidence": 1.0, "seq": seq}
+    return _box_msg([box.center[0] + dx / 2, box.center[1], box.center[2]],
+                    [box.size[0] + abs(dx), box.size[1], box.size[2]], seq)
 
 
 def test_a_new_box_the_followed_motion_would_come_too_near_stops_the_arm_smoothly(arm):

@@ -145,8 +145,8 @@ class ExecutorCore:
         self._blend_next: _CheckedPlan | None = None
         """The newest plan waiting for that check to end."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
-        self._newest_plan_end_ns: int | None = None  # and the time of its last waypoint
-        self._newest_plan_path: tuple[np.ndarray, np.ndarray] | None = None  # its times, TCP points
+        # and its times and TCP points (None where they do not match the times)
+        self._newest_plan_path: tuple[np.ndarray, np.ndarray | None] | None = None
         self._pick: dict | None = None
         self.obstacles_rejected = 0
         self._q_history: collections.deque = collections.deque()
@@ -209,11 +209,9 @@ class ExecutorCore:
             try:
                 t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
                 p = np.asarray(as_array(msg["positions"]), dtype=float).reshape(-1, 3)
-                self._newest_plan_end_ns = int(t[-1]) if t.size else None
-                self._newest_plan_path = (t, p) if t.size and len(p) == t.size else None
+                self._newest_plan_path = (t, p if len(p) == t.size else None) if t.size else None
             except (KeyError, DecodeError, ValueError, TypeError):
-                # a bad plan is refused when it is checked
-                self._newest_plan_end_ns, self._newest_plan_path = None, None
+                self._newest_plan_path = None  # a bad plan is refused when it is checked
         stage = self._stage()
         if stage is not None and stage.needs_plans and self._plan_fits(msg):
             if getattr(stage, "meeting", False):
@@ -454,7 +452,7 @@ class ExecutorCore:
         """The hand rests and no plan is going on: the newest plan has ended (the
         predictor's own prediction of the motion is over), or the plans have stopped, or
         what is left of the newest plan moves the TCP less than ``done_plan_left``."""
-        ended = self._newest_plan_end_ns is not None and now_ns > self._newest_plan_end_ns
+        ended = self._newest_plan_path is not None and now_ns > self._newest_plan_path[0][-1]
         return ((ended or self.plans_stopped(now_ns) or self.plan_left(now_ns) < self.cfg.done_plan_left)
                 and self.hand_resting(now_ns))
 
@@ -466,6 +464,8 @@ class ExecutorCore:
         t, p = self._newest_plan_path
         if now_ns >= t[-1]:
             return 0.0
+        if p is None:
+            return np.inf
         k = int(np.searchsorted(t, now_ns, side="right"))
         here = np.array([np.interp(now_ns, t, p[:, j]) for j in range(3)])
         return float(np.max(np.linalg.norm(p[k:] - here, axis=1)))
