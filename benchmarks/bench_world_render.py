@@ -1,9 +1,10 @@
 """Render rate of the simulated cameras at 320 x 240 (issue 4: camera/<name>/rgbd >= 15 Hz).
 
 Prints one JSON object: for each renderer (EGL plugin, TinyRenderer), frames per second of
-each camera alone, of both cameras in turn (one world step + two renders, the world
-service's loop), and of both including the JPEG + 16-bit PNG encoding the bus messages
-carry.  The hand moves along its demonstration and the robot along a joint sweep, so
+each camera alone and the CPU time a frame of it costs with its encoding (all threads: on
+a machine without a GPU, EGL's llvmpipe rasterises on every core), of both cameras in turn
+(one world step + two renders, the world service's loop), and of both including the JPEG
++ 16-bit PNG encoding the bus messages carry.  The hand moves along its demonstration and the robot along a joint sweep, so
 nothing is cached between frames.
 
 ``--service`` instead measures what subscribers receive: a Zenoh router on 127.0.0.1 and
@@ -19,12 +20,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cpu_s() -> float:
+    """CPU time (user + system, s) of all this process's threads so far."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _bench(renderer: str, frames: int, scenario_path: Path) -> dict:
@@ -49,6 +57,12 @@ def _bench(renderer: str, frames: int, scenario_path: Path) -> dict:
                 state(i)
                 w.render(name)
             out[f"{name}_fps"] = round(frames / (time.perf_counter() - t), 1)
+            # what a frame costs the machine: CPU of every thread (llvmpipe rasterises on all cores)
+            c = _cpu_s()
+            for i in range(frames):
+                state(i)
+                w.camera_message(name, w.render(name), i)
+            out[f"{name}_cpu_ms_per_frame_with_encoding"] = round((_cpu_s() - c) / frames * 1e3, 1)
         t = time.perf_counter()
         for i in range(frames):
             state(i)
@@ -132,8 +146,11 @@ def main() -> None:
         res["load_avg_1min"] = round(os.getloadavg()[0], 2)
         print(json.dumps(res))
         return
+    from pickassist.world_core.scene import has_gpu_render_node
+
     result = {"width": 320, "height": 240, "frames": args.frames, "cpus": os.cpu_count(),
-              "load_avg_1min": round(os.getloadavg()[0], 2), "scenario": Path(args.scenario).name}
+              "load_avg_1min": round(os.getloadavg()[0], 2), "scenario": Path(args.scenario).name,
+              "auto_renders_with": "egl" if has_gpu_render_node() else "tiny"}
     # pybullet's C code prints to file descriptor 1: keep stdout for the JSON alone
     saved = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)

@@ -14,7 +14,8 @@ from pickassist.geometry import CELL, OBSTACLE_GRID
 from pickassist.robot import down_quat
 from pickassist.world_core.camera import KINECT_320x240
 from pickassist.world_core.scenario import load_scenario, scenario_from_dict
-from pickassist.world_core.scene import HAND_PALM_SIZE
+from pickassist.world_core import scene as scene_module
+from pickassist.world_core.scene import HAND_PALM_SIZE, has_gpu_render_node, select_renderer
 from pickassist.world_core.sim import WorldSim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -263,3 +264,26 @@ def test_top_down_grasp_closes_across_the_tools():
         np.testing.assert_allclose(np.abs(axis), [1, 0, 0], atol=1e-6)
     finally:
         w.close()
+
+
+def test_a_gpu_render_node_is_found_only_where_there_is_one(tmp_path):
+    assert not has_gpu_render_node(tmp_path / "no-dri")
+    (tmp_path / "card0").touch()
+    assert not has_gpu_render_node(tmp_path)  # a display node, not a render node
+    (tmp_path / "renderD128").touch()
+    assert has_gpu_render_node(tmp_path)
+
+
+def test_auto_renders_with_tinyrenderer_where_there_is_no_gpu(monkeypatch):
+    cid = pb.connect(pb.DIRECT)
+    try:
+        monkeypatch.setattr(scene_module, "has_gpu_render_node", lambda: False)
+        assert select_renderer(cid, "auto") == pb.ER_TINY_RENDERER
+        assert select_renderer(cid, "tiny") == pb.ER_TINY_RENDERER
+        monkeypatch.setattr(scene_module, "has_gpu_render_node", lambda: True)
+        assert select_renderer(cid, "auto") == pb.ER_BULLET_HARDWARE_OPENGL  # pybullet ships the EGL plugin
+        with pytest.raises(ValueError, match="auto, egl or tiny"):
+            select_renderer(cid, "opengl")
+    finally:
+        pb.disconnect(cid)
+

@@ -25,6 +25,7 @@ object follows the hand, a released object rests where it was let go.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -32,7 +33,12 @@ import pybullet as pb
 from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.robot.arm import UR5eArm, box_body
 
-__all__ = ["GLOVE_RGBA", "HAND_PALM_SIZE", "WorldScene", "select_renderer"]
+__all__ = ["GLOVE_RGBA", "HAND_PALM_SIZE", "WorldScene", "has_gpu_render_node", "select_renderer"]
+
+
+def has_gpu_render_node(dri: Path = Path("/dev/dri")) -> bool:
+    """Whether the machine has a GPU render node (``renderD*`` under ``dri``)."""
+    return any(dri.glob("renderD*"))
 
 
 def select_renderer(client: int, which: str = "auto") -> int:
@@ -40,11 +46,25 @@ def select_renderer(client: int, which: str = "auto") -> int:
 
     ``"egl"`` loads pybullet's EGL plugin (OpenGL without a display; on a machine without
     a GPU Mesa's llvmpipe rasterises on all cores) and uses ``ER_BULLET_HARDWARE_OPENGL``;
-    ``"tiny"`` is pybullet's single-threaded TinyRenderer; ``"auto"`` tries EGL and falls
-    back to TinyRenderer.  ``benchmarks/bench_world_render.py`` measures both.
+    ``"tiny"`` is pybullet's single-threaded TinyRenderer; ``"auto"`` tries EGL where the
+    machine has a GPU (a DRM render node, ``/dev/dri/renderD*``), falling back to
+    TinyRenderer, and uses TinyRenderer where it has none.
+
+    Why not EGL without a GPU: there llvmpipe runs pybullet's OpenGL renderer on the CPU
+    with a fixed cost of ~35 ms of one core per image, the same at 80 x 60 as at
+    320 x 240.  ``perf`` puts a third of it in one Mesa loop storing 16-bit values, which
+    fits the 4096 x 4096 16-bit shadow map that pybullet's ``GLInstancingRenderer`` draws
+    for every image (``useShadowMap = true`` in its source; ``shadow=0`` and
+    ``COV_ENABLE_SHADOWS`` do not turn it off).  Measured on 2 cores without a GPU
+    (``benchmarks/bench_world_render.py``, CPU per 320 x 240 hand frame rendered and
+    encoded, three runs): EGL 54-90 ms (its rasteriser threads included), TinyRenderer
+    37-39 ms.  The
+    perception tests render with TinyRenderer too.
     """
     if which not in ("auto", "egl", "tiny"):
         raise ValueError(f"renderer must be auto, egl or tiny, got {which!r}")
+    if which == "auto" and not has_gpu_render_node():
+        return pb.ER_TINY_RENDERER
     if which in ("auto", "egl"):
         try:
             import pkgutil
