@@ -12,8 +12,8 @@ Per hand sample, while a motion is under way (Qian et al., §4):
 3. task recognition: ``p(task | obs) ∝ p(obs | task, phase) p(task)`` with the
    (E)IProMP marginal likelihood at that phase (:func:`task_probabilities`);
 4. the decided task (the last one whose probability passed ``decide_probability`` on
-   ``decide_samples`` samples in a row - ``revise_samples`` to replace a decided one - at an
-   estimated phase of ``decide_min_phase`` or more;
+   ``decide_samples`` samples in a row - ``revise_samples`` samples of a moving hand to
+   replace a decided one - at an estimated phase of ``decide_min_phase`` or more;
    the most likely one until then) is conditioned on the observation and, if an obstacle
    has been measured and the model has an environment regression, on ``e* = (w, h)``
    (EIProMP); otherwise plain IProMP, and the output says so (``model``);
@@ -118,10 +118,11 @@ class PredictorConfig:
     and back, and that single jump decided another task at once (cell run, OHTH_screw)."""
     revise_samples: int = 4
     """A decided task is replaced only by one that passed ``decide_probability`` on this
-    many samples in a row (hysteresis): the screw and screwdriver posteriors flipped from
-    0.99 to 0.001 and back on consecutive samples (cell run OHTH_screw seed 1: two samples
-    of the screwdriver mid-reach were a wrong decision; the executor, already picking up
-    the screw box, ignored it)."""
+    many samples of a moving hand (speed ``rest_speed`` or more) in a row (hysteresis):
+    the screw and screwdriver posteriors flipped from 0.99 to 0.001 and back on
+    consecutive samples (cell run OHTH_screw seed 1: two samples of the screwdriver
+    mid-reach were a wrong decision; the executor, already picking up the screw box,
+    ignored it)."""
     decide_min_phase: float = 0.05
     """… and once the task's estimated phase has reached this: a 3 cm tracker drift of the
     resting hand (the robot's gripper hiding part of the glove) started a "motion" that
@@ -308,7 +309,7 @@ class PredictorCore:
             self._reset_motion()
             self._rest_anchor = (stamp, p)
             return
-        yield from self._predict(stamp, key, msg)
+        yield from self._predict(stamp, key, msg, resting=speed < cfg.rest_speed)
         # End of the motion: resting near the end of its phase, or resting long.
         phase = self._last_phase
         if speed < cfg.rest_speed:
@@ -340,17 +341,19 @@ class PredictorCore:
         except KeyError:
             return None  # a model whose environment an obstacle message does not describe
 
-    def _decision_holds(self) -> str | None:
+    def _decision_holds(self, resting: bool = False) -> str | None:
         """The decided task if this sample cannot change the decision, else None.
 
-        Only a task that has led for ``revise_samples - 1`` samples in a row can replace
-        the decided one on this sample; if none has, the plan is the decided task's
-        whatever the other candidates score, and it is computed (and published) before
-        they are scored: ~0.8 ms per other candidate off the plan's latency
+        Only a task that has led for ``revise_samples - 1`` samples of a moving hand in a
+        row can replace the decided one on this sample, and never on a resting hand's
+        sample; if none can, the plan is the decided task's whatever the other
+        candidates score, and it is computed (and published) before they are scored: ~0.8 ms per other candidate off the plan's latency
         (``benchmarks/bench_cell_latency.py``).
         """
         if self._decided is None:
             return None
+        if resting:
+            return self._decided
         leader, run = self._leading
         reach = run + 1 if leader not in (None, self._decided) else 1
         return self._decided if reach < self.config.revise_samples else None
@@ -371,7 +374,7 @@ class PredictorCore:
         estimates[name] = est
         return est
 
-    def _predict(self, stamp, key, msg) -> Iterator[tuple[str, dict]]:
+    def _predict(self, stamp, key, msg, resting: bool = False) -> Iterator[tuple[str, dict]]:
         self._last_phase = None
         if not self._candidates:
             return  # no task starts here (start gate): nothing to recognise or predict
@@ -379,7 +382,7 @@ class PredictorCore:
         x = np.asarray(self._x)
         inputs = [{"key": key, "seq": int(msg["seq"])}]
         estimates: dict = {}
-        planned, human = self._decision_holds(), None
+        planned, human = self._decision_holds(resting), None
         if planned is not None and self._estimate(planned, t, x, estimates) is not None:
             plan, human = self._forecast(planned, estimates[planned], t, x, stamp, inputs)
             yield ("robot_plan", plan)
@@ -397,7 +400,14 @@ class PredictorCore:
         # (hysteresis: the executor is not sent back and forth between tasks).
         est_best = estimates.get(best)
         phase_best = 0.0 if est_best is None else est_best.index_last / max(est_best.n_points - 1, 1)
-        if probs[best] >= self.config.decide_probability and phase_best >= self.config.decide_min_phase:
+        if resting and self._decided is not None:
+            # A resting hand adds no evidence of which task it did, only tracker jitter:
+            # at the end of a screw-box reach, 5 mm of it moved the screwdriver's phase
+            # estimate on and its likelihood past the screw box's, and the same resting
+            # samples, counted 4 times, replaced the right decision after the motion
+            # (cell run OHTH_screw seed 1).  A revision needs moving samples in a row.
+            self._leading = (None, 0)
+        elif probs[best] >= self.config.decide_probability and phase_best >= self.config.decide_min_phase:
             self._leading = (best, self._leading[1] + 1 if self._leading[0] == best else 1)
         else:
             self._leading = (None, 0)

@@ -312,10 +312,41 @@ def test_a_decision_is_revised_only_on_revise_samples_in_a_row(setup, monkeypatc
     assert planned[1:] == decided[1:]
 
 
+def test_a_resting_hand_never_revises_the_decision(setup, monkeypatch):
+    """Cell run OHTH_screw seed 1 (series of 2026-12-18): decided right mid-reach, then
+    at the end of the reach 5 mm of tracker jitter of the resting hand gave the
+    screwdriver 1.0 on the same resting samples, and 4 of them replaced the decision.
+    Here the screwdriver is scripted to lead on every sample of the rest after the reach
+    (the motion kept under way by long rest limits): the screw box stays decided."""
+    import pickassist.predictor_core as pc
+    from pickassist.predictor_core import PredictorConfig
+
+    models, held = setup
+    msgs, start, end = stream(held["handover_screw"], rest_s=1.5)
+    resting_from = end + int(0.3e9)  # the 0.25 s speed window then holds resting samples only
+    now = [0]
+
+    def scripted(loglik, priors=None):
+        best = "OHTH_screwdriver" if now[0] >= resting_from else "OHTH_screw"
+        rest = (1.0 - 0.99) / (len(loglik) - 1)
+        return {k: 0.99 if k == best else rest for k in loglik}
+
+    monkeypatch.setattr(pc, "task_probabilities", scripted)
+    core = PredictorCore(models, PredictorConfig(end_rest_s=5.0, stop_rest_s=5.0))
+    intents = []
+    for m in msgs:
+        now[0] = m["stamp_ns"]
+        intents += [(m["stamp_ns"], o) for t, o in core.on_hand(m, "hands/right") if t == "task_intent"]
+    after = [o for s, o in intents if s >= resting_from]
+    assert len(after) >= 30  # the scripted screwdriver led on a second of resting samples
+    assert all(o["probabilities"]["OHTH_screwdriver"] == 0.99 for o in after)
+    assert {o["decided"] for s, o in intents} - {None} == {"OHTH_screw"}
+
+
 def _all_scored_first(monkeypatch):
     """Make the core score every candidate before it plans (the order before the plan
     was moved ahead of the scoring)."""
-    monkeypatch.setattr(PredictorCore, "_decision_holds", lambda self: None)
+    monkeypatch.setattr(PredictorCore, "_decision_holds", lambda self, resting=False: None)
 
 
 @pytest.mark.parametrize("label", ["handover_screw", "handover_screwdriver", "OCWC"])
