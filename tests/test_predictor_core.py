@@ -189,6 +189,44 @@ def test_resting_jitter_and_a_single_jump_do_not_change_the_decision(setup):
     assert decided == set()
 
 
+def _first_decided(core, msgs):
+    outs = run(core, msgs)
+    intents = [o for out in outs for t, o in out if t == "task_intent"]
+    return next(k for k, o in enumerate(intents) if o["decided"]), intents
+
+
+def test_a_motion_only_one_task_starts_like_is_decided_on_one_sample(setup):
+    """Where the start gate admits one task only (a covering starts where nothing else
+    does), its posterior is 1 from the motion's first sample on: a second sample adds no
+    evidence of the task.  It is decided on ``decide_samples_alone`` (1) sample, one
+    sample sooner; a hand-over, which both hand-over tasks' starts admit, still needs two.
+    A one-sample tracker jump at the covering's start decides nothing (too few points,
+    too little phase)."""
+    from pickassist.predictor_core import PredictorConfig
+
+    models, held = setup
+    for label, alone in (("OCWC", True), ("handover_screwdriver", False)):
+        msgs, _, _ = stream(held[label], rest_s=0.5)
+        cores = [PredictorCore(models), PredictorCore(models, PredictorConfig(decide_samples_alone=2))]
+        if label == "OCWC":
+            for c in cores:
+                c.on_obstacle(obstacle_of(held[label]), "env/obstacle")
+        (one, intents), (two, _) = (_first_decided(c, msgs) for c in cores)
+        assert (len(cores[0].start_candidates(held[label].human[0])) == 1) == alone
+        assert intents[one]["decided"] == CELL_NAME[label]
+        assert two == (one + 1 if alone else one)
+    rest = np.asarray(held["OCWC"].human[0], float)
+    jump = [{"stamp_ns": T0 + k * 60_000_000, "seq": k, "detected": True, "confidence": 0.9, "side": "right",
+             "position": (rest + ([0.045, 0.021, 0.0] if k == 10 else [0.0, 0.0, 0.0])).tolist()}
+            for k in range(16)]
+    core, decided, started = PredictorCore(models), set(), False
+    for m in jump:
+        decided |= {o["decided"] for t, o in core.on_hand(m, "hands/right") if t == "task_intent"}
+        started |= core.candidates == ("OCWC",)
+    assert started  # the jump did start a "motion" that only the covering admits
+    assert decided - {None} == set()
+
+
 def test_a_motion_from_where_no_task_starts_decides_nothing(setup):
     """Cell runs (series final3, OHTH_screwdriver seeds 5 and 9): after the reach, the robot's
     gripper hid part of the resting glove and the tracked hand moved 4-5 cm over a few
