@@ -4,8 +4,8 @@ Prints one JSON object: for each renderer (EGL plugin, TinyRenderer), frames per
 each camera alone and the CPU time a frame of it costs with its encoding (all threads: on
 a machine without a GPU, EGL's llvmpipe rasterises on every core), of both cameras in turn
 (one world step + two renders, the world service's loop), and of both including the JPEG
-+ 16-bit PNG encoding the bus messages carry.  The hand moves along its demonstration and the robot along a joint sweep, so
-nothing is cached between frames.
++ 16-bit PNG encoding the bus messages carry.  The hand moves along its demonstration and
+the robot along a joint sweep, so nothing is cached between frames.
 
 ``--service`` instead measures what subscribers receive: a Zenoh router on 127.0.0.1 and
 ``python -m services.world`` (its default: one render worker process per camera) as
