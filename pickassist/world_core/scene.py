@@ -58,8 +58,7 @@ def select_renderer(client: int, which: str = "auto") -> int:
     ``COV_ENABLE_SHADOWS`` do not turn it off).  Measured on 2 cores without a GPU
     (``benchmarks/bench_world_render.py``, CPU per 320 x 240 hand frame rendered and
     encoded, three runs): EGL 54-90 ms (its rasteriser threads included), TinyRenderer
-    37-39 ms.  The
-    perception tests render with TinyRenderer too.
+    37-39 ms.  The perception tests render with TinyRenderer too.
     """
     if which not in ("auto", "egl", "tiny"):
         raise ValueError(f"renderer must be auto, egl or tiny, got {which!r}")
