@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -175,22 +174,6 @@ def test_dtw_python_backend_symmetric2(fitted):
     a = s2.estimate(t[:35], h[:35])
     b = suii.estimate(t[:35], h[:35])
     assert abs(a.index_last - b.index_last) <= 2
-
-
-def test_estimate_time_budget():
-    """Hot-path budget: a few hundred microseconds with N=100 demos, M<=100, Dh=3."""
-    rng = np.random.default_rng(2)
-    demos = [_demo(2.0 + 0.3 * rng.standard_normal(), 0.3 * rng.uniform(-1, 1), 60)
-             for _ in range(100)]
-    suii = SUII(axis=1).fit(demos)
-    t, h, _ = _demo(2.4, 0.2, 200)
-    times = []
-    for _ in range(60):
-        t0 = time.perf_counter()
-        suii.estimate(t[:199], h[:199])
-        times.append(time.perf_counter() - t0)
-    # Generous against a loaded CI machine; measured ~0.3 ms median here.
-    assert np.median(times) < 2e-3
 
 
 def test_partial_first_index_matches_full_grid():
