@@ -75,3 +75,28 @@ def test_reference_shape_checked(suii):
     est = suii.estimate(t[:20], h[:20])
     with pytest.raises(ValueError, match="shape"):
         index_times(est, np.zeros(50), t_obs_last=t[19])
+
+
+def _min_jerk_demo(T: float, rate_hz: float = 30.0):
+    """A reach along the axis with the minimum-jerk profile: slow first and last parts."""
+    t = np.arange(int(round(T * rate_hz)) + 1) / rate_hz
+    tau = t / T
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    h = np.column_stack([np.full_like(t, 0.2), -0.36 + 0.72 * s, 0.8 + 0.1 * np.sin(np.pi * s)])
+    return t, h, h.copy()
+
+
+@pytest.mark.parametrize("cut_tau", [0.2, 0.3, 0.45])
+def test_observation_from_a_detected_start_keeps_the_persons_pace(cut_tau):
+    """The cell sees a motion start only once the hand has moved (the predictor's 2 cm):
+    its observation's first point is reached late in the reach's slow first part.  The
+    person goes at the demos' pace, so the motion's end is predicted at its true end."""
+    T = 2.0
+    suii = SUII(axis=1, n_points=100).fit([_min_jerk_demo(T), _min_jerk_demo(T, 40.0)])
+    t, h, _ = _min_jerk_demo(T)
+    first = int(np.argmax(np.linalg.norm(h - h[0], axis=1) >= 0.005))  # start seen at 5 mm
+    last = int(cut_tau * T * 30)
+    est = suii.estimate(t[first:last + 1], h[first:last + 1])
+    assert time_scale(est, suii.reference_t) == pytest.approx(1.0, abs=0.1)
+    times = index_times(est, suii.reference_t, t_obs_last=t[last])
+    assert times[-1] == pytest.approx(T, abs=0.15)

@@ -6,20 +6,32 @@ each index a time.  The demonstrations tell the mean time :math:`\\bar t_k` (sin
 demo's start) at which index :math:`k` is reached (``SUII.reference_t``); the
 observation tells how fast this person is going relative to that mean.
 
-With the observation's first and last resampled points matched to reference indices
-:math:`i_0` and :math:`i_L` and reached at times :math:`t^{o}_0` and :math:`t^{o}_L`
-(``estimate.observation.t``), the observed rate of progress relative to the demos is
+With the observation's last resampled point matched to reference index :math:`i_L` at
+time :math:`t^{o}_L`, and the first point matched past the first point's index (usually
+the second point) matched to :math:`i_1` at :math:`t^{o}_1` (``estimate.observation.t``),
+the observed rate of progress relative to the demos is
 
 .. math::
 
-    r = \\frac{t^{o}_L - t^{o}_0}{\\bar t_{i_L} - \\bar t_{i_0}}
+    r = \\frac{t^{o}_L - t^{o}_1}{\\bar t_{i_L} - \\bar t_{i_1}}
 
-(:func:`time_scale`; :math:`r > 1` means slower than the demos' mean; :math:`r = 1` when
-the observation has not yet progressed over one index), and every index is given
+(:func:`time_scale`; :math:`r > 1` means slower than the demos' mean; :math:`r = 1` until
+the observation has progressed over an index past its first point's), and every index is
+given
 
 .. math::
 
     \\hat t_k = t^{o}_L + r\\,(\\bar t_k - \\bar t_{i_L}).
+
+The first point is left out of the rate: it is where the hand was when a motion was
+seen to start (in the cell, the last resting sample before the hand had moved 2 cm), and
+the time it was reached says when the start detector fired, not when the person started.
+The demos' times do start at the person's start, and their first index takes the slow
+first part of a reach: 0.29 s of a 2.4 s covering.  Counted from the first point, the
+person of a cell covering run went at :math:`r = 0.35` of the demos' pace instead of 0.82,
+and the plans predicted the motion's end 1.1 s early at phase 0.1 (median of 10 runs;
+0.5-0.8 s early on hand-overs and fetches); from the second point, within 0.2 s from
+phase 0.2 on.
 
 For :math:`k > i_L` the hand has not yet reached grid point :math:`k` by the last observed
 sample at ``t_obs_last``, so if :math:`\\hat t_{i_L+1} < t_{obs,last}` the future part is
@@ -38,13 +50,21 @@ __all__ = ["index_at_time", "index_times", "time_at_index", "time_scale"]
 
 
 def time_scale(estimate: SUIIEstimate, reference_t: np.ndarray) -> float:
-    """Observed time per index relative to the demos' mean, :math:`r` (see module docstring)."""
+    """Observed time per index relative to the demos' mean, :math:`r`, from the first
+    point matched past the first point's index to the last (see module docstring);
+    1.0 until the observation has progressed past that point."""
     ref = np.asarray(reference_t, dtype=float)
-    i0, il = int(estimate.indices[0]), int(estimate.index_last)
-    d_ref = float(ref[il] - ref[i0])
+    idx = np.asarray(estimate.indices)
+    il = int(estimate.index_last)
+    past = np.flatnonzero(idx > idx[0])
+    if past.size == 0:
+        return 1.0
+    j = int(past[0])
+    i1 = int(idx[j])
+    d_ref = float(ref[il] - ref[i1])
     obs_t = estimate.observation.t
-    d_obs = float(obs_t[-1] - obs_t[0])
-    if il <= i0 or d_ref <= 1e-9 or d_obs <= 0.0:
+    d_obs = float(obs_t[-1] - obs_t[j])
+    if il <= i1 or d_ref <= 1e-9 or d_obs <= 0.0:
         return 1.0
     return d_obs / d_ref
 
