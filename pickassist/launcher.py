@@ -8,9 +8,13 @@ router.  Liveliness tokens (``pickassist/alive/<service>``) tell which services 
 
 Each child runs at its service's niceness (:data:`pickassist.cell.CELL_NICENESS`: the
 world, the slow perception services and the recorder below the hand → plan path; the
-reasons are there).  The niceness is set by ``nice -n N`` exec'ing the service, so the
-interpreter and every thread it starts (Zenoh's, OpenBLAS's) run at it from the first
-instruction; a restarted child gets it again.
+reasons are there) from the moment its session is open: the launcher passes it in
+:data:`~pickassist.realtime.NICENESS_ENV` and the service lowers every thread it has
+(Zenoh's, OpenBLAS's) before it declares itself alive; threads started later inherit
+it, and a restarted child does the same again.  Its start-up (imports, model load) runs
+at the launcher's priority: exec'd under ``nice -n 10`` from its first instruction, the
+obstacle service's start-up was starved by the others' and a cell run had every service
+alive only after 15.4 s.
 
 The hand path runs under ``SCHED_FIFO`` (:data:`pickassist.cell.CELL_REALTIME`,
 :mod:`pickassist.realtime`): the launcher raises its own Zenoh threads (the router) as
@@ -23,7 +27,6 @@ its niceness.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -54,7 +57,8 @@ class Child:
     next_start_mono: float = 0.0
     exit_codes: list[int] = field(default_factory=list)
     niceness: int = 0
-    """``nice(2)`` increment the service runs at (0: the launcher's own priority)."""
+    """Niceness increment the service runs at once its session is open (0: the launcher's
+    own priority throughout)."""
     realtime: int | None = None
     """``SCHED_FIFO`` priority the service raises itself to (None: none)."""
 
@@ -63,8 +67,8 @@ def _check_niceness(table: Mapping[str, int]) -> dict[str, int]:
     """Validate a service → niceness table (known services, integers -20..19).
 
     A negative value (a higher priority) needs CAP_SYS_NICE or an RLIMIT_NICE allowance
-    (``/etc/security/limits.conf``, as robot controller PCs grant it); without it
-    ``nice`` says "cannot set niceness" and runs the service at the launcher's priority.
+    (``/etc/security/limits.conf``, as robot controller PCs grant it); without it the
+    service says so and runs at the launcher's priority.
     """
     out = {}
     for name, value in table.items():
@@ -171,16 +175,10 @@ class Launcher:
         env.pop(rt.PRIORITY_ENV, None)  # the table says who runs at real-time priority, not our own env
         if child.realtime is not None and self.realtime_permitted:
             env[rt.PRIORITY_ENV] = str(child.realtime)
-        cmd = child.cmd
+        env.pop(rt.NICENESS_ENV, None)
         if child.niceness:
-            # nice(1) execs the service (same PID, so stop() signals the service itself);
-            # unlike a preexec_fn it is safe with this process's threads.
-            nice = shutil.which("nice")
-            if nice is None:
-                raise UserError("`nice` (coreutils) is not on PATH: needed to run services at "
-                                "a lower priority; pass niceness={} to run them all at one")
-            cmd = [nice, "-n", str(child.niceness), *cmd]
-        child.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            env[rt.NICENESS_ENV] = str(child.niceness)  # applied once its session is open
+        child.proc = subprocess.Popen(child.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, text=True, bufsize=1, cwd=REPO, env=env)
         child.started_mono = time.monotonic()
         niced = f", nice {child.niceness}" if child.niceness else ""

@@ -31,13 +31,18 @@ import os
 import threading
 from collections.abc import Iterable
 
-__all__ = ["PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
-           "fifo_permitted", "priority_from_env", "raise_threads", "thread_ids", "thread_name",
+__all__ = ["NICENESS_ENV", "PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
+           "fifo_permitted", "niceness_from_env", "priority_from_env", "raise_threads", "renice_threads", "thread_ids", "thread_name",
            "thread_policy"]
 
 PRIORITY_ENV = "PICKASSIST_REALTIME_PRIORITY"
 """Environment variable: a service started with it raises its threads to ``SCHED_FIFO``
 at this priority (1..99) once its session is open."""
+
+NICENESS_ENV = "PICKASSIST_NICENESS"
+"""Environment variable: a service started with it adds this much (-20..19) to the
+niceness of every thread of its process once its session is open (the launcher's
+:data:`pickassist.cell.CELL_NICENESS`); its start-up runs at the launcher's priority."""
 
 ZENOH_THREAD_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")
 """Names of Zenoh's runtime threads (zenoh-python 1.x: application, network, acceptor,
@@ -142,3 +147,37 @@ def raise_threads(priority: int, pid: int | None = None,
                            f"of at least {prio})") from None
         changed.append(tid)
     return changed
+
+
+def niceness_from_env(environ=os.environ) -> int | None:
+    """The niceness increment :data:`NICENESS_ENV` asks for, None when unset, empty or 0;
+    ValueError naming the variable if it is not an integer in -20..19."""
+    raw = environ.get(NICENESS_ENV, "").strip()
+    if raw == "":
+        return None
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ValueError(f"{NICENESS_ENV}: {raw!r} is not a niceness (an integer -20..19)") from None
+    if not -20 <= value <= 19:
+        raise ValueError(f"{NICENESS_ENV}: {raw!r} is not a niceness (an integer -20..19)")
+    return value or None
+
+
+def renice_threads(increment: int, pid: int | None = None) -> int:
+    """Set every thread of ``pid`` (default this process) to the niceness of its main
+    thread plus ``increment`` (within -20..19); returns that niceness.
+
+    Linux keeps a niceness per thread and a new thread takes its creator's, so this
+    covers the threads that exist (Zenoh's, OpenBLAS's) and every one started later.
+    A thread that ends meanwhile is skipped; PermissionError if the kernel refuses (a
+    negative increment without CAP_SYS_NICE).
+    """
+    pid = pid or os.getpid()
+    target = max(-20, min(19, os.getpriority(os.PRIO_PROCESS, pid) + int(increment)))
+    for tid in thread_ids(pid):
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, target)  # PRIO_PROCESS of a tid: that thread
+        except ProcessLookupError:
+            continue
+    return target

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from pickassist.bus.testing import wait_until
-from pickassist.cell import CELL_SERVICES, CellOptions, service_command
+from pickassist.cell import CELL_SERVICES, REPO, CellOptions, service_command
 from pickassist.cli import main
 from pickassist.demos.format import demo_set_hash
 from pickassist.demos.synth import synth_ocwc
@@ -233,3 +233,38 @@ def test_up_runs_the_hand_path_at_real_time_priority_unless_told_not_to(monkeypa
     monkeypatch.setattr(pickassist.launcher, "Launcher", Stop)
     assert main(["up", "--services", "tracker", "--port", "0", *flag]) == 2
     assert seen["realtime"] == want and "stopped before starting" in capsys.readouterr().err
+
+
+def test_a_services_start_up_runs_at_the_launchers_priority_then_every_thread_is_lowered(tmp_path):
+    """renice_threads, as a service applies NICENESS_ENV once its session is open: the
+    threads that exist and the ones started afterwards end at base + increment."""
+    import subprocess
+    import sys
+
+    script = (
+        "import os, threading, time\n"
+        "from pickassist.realtime import renice_threads, thread_ids\n"
+        "stop = threading.Event()\n"
+        "early = threading.Thread(target=stop.wait); early.start()\n"
+        "before = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids()}\n"
+        "value = renice_threads(3)\n"
+        "late = threading.Thread(target=stop.wait); late.start()\n"
+        "after = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids()}\n"
+        "stop.set(); early.join(); late.join()\n"
+        "print(sorted(before), value, sorted(after), len(thread_ids()))\n")
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                         cwd=REPO, check=True).stdout.split()
+    want = min(base + 3, 19)
+    assert out[0] == f"[{base}]"  # the start-up: every thread at the launcher's priority
+    assert int(out[1]) == want and out[2] == f"[{want}]"
+
+
+def test_a_bad_niceness_variable_is_named_and_refused():
+    from pickassist.realtime import NICENESS_ENV, niceness_from_env
+
+    assert niceness_from_env({}) is None and niceness_from_env({NICENESS_ENV: "0"}) is None
+    assert niceness_from_env({NICENESS_ENV: " 7 "}) == 7
+    for bad in ("ten", "20", "-21", "1.5"):
+        with pytest.raises(ValueError, match=NICENESS_ENV):
+            niceness_from_env({NICENESS_ENV: bad})

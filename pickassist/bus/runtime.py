@@ -283,7 +283,7 @@ class Service:
         self._last_diag: dict[tuple[str, str], float] = {}
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
-        self.scheduling = "normal"  # or "SCHED_FIFO <priority>" (_raise_priority)
+        self.scheduling = "normal"  # or "nice <n>" (_lower_priority), "SCHED_FIFO <priority>" (_raise_priority)
         self._diag_pub = self.publisher("diagnostic", service=self.name)
         compile_all()
 
@@ -397,6 +397,27 @@ class Service:
                 "connected": self.session is not None, "scheduling": self.scheduling,
                 **self.counters.as_dict()}
 
+    def _lower_priority(self) -> None:
+        """Every thread of this process to the niceness :data:`NICENESS_ENV
+        <pickassist.realtime.NICENESS_ENV>` asks for, once the session is open: the
+        start-up (imports, model load, the session's threads) runs at the launcher's
+        priority.  Exec'd under ``nice -n 10``, the obstacle service's start-up was
+        starved by the rest of the cell's and came up 10.6 s after the launcher (a cell
+        run that had every service alive after 15.4 s).  Refused or misspelt: one
+        warning, and the service runs on at its priority."""
+        from pickassist import realtime
+
+        try:
+            increment = realtime.niceness_from_env()
+            if increment is None:
+                return
+            value = realtime.renice_threads(increment)
+        except (ValueError, PermissionError) as exc:
+            self.log.warning("%s; running at the launcher's priority", exc)
+            return
+        self.scheduling = f"nice {value}"
+        self.log.info("threads at nice %d", value)
+
     def _raise_priority(self) -> None:
         """SCHED_FIFO for every thread of this process if :data:`PRIORITY_ENV
         <pickassist.realtime.PRIORITY_ENV>` asks for it (:mod:`pickassist.realtime`):
@@ -441,6 +462,7 @@ class Service:
             self._declared.append(sub._zsub)
         self._declared.append(session.declare_queryable(keys.status_key(self.name, self.namespace),
                                                         self._on_query))
+        self._lower_priority()  # before the token: alive means at the cell's priority
         self._declared.append(session.liveliness().declare_token(keys.alive_key(self.name, self.namespace)))
         self.log.info("running (namespace %r)", self.namespace)
         return True
