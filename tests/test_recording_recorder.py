@@ -71,6 +71,51 @@ def test_recorder_records_every_message_with_times_and_metadata(zenoh_router, tm
     assert meta["seeds"] == {"world": 1} and meta["zenoh_config"]["mode"] == "client"
 
 
+def test_the_recording_is_complete_before_the_session_closes(zenoh_router, tmp_path):
+    """A stop whose Zenoh session close hangs (until the launcher's SIGKILL, in a cell run)
+    costs the recording nothing: what came in before the stop is written and the file
+    closed, footer and all, before the session is closed."""
+    import threading
+
+    cfg = zenoh_router.client_config()
+    rec = Recorder(tmp_path / "run.mcap", cfg)
+    rec.start()
+    pub_svc = Service("src", cfg)
+    hands = pub_svc.publisher("hand_observation", side="right")
+    probe = pub_svc.publisher("diagnostic", service="probe")
+    pub_svc.start()
+    release = threading.Event()
+    try:
+        _wait_subscribed(probe, lambda: rec.writer.counts.get("diag/probe", 0))
+        for i in range(300):
+            assert hands.publish(example("hand_observation", seq=i))
+        assert wait_until(lambda: rec.writer.counts.get("hands/right", 0) == 300, 10)
+        class HangingClose:  # the session, but its close waits for `release`
+            def __init__(self, session):
+                self._session = session
+
+            def __getattr__(self, name):
+                return getattr(self._session, name)
+
+            def close(self):
+                release.wait(30)
+                self._session.close()
+
+        rec.service.session = HangingClose(rec.service.session)
+        stopper = threading.Thread(target=rec.stop, kwargs={"join_s": 30.0})
+        stopper.start()
+        assert wait_until(lambda: rec.writer.closed, 10), "the file waited for the session to close"
+        assert stopper.is_alive()  # the session's close is still hanging
+        s = summary(rec.path)
+        assert s["complete"]
+        assert [m.message["seq"] for m in iter_messages(rec.path, keys=["hands/right"])] == list(range(300))
+        assert not rec._sub.buffer  # nothing taken in before the stop was left unwritten
+    finally:
+        release.set()
+        pub_svc.stop()
+        rec.stop()
+
+
 RECORDER_CMD = [sys.executable, "-m", "services.recorder", "--flush-interval", "0.5", "--seed", "world=7"]
 
 

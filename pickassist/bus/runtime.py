@@ -272,6 +272,7 @@ class Service:
         self.session: zenoh.Session | None = None
         self._publishers: list[Publisher] = []
         self._subs: list[Subscription] = []
+        self._on_close: list[Callable[[], Any]] = []
         self._timers: list[tuple[float, int, float, Callable[[], Any]]] = []
         self._timer_ids = itertools.count()
         self._queries: collections.deque = collections.deque(maxlen=64)
@@ -352,6 +353,19 @@ class Service:
             sub._declare(self.session)
             self._declared.append(sub._zsub)
         return sub
+
+    def on_close(self, fn: Callable[[], Any]) -> None:
+        """Call ``fn()`` when the service stops, once its subscriptions are undeclared and
+        before its Zenoh session closes (the recorder writes what it still holds and
+        closes its file there: a session close that hangs until the launcher's SIGKILL
+        then costs the recording nothing)."""
+        self._on_close.append(fn)
+
+    def dispatch_pending(self, sub: "Subscription") -> None:
+        """Hand every sample ``sub`` still holds to its callback (from an :meth:`on_close`
+        hook: what came in before the stop)."""
+        while sub.buffer:
+            self._dispatch(sub)
 
     def every(self, period_s: float, fn: Callable[[], Any]) -> None:
         """Call ``fn()`` on the service thread every ``period_s`` seconds (wall clock)."""
@@ -611,12 +625,21 @@ class Service:
         self._declared.clear()
         for sub in self._subs:
             sub._join_pump(timeout_s=2.0)
+        for fn in self._on_close:
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - the session must still close
+                self.log.exception("close hook %r failed", fn)
         for pub in self._publishers:
             pub._zpub = None
         session, self.session = self.session, None
         if session is not None:
+            t0 = time.monotonic()
             try:
                 session.close()
             except Exception:  # noqa: BLE001
                 self.log.exception("closing the session failed")
+            took = time.monotonic() - t0
+            if took > 1.0:  # the launcher kills a child that takes 5 s to stop: say where it went
+                self.log.warning("closing the Zenoh session took %.1f s", took)
             self.log.info("stopped: %s", json.dumps({k: v for k, v in self.counters.as_dict().items() if k != "per_key"}))

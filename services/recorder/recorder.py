@@ -58,18 +58,29 @@ class Recorder:
         meta = {"namespace": namespace or "", "zenoh_config": self.service.config, **(metadata or {})}
         self.writer = RecordingWriter(path, meta, flush_interval_s=flush_interval_s)
         self.path = self.writer.path
-        self.service.subscribe("**", self._on_message, raw=True, depth=QUEUE_DEPTH, channel=ZENOH_FIFO)
+        self._sub = self.service.subscribe("**", self._on_message, raw=True, depth=QUEUE_DEPTH,
+                                           channel=ZENOH_FIFO)
         self.service.every(min(0.1, flush_interval_s / 2), self.writer.maybe_flush)
+        self.service.on_close(self._finish)
 
     def _on_message(self, payload: bytes, key: str, recv_ns: int) -> None:
         self.writer.write(key, payload, recv_ns)
+
+    def _finish(self) -> None:
+        """On stop, before the session closes: write what came in before the stop, close
+        the file.  (A cell run's recorder hung in its stop until the launcher killed it,
+        and the recording lost its last half second: the task's last status.)"""
+        if self.writer.closed:
+            return
+        self.service.dispatch_pending(self._sub)
+        self.writer.close({"dropped": self.service.counters.total("dropped")})
+        self.service.log.info("wrote %d messages to %s", self.writer.message_count, self.path)
 
     def run(self, install_signals: bool = True) -> int:
         try:
             return self.service.run(install_signals=install_signals)
         finally:
-            self.writer.close({"dropped": self.service.counters.total("dropped")})
-            self.service.log.info("wrote %d messages to %s", self.writer.message_count, self.path)
+            self._finish()  # (done already unless the service never got to close)
 
     def start(self, wait_ready_s: float | None = 10.0) -> "Recorder":
         import threading
