@@ -31,9 +31,9 @@ import os
 import threading
 from collections.abc import Iterable
 
-__all__ = ["NICENESS_ENV", "PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted", "check_priority",
-           "fifo_permitted", "niceness_from_env", "priority_from_env", "raise_threads", "renice_threads", "thread_ids", "thread_name",
-           "thread_policy"]
+__all__ = ["NICENESS_ENV", "PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted",
+           "check_priority", "child_processes", "fifo_permitted", "niceness_from_env", "priority_from_env",
+           "raise_threads", "renice_threads", "thread_ids", "thread_name", "thread_policy"]
 
 PRIORITY_ENV = "PICKASSIST_REALTIME_PRIORITY"
 """Environment variable: a service started with it raises its threads to ``SCHED_FIFO``
@@ -164,20 +164,40 @@ def niceness_from_env(environ=os.environ) -> int | None:
     return value or None
 
 
-def renice_threads(increment: int, pid: int | None = None) -> int:
-    """Set every thread of ``pid`` (default this process) to the niceness of its main
-    thread plus ``increment`` (within -20..19); returns that niceness.
+def child_processes(pid: int | None = None) -> list[int]:
+    """Processes started by ``pid`` (default this one) and by them, in turn, from
+    ``/proc/<pid>/task/<tid>/children``."""
+    out, todo = [], [pid or os.getpid()]
+    while todo:
+        p = todo.pop()
+        for tid in thread_ids(p):
+            try:
+                with open(f"/proc/{p}/task/{tid}/children") as f:
+                    kids = [int(k) for k in f.read().split()]
+            except OSError:
+                continue
+            out.extend(kids)
+            todo.extend(kids)
+    return out
 
-    Linux keeps a niceness per thread and a new thread takes its creator's, so this
-    covers the threads that exist (Zenoh's, OpenBLAS's) and every one started later.
-    A thread that ends meanwhile is skipped; PermissionError if the kernel refuses (a
-    negative increment without CAP_SYS_NICE).
+
+def renice_threads(increment: int, pid: int | None = None) -> int:
+    """Set every thread of ``pid`` (default this process) and of the processes it has
+    started to the niceness of its main thread plus ``increment`` (within -20..19);
+    returns that niceness.
+
+    Linux keeps a niceness per thread and a new thread or process takes its creator's,
+    so this covers the threads that exist (Zenoh's, OpenBLAS's), the child processes
+    started before (the world's render workers, which do most of its work), and every
+    thread and process started later.  One that ends meanwhile is skipped;
+    PermissionError if the kernel refuses (a negative increment without CAP_SYS_NICE).
     """
     pid = pid or os.getpid()
     target = max(-20, min(19, os.getpriority(os.PRIO_PROCESS, pid) + int(increment)))
-    for tid in thread_ids(pid):
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, target)  # PRIO_PROCESS of a tid: that thread
-        except ProcessLookupError:
-            continue
+    for proc in [pid, *child_processes(pid)]:
+        for tid in thread_ids(proc):
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, target)  # PRIO_PROCESS of a tid: that thread
+            except ProcessLookupError:
+                continue
     return target

@@ -237,27 +237,33 @@ def test_up_runs_the_hand_path_at_real_time_priority_unless_told_not_to(monkeypa
 
 def test_a_services_start_up_runs_at_the_launchers_priority_then_every_thread_is_lowered(tmp_path):
     """renice_threads, as a service applies NICENESS_ENV once its session is open: the
-    threads that exist and the ones started afterwards end at base + increment."""
+    threads that exist, the ones started afterwards and the processes it had started
+    end at base + increment."""
     import subprocess
     import sys
 
     script = (
-        "import os, threading, time\n"
+        "import os, subprocess, sys, threading\n"
         "from pickassist.realtime import renice_threads, thread_ids\n"
         "stop = threading.Event()\n"
         "early = threading.Thread(target=stop.wait); early.start()\n"
+        "worker = subprocess.Popen([sys.executable, '-c', 'import sys; sys.stdin.read()'],\n"
+        "                          stdin=subprocess.PIPE)  # like the world's render workers\n"
         "before = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids()}\n"
         "value = renice_threads(3)\n"
         "late = threading.Thread(target=stop.wait); late.start()\n"
         "after = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids()}\n"
-        "stop.set(); early.join(); late.join()\n"
-        "print(sorted(before), value, sorted(after), len(thread_ids()))\n")
+        "child = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids(worker.pid)}\n"
+        "stop.set(); early.join(); late.join(); worker.stdin.close(); worker.wait()\n"
+        "print(sorted(before).__repr__().replace(' ', ''), value, sorted(after).__repr__().replace(' ', ''),\n"
+        "      sorted(child).__repr__().replace(' ', ''))\n")
     base = os.getpriority(os.PRIO_PROCESS, 0)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                          cwd=REPO, check=True).stdout.split()
     want = min(base + 3, 19)
     assert out[0] == f"[{base}]"  # the start-up: every thread at the launcher's priority
     assert int(out[1]) == want and out[2] == f"[{want}]"
+    assert out[3] == f"[{want}]"  # and the process it had started
 
 
 def test_a_bad_niceness_variable_is_named_and_refused():
