@@ -230,6 +230,45 @@ def test_clean_stop_on_signal(zenoh_router, sig):
         s.close()
 
 
+HANGING_STOP_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import client_config
+    svc = Service("hangsvc", client_config(int(sys.argv[1])))
+
+    def hang_in_stop():
+        time.sleep(60)
+
+    svc.on_close(hang_in_stop)
+    sys.exit(svc.run())
+""")
+
+
+def test_a_stop_that_hangs_ends_the_process_and_says_where(zenoh_router):
+    """Whatever holds a service process after SIGTERM (here a close hook), the process
+    prints its threads' tracebacks and exits by STOP_DEADLINE_S, before the launcher
+    would kill it without a word."""
+    from pickassist.bus.runtime import STOP_DEADLINE_S
+
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-c", HANGING_STOP_SCRIPT, str(zenoh_router.port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    s = open_session(zenoh_router.client_config(), wait_s=5)
+    try:
+        assert wait_until(lambda: "pickassist/alive/hangsvc" in {
+            str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
+        os.kill(proc.pid, signal.SIGTERM)
+        rc = proc.wait(STOP_DEADLINE_S + 20)  # (not the hook's 60 s)
+        err = proc.stderr.read()
+        assert rc == 1, err  # faulthandler's exit
+        assert "Timeout" in err and "in hang_in_stop" in err, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        s.close()
+
+
 def test_client_waiting_for_absent_router_stops_on_signal(zenoh_port):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_port)], env=env,

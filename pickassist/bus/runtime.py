@@ -32,12 +32,14 @@ What the runtime guarantees:
 from __future__ import annotations
 
 import collections
+import faulthandler
 import heapq
 import itertools
 import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -236,6 +238,13 @@ class Subscription:
         if pump is not None:
             pump.join(timeout_s)
 
+
+STOP_DEADLINE_S = 4.0
+"""A service process still running this long after its SIGINT / SIGTERM prints every
+thread's traceback to stderr and exits (``faulthandler``), inside the launcher's 5 s
+grace (:class:`~pickassist.launcher.Launcher` ``grace_s``) before its SIGKILL.  In cell
+runs a world or an executor now and then logged ``stopped`` (its session closed) and
+was still running 5 s later; the dump says where the next one is."""
 
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
 """Set by the launcher for its children: a service whose parent is no longer that process
@@ -560,7 +569,7 @@ class Service:
         old = {}
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                old[sig] = signal.signal(sig, lambda signum, frame: self.stop())
+                old[sig] = signal.signal(sig, lambda signum, frame: self._stop_on_signal())
         try:
             if not self._open():
                 return 0
@@ -603,6 +612,14 @@ class Service:
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
         return self._ready.wait(timeout_s)
+
+    def _stop_on_signal(self) -> None:
+        """SIGINT / SIGTERM: stop, and exit :data:`STOP_DEADLINE_S` later whatever is
+        still running (its threads' tracebacks go to stderr first); the deadline holds
+        through the interpreter's own exit."""
+        if not self._stop.is_set():
+            faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True, file=sys.stderr)
+        self.stop()
 
     def stop(self, join_s: float = 5.0) -> None:
         """Ask the service to stop; from another thread, also wait for it (up to ``join_s``)."""
