@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import time
@@ -243,7 +244,7 @@ def test_a_services_start_up_runs_at_the_launchers_priority_then_every_thread_is
     import sys
 
     script = (
-        "import os, subprocess, sys, threading\n"
+        "import json, os, subprocess, sys, threading\n"
         "from pickassist.realtime import renice_threads, thread_ids\n"
         "stop = threading.Event()\n"
         "early = threading.Thread(target=stop.wait); early.start()\n"
@@ -255,15 +256,15 @@ def test_a_services_start_up_runs_at_the_launchers_priority_then_every_thread_is
         "after = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids()}\n"
         "child = {os.getpriority(os.PRIO_PROCESS, t) for t in thread_ids(worker.pid)}\n"
         "stop.set(); early.join(); late.join(); worker.stdin.close(); worker.wait()\n"
-        "print(sorted(before).__repr__().replace(' ', ''), value, sorted(after).__repr__().replace(' ', ''),\n"
-        "      sorted(child).__repr__().replace(' ', ''))\n")
+        "print(json.dumps([sorted(before), value, sorted(after), sorted(child)]))\n")
     base = os.getpriority(os.PRIO_PROCESS, 0)
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
-                         cwd=REPO, check=True).stdout.split()
+    before, value, after, child = json.loads(subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=REPO,
+        check=True).stdout)
     want = min(base + 3, 19)
-    assert out[0] == f"[{base}]"  # the start-up: every thread at the launcher's priority
-    assert int(out[1]) == want and out[2] == f"[{want}]"
-    assert out[3] == f"[{want}]"  # and the process it had started
+    assert before == [base]  # the start-up: every thread at the launcher's priority
+    assert value == want and after == [want]
+    assert child == [want]  # and the process it had started
 
 
 def test_a_bad_niceness_variable_is_named_and_refused():
