@@ -32,8 +32,9 @@ import threading
 from collections.abc import Iterable
 
 __all__ = ["NICENESS_ENV", "PRIORITY_ENV", "ZENOH_THREAD_PREFIXES", "RealtimeNotPermitted",
-           "check_priority", "child_processes", "fifo_permitted", "niceness_from_env", "priority_from_env",
-           "raise_threads", "renice_threads", "thread_ids", "thread_name", "thread_policy"]
+           "check_priority", "child_processes", "fifo_permitted", "niceness_from_env",
+           "priority_from_env", "raise_threads", "renice_threads", "thread_ids", "thread_name",
+           "thread_policy"]
 
 PRIORITY_ENV = "PICKASSIST_REALTIME_PRIORITY"
 """Environment variable: a service started with it raises its threads to ``SCHED_FIFO``
@@ -158,8 +159,8 @@ def niceness_from_env(environ=os.environ) -> int | None:
     try:
         value = int(raw)
     except ValueError:
-        raise ValueError(f"{NICENESS_ENV}: {raw!r} is not a niceness (an integer -20..19)") from None
-    if not -20 <= value <= 19:
+        value = None
+    if value is None or not -20 <= value <= 19:
         raise ValueError(f"{NICENESS_ENV}: {raw!r} is not a niceness (an integer -20..19)")
     return value or None
 
