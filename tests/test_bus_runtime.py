@@ -289,6 +289,9 @@ def test_configs_are_local_and_never_scout():
     for name in ("client", "router", "compose", "compose-router"):
         cfg = load_config(name)
         assert cfg["scouting"]["multicast"]["enabled"] is False
+        # on by default: the first message over ~3 KB a session sends is 15-18 ms late
+        # (config/*.json5 comment; benchmarks/bench_shared_memory.py)
+        assert cfg["transport"]["shared_memory"]["enabled"] is False
         if name in ("client", "router"):
             eps = cfg.get("connect", {}).get("endpoints", []) + cfg.get("listen", {}).get("endpoints", [])
             assert eps and all(e.startswith("tcp/127.0.0.1:") for e in eps)
