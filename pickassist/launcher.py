@@ -3,8 +3,8 @@
 DESIGN §7: the router runs inside the launcher (no zenohd needed on a laptop); each
 service is ``python -m services.<name>`` as a child, its output prefixed with its name;
 a service that dies is restarted with exponential backoff; Ctrl-C (SIGINT) or SIGTERM
-stops every child by its PID (SIGTERM, then SIGKILL after a grace period) and closes the
-router.  Liveliness tokens (``pickassist/alive/<service>``) tell which services are up.
+stops every child by its PID (SIGTERM, then SIGKILL after a grace period, once the child
+has printed its threads' tracebacks) and closes the router.  Liveliness tokens (``pickassist/alive/<service>``) tell which services are up.
 
 Each child runs at its service's niceness (:data:`pickassist.cell.CELL_NICENESS`: the
 world, the slow perception services and the recorder below the hand → plan path; the
@@ -42,6 +42,10 @@ from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, 
 from pickassist.errors import UserError
 
 __all__ = ["Launcher", "Child"]
+
+TRACEBACK_WAIT_S = 0.5
+"""How long a child still running at the end of its grace gets to print its threads'
+tracebacks (:data:`~pickassist.bus.runtime.TRACEBACK_SIGNAL`) before its SIGKILL."""
 
 
 @dataclass
@@ -270,7 +274,9 @@ class Launcher:
             try:
                 child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self.say("launcher", f"{child.name} did not stop in {self.grace_s:.0f} s: killing it")
+                self.say("launcher", f"{child.name} did not stop in {self.grace_s:.0f} s: killing it "
+                                     "after its threads' tracebacks")
+                self._dump_tracebacks(child)
                 child.proc.kill()
                 child.proc.wait()
         for child in self.children:
@@ -283,6 +289,18 @@ class Launcher:
             self.router.close()
             self.router = None
         self.say("launcher", "stopped")
+
+    @staticmethod
+    def _dump_tracebacks(child: Child, wait_s: float = TRACEBACK_WAIT_S) -> None:
+        """Ask a stuck child for its threads' tracebacks (it prints them and goes on; they
+        reach our output through its pipe) and give it ``wait_s`` to write them."""
+        from pickassist.bus.runtime import TRACEBACK_SIGNAL
+
+        try:
+            child.proc.send_signal(TRACEBACK_SIGNAL)
+            child.proc.wait(timeout=wait_s)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
 
     def run(self, until: Callable[[], bool] | None = None, period_s: float = 0.2) -> int:
         """Supervise until SIGINT/SIGTERM (or ``until()`` is true), then stop everything."""

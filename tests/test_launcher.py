@@ -6,6 +6,8 @@ import io
 import json
 import os
 import signal
+import sys
+import textwrap
 import time
 
 import pytest
@@ -275,3 +277,40 @@ def test_a_bad_niceness_variable_is_named_and_refused():
     for bad in ("ten", "20", "-21", "1.5"):
         with pytest.raises(ValueError, match=NICENESS_ENV):
             niceness_from_env({NICENESS_ENV: bad})
+
+
+STUCK_IN_C_SCRIPT = textwrap.dedent("""
+    import re, sys
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import load_config
+    svc = Service("predictor", load_config("client", connect=[sys.argv[1]]))
+
+    def stuck_in_c():
+        # one C call that holds the GIL for as long as it runs: no Python signal handler
+        # (so no SIGTERM, no stop deadline) gets a turn
+        re.fullmatch(r"(a+)+b", "a" * 64)
+
+    svc.every(0.05, stuck_in_c)
+    sys.exit(svc.run())
+""")
+
+
+def test_a_child_stuck_past_its_grace_prints_where_before_it_is_killed(tmp_path):
+    out = io.StringIO()
+    launcher = Launcher(["predictor"], CellOptions(runs_dir=str(tmp_path)), port=0, out=out, grace_s=1.0,
+                        niceness={}, realtime={})
+    child = launcher.children[0]
+    child.cmd = [sys.executable, "-c", STUCK_IN_C_SCRIPT, launcher.endpoint]
+    launcher.start()
+    try:
+        ok, _, seen = launcher.wait_alive(timeout_s=15.0)
+        assert ok, (seen, out.getvalue()[-2000:])
+        pid = child.proc.pid
+    finally:
+        launcher.stop()
+    assert not _alive(pid)
+    text = out.getvalue()
+    assert "predictor did not stop in 1 s" in text, text[-2000:]
+    # faulthandler's dump, through the child's pipe: the frame it is stuck in
+    assert "in stuck_in_c" in text, text[-3000:]
+    assert launcher.children[0].exit_codes[-1] == -signal.SIGKILL

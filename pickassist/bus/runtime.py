@@ -246,6 +246,13 @@ grace (:class:`~pickassist.launcher.Launcher` ``grace_s``) before its SIGKILL.  
 runs a world or an executor now and then logged ``stopped`` (its session closed) and
 was still running 5 s later; the dump says where the next one is."""
 
+TRACEBACK_SIGNAL = signal.SIGUSR1
+"""On this signal a service process prints every thread's traceback to stderr and goes on
+(``faulthandler``, in C: also while the main thread is inside a C call that holds the
+GIL, where no Python signal handler runs, so SIGTERM cannot arm :data:`STOP_DEADLINE_S`).
+The launcher sends it to a child still running at the end of its grace, before SIGKILL.
+A cell run's executor was killed that way without a line after SIGTERM."""
+
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
 """Set by the launcher for its children: a service whose parent is no longer that process
 stops (see :meth:`Service.run`)."""
@@ -570,6 +577,7 @@ class Service:
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old[sig] = signal.signal(sig, lambda signum, frame: self._stop_on_signal())
+            faulthandler.register(TRACEBACK_SIGNAL, file=sys.stderr, all_threads=True)
         try:
             if not self._open():
                 return 0
@@ -599,6 +607,8 @@ class Service:
             self._close()
             for sig, handler in old.items():
                 signal.signal(sig, handler)
+            if old:
+                faulthandler.unregister(TRACEBACK_SIGNAL)
             self._stopped.set()
 
     def start(self, wait_ready_s: float | None = 10.0) -> "Service":
