@@ -286,6 +286,7 @@ STUCK_IN_C_SCRIPT = textwrap.dedent("""
     svc = Service("predictor", load_config("client", connect=[sys.argv[1]]))
 
     def stuck_in_c():
+        print("entering the C call", flush=True)
         # one C call that holds the GIL for as long as it runs: no Python signal handler
         # (so no SIGTERM, no stop deadline) gets a turn
         re.fullmatch(r"(a+)+b", "a" * 64)
@@ -305,6 +306,7 @@ def test_a_child_stuck_past_its_grace_prints_where_before_it_is_killed(tmp_path)
     try:
         ok, _, seen = launcher.wait_alive(timeout_s=15.0)
         assert ok, (seen, out.getvalue()[-2000:])
+        assert wait_until(lambda: "entering the C call" in out.getvalue(), 10.0), out.getvalue()[-2000:]
         pid = child.proc.pid
     finally:
         launcher.stop()
