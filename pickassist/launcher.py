@@ -4,7 +4,8 @@ DESIGN §7: the router runs inside the launcher (no zenohd needed on a laptop); 
 service is ``python -m services.<name>`` as a child, its output prefixed with its name;
 a service that dies is restarted with exponential backoff; Ctrl-C (SIGINT) or SIGTERM
 stops every child by its PID (SIGTERM, then SIGKILL after a grace period, once the child
-has printed its threads' tracebacks) and closes the router.  Liveliness tokens (``pickassist/alive/<service>``) tell which services are up.
+has printed its threads' tracebacks) and closes the router.  Liveliness tokens
+(``pickassist/alive/<service>``) tell which services are up.
 
 Each child runs at its service's niceness (:data:`pickassist.cell.CELL_NICENESS`: the
 world, the slow perception services and the recorder below the hand → plan path; the

@@ -269,6 +269,44 @@ def test_a_stop_that_hangs_ends_the_process_and_says_where(zenoh_router):
         s.close()
 
 
+RESET_SIGNAL_SCRIPT = textwrap.dedent("""
+    import signal, sys
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import client_config
+    svc = Service("resetsvc", client_config(int(sys.argv[1])))
+    # as the executor does: SIGUSR1 is the operator's protective-stop reset
+    signal.signal(signal.SIGUSR1, lambda s, f: print("reset requested", flush=True))
+    sys.exit(svc.run())
+""")
+
+
+def test_the_traceback_signal_leaves_a_services_own_signal_handlers_alone(zenoh_router):
+    from pickassist.bus.runtime import TRACEBACK_SIGNAL
+
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-c", RESET_SIGNAL_SCRIPT, str(zenoh_router.port)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    s = open_session(zenoh_router.client_config(), wait_s=5)
+    try:
+        assert wait_until(lambda: "pickassist/alive/resetsvc" in {
+            str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
+        os.kill(proc.pid, signal.SIGUSR1)
+        time.sleep(0.5)
+        os.kill(proc.pid, TRACEBACK_SIGNAL)
+        time.sleep(0.5)
+        assert proc.poll() is None, "the traceback signal must not end the service"
+        os.kill(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err[-2000:]
+        assert "reset requested" in out, (out, err[-2000:])
+        assert "most recent call first" in err, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        s.close()
+
+
 def test_client_waiting_for_absent_router_stops_on_signal(zenoh_port):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_port)], env=env,
@@ -289,7 +327,7 @@ def test_configs_are_local_and_never_scout():
     for name in ("client", "router", "compose", "compose-router"):
         cfg = load_config(name)
         assert cfg["scouting"]["multicast"]["enabled"] is False
-        # on by default: the first message over ~3 KB a session sends is 15-18 ms late
+        # on by default: a session's first messages over ~3 KB came 8-16 ms late
         # (config/*.json5 comment; benchmarks/bench_shared_memory.py)
         assert cfg["transport"]["shared_memory"]["enabled"] is False
         if name in ("client", "router"):

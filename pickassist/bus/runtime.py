@@ -246,12 +246,13 @@ grace (:class:`~pickassist.launcher.Launcher` ``grace_s``) before its SIGKILL.  
 runs a world or an executor now and then logged ``stopped`` (its session closed) and
 was still running 5 s later; the dump says where the next one is."""
 
-TRACEBACK_SIGNAL = signal.SIGUSR1
+TRACEBACK_SIGNAL = signal.SIGUSR2
 """On this signal a service process prints every thread's traceback to stderr and goes on
 (``faulthandler``, in C: also while the main thread is inside a C call that holds the
 GIL, where no Python signal handler runs, so SIGTERM cannot arm :data:`STOP_DEADLINE_S`).
 The launcher sends it to a child still running at the end of its grace, before SIGKILL.
-A cell run's executor was killed that way without a line after SIGTERM."""
+A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
+that is the executor's protective-stop reset."""
 
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
 """Set by the launcher for its children: a service whose parent is no longer that process
