@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -244,29 +245,37 @@ HANGING_STOP_SCRIPT = textwrap.dedent("""
 """)
 
 
+@contextlib.contextmanager
+def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIPE):
+    """``python -c script <router port>`` once its service ``name`` is alive; killed (by
+    its PID) on the way out if the test left it running."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-c", script, str(router.port)], env=env,
+                            stdout=stdout, stderr=subprocess.PIPE, text=True)
+    s = open_session(router.client_config(), wait_s=5)
+    try:
+        assert wait_until(lambda: f"pickassist/alive/{name}" in {
+            str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        s.close()
+
+
 def test_a_stop_that_hangs_ends_the_process_and_says_where(zenoh_router):
     """Whatever holds a service process after SIGTERM (here a close hook), the process
     prints its threads' tracebacks and exits by STOP_DEADLINE_S, before the launcher
     would kill it without a word."""
     from pickassist.bus.runtime import STOP_DEADLINE_S
 
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", HANGING_STOP_SCRIPT, str(zenoh_router.port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    s = open_session(zenoh_router.client_config(), wait_s=5)
-    try:
-        assert wait_until(lambda: "pickassist/alive/hangsvc" in {
-            str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
+    with _alive_service_process(HANGING_STOP_SCRIPT, zenoh_router, "hangsvc", stdout=subprocess.DEVNULL) as proc:
         os.kill(proc.pid, signal.SIGTERM)
         rc = proc.wait(STOP_DEADLINE_S + 20)  # (not the hook's 60 s)
         err = proc.stderr.read()
         assert rc == 1, err  # faulthandler's exit
         assert "Timeout" in err and "in hang_in_stop" in err, err[-2000:]
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-        s.close()
 
 
 RESET_SIGNAL_SCRIPT = textwrap.dedent("""
@@ -283,13 +292,7 @@ RESET_SIGNAL_SCRIPT = textwrap.dedent("""
 def test_the_traceback_signal_leaves_a_services_own_signal_handlers_alone(zenoh_router):
     from pickassist.bus.runtime import TRACEBACK_SIGNAL
 
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", RESET_SIGNAL_SCRIPT, str(zenoh_router.port)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s = open_session(zenoh_router.client_config(), wait_s=5)
-    try:
-        assert wait_until(lambda: "pickassist/alive/resetsvc" in {
-            str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
+    with _alive_service_process(RESET_SIGNAL_SCRIPT, zenoh_router, "resetsvc") as proc:
         os.kill(proc.pid, signal.SIGUSR1)
         time.sleep(0.5)
         os.kill(proc.pid, TRACEBACK_SIGNAL)
@@ -300,11 +303,6 @@ def test_the_traceback_signal_leaves_a_services_own_signal_handlers_alone(zenoh_
         assert proc.returncode == 0, err[-2000:]
         assert "reset requested" in out, (out, err[-2000:])
         assert "most recent call first" in err, err[-2000:]
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-        s.close()
 
 
 def test_client_waiting_for_absent_router_stops_on_signal(zenoh_port):
