@@ -305,6 +305,31 @@ def test_the_traceback_signal_leaves_a_services_own_signal_handlers_alone(zenoh_
         assert "most recent call first" in err, err[-2000:]
 
 
+def test_a_stop_signal_landing_inside_the_loops_wait_takes_no_lock(zenoh_port):
+    """A signal handler runs on the main thread between two bytecodes, also where
+    ``Event.wait()`` holds the event's lock: the handler must not wait for it (a world
+    hung at stop until its stop deadline ended it, its traceback in the handler's
+    ``_wake.set()``)."""
+    import faulthandler
+
+    from pickassist.bus.session import client_config
+
+    svc = Service("sigsvc", client_config(zenoh_port))
+    done = threading.Event()
+
+    def interrupted_inside_wait():
+        with svc._wake._cond:  # what the main thread holds inside _wake.wait()
+            svc._stop_on_signal()
+        done.set()
+
+    threading.Thread(target=interrupted_inside_wait, daemon=True).start()
+    try:
+        assert done.wait(3.0), "the signal handler blocked on a lock its own thread holds"
+        assert svc._stop.is_set()
+    finally:
+        faulthandler.cancel_dump_traceback_later()  # the handler armed the stop deadline
+
+
 def test_client_waiting_for_absent_router_stops_on_signal(zenoh_port):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_port)], env=env,

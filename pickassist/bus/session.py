@@ -125,7 +125,8 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
     cfg : dict
         Configuration (see :func:`load_config`).
     stop : threading.Event, optional
-        While a client waits for its router, setting this gives up: the function returns
+        (or anything with ``is_set()``) While a client waits for its router, setting this
+        gives up: the function returns
         ``None``.  The wait itself happens in a helper thread so the caller's thread stays
         responsive to SIGINT / SIGTERM.
     wait_s : float, optional
