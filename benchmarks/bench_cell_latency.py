@@ -176,6 +176,7 @@ def probe_main(port: int, out_path: str) -> int:
     from pickassist.bus.codec import decode
     from pickassist.bus.session import client_config, open_session
     from pickassist.realtime import RealtimeNotPermitted, raise_threads
+    from pickassist.signal_flag import SignalFlag
 
     session = open_session(client_config(port, name="client"), wait_s=10.0)
     if session is None:
@@ -208,8 +209,8 @@ def probe_main(port: int, out_path: str) -> int:
         print(f"scheduling SCHED_FIFO {PROBE_PRIORITY}", flush=True)
     except RealtimeNotPermitted as exc:
         print(f"scheduling normal ({exc.strerror})", flush=True)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = SignalFlag()  # (stop.set() in the handler could hang inside stop.wait())
+    signal.signal(signal.SIGTERM, lambda *_: stop.raise_from_signal())
     print("ready", flush=True)
     ended = False
     while not stop.wait(0.1):

@@ -41,6 +41,7 @@ from pickassist.bus.session import free_port, open_router
 from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions,
                              service_command)
 from pickassist.errors import UserError
+from pickassist.signal_flag import SignalFlag
 
 __all__ = ["Launcher", "Child"]
 
@@ -305,11 +306,11 @@ class Launcher:
 
     def run(self, until: Callable[[], bool] | None = None, period_s: float = 0.2) -> int:
         """Supervise until SIGINT/SIGTERM (or ``until()`` is true), then stop everything."""
-        stop = threading.Event()
+        stop = SignalFlag()  # a handler that set an Event inside stop.wait() would hang
         previous = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, lambda s, f: stop.set())
+                previous[sig] = signal.signal(sig, lambda s, f: stop.raise_from_signal())
         try:
             while not stop.is_set() and not (until and until()):
                 self.poll()

@@ -51,6 +51,7 @@ from pickassist.bus import keys
 from pickassist.bus.codec import DecodeError, EncodeError, decode, encode
 from pickassist.bus.schemas import SCHEMA_VERSION, compile_all
 from pickassist.bus.session import load_config, open_session
+from pickassist.signal_flag import SignalFlag
 
 #: FIFO depth of streams that are not latest-value streams.
 DEFAULT_FIFO_DEPTH = 1024
@@ -254,24 +255,6 @@ The launcher sends it to a child still running at the end of its grace, before S
 A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
 that is the executor's protective-stop reset."""
 
-class _StopRequest:
-    """A stop asked for by :meth:`Service.stop` (an event) or by a signal (a plain flag:
-    a signal handler must take no lock, see :meth:`Service._stop_on_signal`)."""
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-        self._signalled = False
-
-    def set(self) -> None:
-        self._event.set()
-
-    def signal(self) -> None:
-        self._signalled = True
-
-    def is_set(self) -> bool:
-        return self._signalled or self._event.is_set()
-
-
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
 """Set by the launcher for its children: a service whose parent is no longer that process
 stops (see :meth:`Service.run`)."""
@@ -312,7 +295,7 @@ class Service:
         self._timer_ids = itertools.count()
         self._queries: collections.deque = collections.deque(maxlen=64)
         self._wake = threading.Event()
-        self._stop = _StopRequest()
+        self._stop = SignalFlag()  # raised by SIGINT / SIGTERM, set by stop()
         self._ready = threading.Event()
         self._stopped = threading.Event()
         self._declared: list[Any] = []
@@ -647,13 +630,13 @@ class Service:
         still running (its threads' tracebacks go to stderr first); the deadline holds
         through the interpreter's own exit.
 
-        Takes no lock: a handler runs on the main thread between two bytecodes, also
-        inside ``self._wake.wait()`` with the event's lock held, and ``_wake.set()`` there
-        waited for that lock forever (a world at the end of a covering run, until the
-        stop deadline ended it).  The loop sees the flag at its next wake-up (<= 0.1 s)."""
+        Takes no lock (:mod:`pickassist.signal_flag`): ``_wake.set()`` here, inside the
+        loop's ``_wake.wait()``, waited for the lock its own thread held (a world at the
+        end of a covering run, until the stop deadline ended it).  The loop sees the flag
+        at its next wake-up (<= 0.1 s)."""
         if not self._stop.is_set():
             faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True, file=sys.stderr)
-        self._stop.signal()
+        self._stop.raise_from_signal()
 
     def stop(self, join_s: float = 5.0) -> None:
         """Ask the service to stop; from another thread, also wait for it (up to ``join_s``)."""

@@ -27,6 +27,7 @@ from pickassist.errors import UserError
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
 from pickassist.executor_core.core import ExecutorCore
 from pickassist.executor_core.tasks import OBJECTS
+from pickassist.signal_flag import SignalFlag
 
 __all__ = ["DEFAULT_ACCELERATION_SCALE", "ExecutorService", "main"]
 
@@ -64,7 +65,7 @@ class ExecutorService:
         svc.subscribe("obstacle", self._cb(self.core.on_obstacle, "obstacle"))
         svc.subscribe("hand_observation", self._cb(self.core.on_hand, "hand_observation"))
         svc.every(1.0 / rate_hz, self.tick)
-        self._reset_requested = threading.Event()
+        self._reset_requested = SignalFlag()  # raised by SIGUSR1: its handler must take no lock
         self.ticks = 0
 
     def _cb(self, fn, name):
@@ -75,8 +76,9 @@ class ExecutorService:
         return callback
 
     def request_reset(self) -> None:
-        """Operator reset of a latched protective stop (done on the next tick)."""
-        self._reset_requested.set()
+        """Operator reset of a latched protective stop (done on the next tick); from the
+        SIGUSR1 handler."""
+        self._reset_requested.raise_from_signal()
 
     def tick(self) -> None:
         now = self.clock()
