@@ -438,3 +438,39 @@ def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, mon
         assert [t for t, _ in gen] == ["task_intent", "human_prediction"]
         assert scored  # the intent's probabilities: every candidate scored after the plan
     assert early > 5
+
+
+def test_the_warm_up_plans_for_every_task(setup):
+    from pickassist.predictor_warmup import warm_up
+
+    models, _ = setup
+    done = warm_up(models)
+    assert set(done["plans"]) == set(models)
+    assert all(n > 0 for n in done["plans"].values()), done  # each task's forecast path ran
+
+
+def test_a_warmed_up_model_predicts_the_same_bytes(setup, tmp_path):
+    # The service warms its models up before serving; the replay regression compares a
+    # fresh core with what that warmed service published, so nothing may change.
+    from pickassist.forecast import ForecastConfig
+    from pickassist.models import load_model, save_model
+    from pickassist.predictor_warmup import warm_up
+
+    models, held = setup
+    path = save_model(tmp_path / "m.msgpack", models, ForecastConfig(), {"synthetic": "0" * 64})
+    cold, _ = load_model(path)
+    warm, _ = load_model(path)
+    warm_up(warm)
+
+    def outputs(m):
+        out = []
+        for label, demo in held.items():
+            core = PredictorCore(m)
+            if label == "OCWC":
+                core.on_obstacle(obstacle_of(demo), "env/obstacle")
+            out += [msgpack.packb(o) for outs in run(core, stream(demo)[0]) for _, o in outs]
+        return out
+
+    a = outputs(cold)
+    assert len(a) > 100
+    assert a == outputs(warm)

@@ -3,9 +3,11 @@
 Subscribes ``hands/*`` (every sample, in order: a FIFO, not a latest-value ring, so a
 recording fed to the core reproduces what was published) and ``env/obstacle``;
 publishes ``task/intent``, ``predict/human`` and ``plan/robot`` for each hand sample of
-a motion under way.  A motion that starts where no task's demonstrations start (the
-core's start gate) publishes nothing and is reported once on ``diag/predictor``
-(``motion_not_a_task``).  The models come from a file written by ``pickassist train``.
+a motion under way.  Before it declares itself alive it runs one synthetic motion per
+task through throwaway cores (:mod:`pickassist.predictor_warmup`).  A motion that starts
+where no task's demonstrations start (the core's start gate) publishes nothing and is
+reported once on ``diag/predictor`` (``motion_not_a_task``).  The models come from a file
+written by ``pickassist train``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.models import load_model
 from pickassist.predictor_core import PredictorConfig, PredictorCore
+from pickassist.predictor_warmup import warm_up
 
 __all__ = ["PredictorService", "main"]
 
@@ -68,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     def build():
         loaded.update(load_model(args.model)[0])
         svc = PredictorService(loaded, args.config, args.namespace, args.connect)
+        # before it is alive: the first motion's one-time costs on throwaway cores
+        done = warm_up(loaded, svc.core.config)
+        svc.service.log.info("warm-up: %s plans in %.2f s", done["plans"], done["seconds"])
         # the models are loaded for good: move them out of the collector's way, so a full
         # collection (119 ms under load, measured by bench_cell_latency) does not land
         # between a hand sample and its plan
