@@ -6,7 +6,8 @@ the hand-over point, each solved from the previous solution (the executor's
 :func:`~pickassist.executor_core.safety` check does the same per waypoint), and the same
 poses each solved from the home posture (a plan's first waypoint, far from the seed).  Both methods
 run in this process on the same poses, alternating per pass; the solutions' largest
-joint difference and the worst position error of each are reported.
+joint difference and the worst position error of each are reported.  ``chain``: the seeded
+path solved in one :meth:`UR5eArm.ik_chain` call against :meth:`UR5eArm.ik` pose by pose.
 
 Usage: python benchmarks/bench_ik.py [--points N] [--passes P]
 """
@@ -62,6 +63,27 @@ def main() -> None:
                       "p99_us": float(np.percentile(ts, 99)), "max_position_error_m": float(errs[m])}
         res["speedup_p50"] = res["numeric"]["p50_us"] / res["analytic"]["p50_us"]
         res["max_joint_difference_rad"] = float(np.max(np.abs(sols["analytic"] - sols["numeric"])))
+    # the chain: the same seeded path solved by ik_chain in one call against ik() pose by
+    # pose (the plan check and the moves' joint paths), cache cleared, alternating per pass
+    quats = np.array([down_quat(yaw) for yaw in yaws])
+    chain = {"ik_chain": [], "ik_per_pose": []}
+    for k in range(args.passes):
+        for method in (("ik_chain", "ik_per_pose") if k % 2 == 0 else ("ik_per_pose", "ik_chain")):
+            arm._ik_cache.clear()
+            t = time.perf_counter()
+            if method == "ik_chain":
+                qs_chain, failed = arm.ik_chain(path, quats, HOME_Q)
+                assert failed is None
+            else:
+                seed, qs_pose = HOME_Q.copy(), []
+                for p, o in zip(path, quats):
+                    seed = arm.ik(p, o, seed=seed).q
+                    qs_pose.append(seed)
+            chain[method].append((time.perf_counter() - t) * 1e6 / len(path))
+    out["chain"] = {m: {"median_us_per_pose": float(np.median(ts))} for m, ts in chain.items()}
+    out["chain"]["speedup"] = out["chain"]["ik_per_pose"]["median_us_per_pose"] / \
+        out["chain"]["ik_chain"]["median_us_per_pose"]
+    out["chain"]["identical_solutions"] = bool(np.array_equal(qs_chain, np.array(qs_pose)))
     arm.close()
     print(json.dumps(out))
 

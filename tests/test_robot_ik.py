@@ -93,3 +93,52 @@ def test_closed_form_tcp_positions_match_pybullet_and_leave_the_arm_where_it_was
     want = np.array([arm.fk(q)[0] for q in qs])
     assert got.shape == (40, 3) and np.max(np.abs(got - want)) < 1e-6
     assert arm.tcp_positions(HOME_Q).shape == (1, 3)
+
+
+def _chain_poses():
+    """A seeded path over the workspace (as the plan check and the moves' joint paths ask):
+    up and across the table, the gripper turning about its axis."""
+    top = CELL.table_top_z
+    s = np.linspace(0.0, 1.0, 120)
+    ps = np.stack([-0.15 + 0.45 * s, -0.35 + 0.6 * s, top + 0.05 + 0.3 * np.sin(np.pi * s)], axis=1)
+    os_ = np.array([down_quat(0.5 * np.sin(3 * v)) for v in s])
+    return ps, os_
+
+
+def test_a_chain_of_poses_is_solved_as_pose_by_pose(arm):
+    """ik_chain gives exactly the solutions of ik() called in turn, each seeded by the one
+    before; the errors it reports are the forward kinematics' own."""
+    ps, os_ = _chain_poses()
+    arm._ik_cache.clear()
+    qs, failed = arm.ik_chain(ps, os_, HOME_Q)
+    assert failed is None and qs.shape == (len(ps), 6)
+    arm._ik_cache.clear()
+    seed, one_by_one = HOME_Q, []
+    for p, o in zip(ps, os_):
+        r = arm.ik(p, o, seed=seed)
+        assert r.ok
+        one_by_one.append(r.q)
+        seed = r.q
+    assert np.array_equal(qs, np.array(one_by_one))
+    assert np.allclose(arm.q, qs[-1])
+    # the cache it filled holds the closed form's true errors
+    arm._ik_cache.clear()
+    arm.ik_chain(ps, os_, HOME_Q)
+    for p, o, q in zip(ps[::20], os_[::20], qs[::20]):
+        hit = arm._ik_cache[(p.tobytes(), o.tobytes(), 5e-3, np.radians(2.0), True)]
+        p_fk, o_fk = arm.fk(q)
+        assert abs(np.linalg.norm(p_fk - p) - hit.position_error) < 1e-6
+        assert hit.orientation_error < 1e-5 and hit.ok
+
+
+def test_a_chain_stops_at_its_first_pose_out_of_reach(arm):
+    """The index and result of the first pose not solved, the solutions before it."""
+    ps, os_ = _chain_poses()
+    ps = ps.copy()
+    ps[70:75] = [2.0, 0.0, CELL.table_top_z + 0.2]  # 2 m out
+    qs, failed = arm.ik_chain(ps, os_, HOME_Q)
+    assert failed is not None and failed[0] == 70 and not failed[1].ok
+    assert failed[1].position_error > 0.5
+    assert len(qs) == 70
+    ref, _ = arm.ik_chain(ps[:70], os_[:70], HOME_Q)
+    assert np.array_equal(qs, ref)

@@ -335,15 +335,12 @@ def check_plan(plan: dict, state_q, scene: SafetyScene | PlanCheck, now_ns: int,
     arm = scene.arm
     saved_q = arm.q
     try:
-        qs = np.empty((n, 6))
-        seed = np.asarray(state_q, dtype=float)
-        for i in range(n):
-            r = arm.ik(p[i], o[i], seed=seed, pos_tol=cfg.reach_tol, rot_tol=cfg.rot_tol)
-            if not r.ok:
-                return _reject("unreachable", index=i, position_error_mm=round(r.position_error * 1e3, 2),
-                               orientation_error_deg=round(float(np.degrees(r.orientation_error)), 2))
-            qs[i] = r.q
-            seed = r.q
+        qs, failed = arm.ik_chain(p, o, np.asarray(state_q, dtype=float), pos_tol=cfg.reach_tol,
+                                  rot_tol=cfg.rot_tol)
+        if failed is not None:
+            i, r = failed
+            return _reject("unreachable", index=i, position_error_mm=round(r.position_error * 1e3, 2),
+                           orientation_error_deg=round(float(np.degrees(r.orientation_error)), 2))
         # 7. joint position limits
         lim = arm.limits
         bad = (qs < lim.lower) | (qs > lim.upper)

@@ -122,13 +122,29 @@ def path_joints(arm, q0, path: TcpPath, step_m: float = 0.01, step_rad: float = 
         return np.array([0.0, 1.0]), np.vstack([q0, r_end.q])
     n = max(3, int(np.ceil(max(path.length / step_m, span / step_rad))) + 1)
     ss = np.linspace(0.0, 1.0, n)
-    qs = [q0]
-    for p, o in zip(path.position(ss[1:]), path.orientation(ss[1:])):
-        r = arm.ik(p, o, seed=qs[-1])
-        if not r.ok:
-            return None
-        qs.append(r.q)
-    return ss, np.asarray(qs)
+    qs, failed = arm.ik_chain(path.position(ss[1:]), path.orientation(ss[1:]), q0)
+    if failed is not None:
+        return None
+    return ss, np.vstack([q0[None], qs])
+
+
+def path_tail_joints(arm, path: TcpPath, q_end, tail_m: float, step_m: float = 0.01):
+    """The joint path of ``path``'s last ``tail_m`` (m), solved backwards from its end's
+    IK solution ``q_end``, every ``step_m`` of the TCP: (positions (N, 3), joints (N, 6)),
+    first row the end; None if a point has no closed-form IK solution (the whole path's
+    solution, numerical where it must be, then says) or the path has no length.
+
+    A route that ends beside the box is refused near its end: sweeping this tail before
+    :func:`path_joints` solves the whole path costs ~10 IK solutions instead of ~100.
+    """
+    n = int(np.ceil(min(path.length, tail_m) / step_m))
+    if n < 1 or path.length < 1e-6:
+        return None
+    ss = np.clip(1.0 - np.arange(1, n + 1) * (step_m / path.length), 0.0, 1.0)
+    qs, failed = arm.ik_chain(path.position(ss), path.orientation(ss), q_end, numeric=False)
+    if failed is not None:
+        return None
+    return path.position(np.concatenate([[1.0], ss])), np.vstack([np.asarray(q_end, float)[None], qs])
 
 
 def time_path(path: TcpPath, ss: np.ndarray, qs: np.ndarray, t0_ns: int, v_max: float,

@@ -394,6 +394,81 @@ class UR5eArm:
         self._ik_cache[key] = r
         return r
 
+    def ik_chain(self, positions, orientations, seed, pos_tol: float = 5e-3,
+                 rot_tol: float = np.radians(2.0), numeric: bool = True
+                 ) -> tuple[np.ndarray, tuple[int, IKResult] | None]:
+        """IK of a sequence of poses, each seeded by the solution before it (the first by
+        ``seed``): the solutions :meth:`ik` gives called pose by pose, with its cache.
+
+        The closed-form solutions are checked all at once afterwards, by the closed-form
+        forward kinematics (:meth:`tcp_positions`' frames, within 1e-7 m of :meth:`fk`),
+        instead of a pybullet round trip per pose: a joint path of a move or a plan
+        (``timing.path_joints``, the plan check's reach) costs ~1.6x less
+        (``bench_ik.py``: 94 against 151 us a pose).  A pose without a
+        closed-form solution is solved numerically by :meth:`ik` (``numeric``; else it
+        fails, with an infinite error: the numerical solver's 10-15 ms a pose is not
+        worth it for a check that may be skipped).
+
+        Returns
+        -------
+        (qs, failed)
+            ``qs`` (N, 6), the solutions; ``failed`` None, or (index, IKResult) of the first
+            pose not solved within the tolerances, with ``qs`` then the ones before it.
+            The arm is left at the last solution.
+        """
+        ps = np.asarray(positions, dtype=float)
+        os_ = np.asarray(orientations, dtype=float)
+        n = len(ps)
+        qs = np.empty((n, 6))
+        pending: list[tuple[int, tuple]] = []  # closed-form solutions to check, and their cache keys
+        prev = np.asarray(seed, dtype=float)
+        failed = None
+        for i in range(n):
+            key = (ps[i].tobytes(), os_[i].tobytes(), pos_tol, rot_tol, True)
+            hit = self._ik_cache.get(key)
+            if hit is not None and np.max(np.abs(hit.q - prev)) < 0.5:
+                r = hit
+            else:
+                q = self._ik_analytic(ps[i], os_[i], prev)
+                if q is not None:
+                    qs[i] = prev = q
+                    pending.append((i, key))
+                    continue
+                if not numeric:
+                    failed = (i, IKResult(prev.copy(), np.inf, np.inf, False))
+                    break
+                r = self.ik(ps[i], os_[i], seed=prev, pos_tol=pos_tol, rot_tol=rot_tol)
+            if not r.ok:
+                failed = (i, r)
+                break
+            qs[i] = prev = r.q
+        if pending:
+            idx = np.array([i for i, _ in pending])
+            pe, oe = self._pose_errors(qs[idx], ps[idx], os_[idx])
+            if len(self._ik_cache) > 20000:
+                self._ik_cache.clear()
+            for (i, key), e_p, e_o in zip(pending, pe, oe):
+                r = IKResult(qs[i].copy(), float(e_p), float(e_o), bool(e_p <= pos_tol and e_o <= rot_tol))
+                self._ik_cache[key] = r
+                if not r.ok and (failed is None or i < failed[0]):
+                    failed = (i, r)
+        if failed is not None:
+            qs = qs[:failed[0]]
+        if len(qs):
+            self.set_joints(qs[-1])
+        return qs, failed
+
+    def _pose_errors(self, qs, positions, orientations) -> tuple[np.ndarray, np.ndarray]:
+        """Position (m) and orientation (rad) errors of the TCP at joints ``qs`` (N, 6) from
+        the wanted poses, in closed form."""
+        flange = np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
+        tcp = self._base @ flange @ self._tcp_in_flange  # world <- TCP
+        pe = np.linalg.norm(tcp[:, :3, 3] - positions, axis=1)
+        want = np.array([_mat(o) for o in orientations])
+        # the chord: |R - W|_F = 2 sqrt(2) sin(angle / 2) (well conditioned near 0)
+        chord = np.linalg.norm(tcp[:, :3, :3] - want, axis=(1, 2)) / (2.0 * np.sqrt(2.0))
+        return pe, 2.0 * np.arcsin(np.clip(chord, 0.0, 1.0))
+
     def _ik_solve(self, target, want_o, seed, pos_tol, rot_tol, refine_tol, max_refine, fast, analytic):
         if want_o is not None and analytic:
             q = self._ik_analytic(target, want_o, seed)
