@@ -1028,12 +1028,12 @@ def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(ar
     assert released["subtask"] == "CO-R"
 
 
-def _hand_over_at_the_box_corner(arm):
+def _hand_over_at_the_box_corner(arm, cfg=None):
     """OHTH_screw with the person's hand resting at the box's corner (cell run OHTH_screw
     seed 3: 6 mm past its +x face, 14 mm beside it, below its top) and plans that never
     reach it: (events, diags)."""
     hand_end = np.array([0.256, -0.084, 0.918])
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
     too_high = HO_POINT + [0.0, 0.0, 0.9]
     plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
@@ -1108,6 +1108,48 @@ def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):
     core2._kinematics()
     with pytest.raises(_Failed):
         core2._move_to(core2.tcp_position + [0.0, 0.012, 0.0], down_quat(), T0, "retreat", leaving=True)
+
+
+def test_meeting_routes_refused_near_their_end_are_refused_before_their_whole_path_is_solved(
+        arm, monkeypatch):
+    """The routes to a hand at the box's corner come within the margin near their end: the
+    last 10 cm, solved backwards from the end, refuses them before the whole joint path
+    is solved (``tail_check``).  The meeting moves taken and the hand-over are those of
+    the check without it."""
+    import pickassist.executor_core.core as core_module
+
+    solved, taken = [], []
+    real_path_joints, real_meet = core_module.path_joints, ExecutorCore._meet
+
+    def path_joints(*args, **kwargs):
+        solved.append(1)
+        return real_path_joints(*args, **kwargs)
+
+    def meet(self, *args, **kwargs):
+        traj = real_meet(self, *args, **kwargs)
+        if traj is not None:
+            taken.append(traj)
+        return traj
+
+    monkeypatch.setattr(core_module, "path_joints", path_joints)
+    monkeypatch.setattr(ExecutorCore, "_meet", meet)
+    runs = {}
+    for tail in (0.10, 0.0):
+        solved.clear()
+        taken.clear()
+        arm._ik_cache.clear()
+        events, diags = _hand_over_at_the_box_corner(arm, replace(ExecutorConfig(), tail_check=tail))
+        assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+        refused = [d["message"] for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
+        runs[tail] = (len(solved), list(taken), refused, [(e["subtask"], e["event"]) for e in events])
+    (n_tail, taken_tail, refused_tail, ev_tail), (n_full, taken_full, refused_full, ev_full) = runs[0.10], runs[0.0]
+    by_tail = [m for m in refused_tail if "at=the move's last 10 cm" in m]
+    assert by_tail and len(refused_tail) == len(refused_full), (refused_tail, refused_full)
+    assert n_tail <= n_full - len(by_tail), (n_tail, n_full)
+    assert ev_tail == ev_full
+    assert len(taken_tail) == len(taken_full) >= 1
+    for a, b in zip(taken_tail, taken_full):
+        assert np.array_equal(a.times_ns, b.times_ns) and np.array_equal(a.q, b.q)
 
 
 def test_box_grown_towards_the_tool_by_the_handed_over_object_is_not_taken(arm):

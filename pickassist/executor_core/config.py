@@ -101,6 +101,15 @@ class ExecutorConfig:
     tcp_speed: float = 0.75
     """Largest TCP speed of the executor's own moves (m/s): the peak of the minimum-jerk
     moves they replaced (0.4 m/s on average)."""
+    tail_check: float = 0.10
+    """A rounded route's last this far (m) is swept from its end, solved backwards from the
+    end's IK solution, before the whole route's joint path is solved and swept (0: not).
+    The routes refused are those that end beside the box, within the margin near their end
+    (:func:`~pickassist.executor_core.safety.sweep_clearance`); the lift's meeting of a
+    hand beside the screw box tried 7 routes in one control step, 6 of them refused.  A
+    refusal there takes the route to end on the end's IK solution, as the end pose's check
+    does; the 40 replays of a series gave the same subtask ends, warnings and box distances
+    with it as without."""
     corner_radius: float = 0.05
     """An own move through via points rounds each corner, from this far (m) before it to
     this far after it (:mod:`~pickassist.executor_core.tcp_path`), and goes through it

@@ -72,7 +72,7 @@ from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
 from pickassist.executor_core.tcp_path import TcpPath
-from pickassist.executor_core.timing import joint_segment, path_joints, straight_leg, time_path
+from pickassist.executor_core.timing import joint_segment, path_joints, path_tail_joints, straight_leg, time_path
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
 from pickassist.robot.model import ARM_JOINT_NAMES
@@ -1162,6 +1162,13 @@ class ExecutorCore:
             bad = pose_clearance(self.scene, end.q, safety) if end.ok else None
             if bad is not None:
                 bad.details["at"] = "the move's end"
+            elif end.ok and self.cfg.tail_check > 0.0:
+                tail = path_tail_joints(self.arm, path, end.q, self.cfg.tail_check)
+                if tail is not None:
+                    bad = sweep_clearance(self.scene, tail[1], safety, tcp=tail[0])
+                    if bad is not None:
+                        bad.details["at"] = (f"the move's last {self.cfg.tail_check * 100:.0f} cm, "
+                                             "samples from its end")
             joints = path_joints(self.arm, q, path) if bad is None else None
             if joints is not None:
                 bad = sweep_clearance(self.scene, joints[1], safety, from_end=True,
