@@ -471,6 +471,35 @@ def test_first_plan_is_reached_on_a_checked_connecting_move(arm):
     assert core.follower.lag < 0.05  # it tracked the checked path closely
 
 
+def test_first_plan_behind_its_connecting_move_is_followed_without_a_blend(arm):
+    """The first plan of a fetch, 15 cm from the arm at rest: the move to its start starts
+    at rest where the arm is, so it is followed from its start (not blended in from the
+    held reference, whose rising weight kept a covering's or a fetch's arm at rest for
+    120-150 ms after the plan came, replayed cell runs): the arm leaves its rest by 0.01
+    rad in the move's 20 ms delay plus its time-optimal acceleration from rest."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    start = core.tcp_position + [0.15, 0.0, -0.05]
+    tt, pp, oo, _ = segment(start, HO_POINT, down_quat(), down_quat(), t, 3.0)
+    t_plan, q_rest = t, core.follower.q.copy()
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    traj = core.follower.traj
+    # the time-optimal move from rest: 0.01 rad of its largest joint change in sqrt(2 d / a)
+    dq = traj.q[-1] - q_rest
+    j = int(np.argmax(np.abs(traj.q[min(len(traj.q) - 1, 40)] - q_rest)))
+    a = core.cfg.limit_fraction * core.arm.limits.acceleration[j]
+    bound_ns = 20_000_000 + int(np.sqrt(2 * 0.01 / a) * 1e9) + 2 * DT
+    left = None
+    while left is None and t < t_plan + 1_000_000_000:
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        assert core.follower.lag < 0.005  # on the checked move's own reference
+        if np.max(np.abs(core.follower.q - q_rest)) > 0.01:
+            left = t - t_plan
+        t += DT
+    assert left is not None and left <= bound_ns, (left, bound_ns, dq)
+
+
 def _parked_beside_the_box(arm, box, depth):
     core = ExecutorCore(arm=arm, obstacle=box)
     t = _enter(core, "OHTR_screwdriver", "FO", T0)

@@ -820,22 +820,32 @@ class ExecutorCore:
             return v
         # starting to follow (not blending between plans): reach the plan's start on a
         # checked joint path first, so the arm never cuts an unchecked corner to it
-        traj, why = self._connected(traj, now)
-        if traj is None:
+        connected, why = self._connected(traj, now)
+        if connected is None:
             v = Verdict(False, "clearance", why, v.times_ns, v.joints, v.gripper)
             self.last_verdict = v
             self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
             return v
         self._blend = self._blend_next = None  # (checks made for the motion before this one)
-        self._take_plan(msg, traj, live, now)
+        self._take_plan(msg, connected, live, now, from_rest=connected is not traj)
         return v
 
-    def _take_plan(self, msg: dict, traj: JointTrajectory, live: bool, now: int) -> None:
-        """Follow ``traj`` (``msg``'s checked joint trajectory) from ``now``."""
+    def _take_plan(self, msg: dict, traj: JointTrajectory, live: bool, now: int,
+                   from_rest: bool = False) -> None:
+        """Follow ``traj`` (``msg``'s checked joint trajectory) from ``now``.
+
+        ``from_rest``: it starts with the move from the arm to the plan's start, from rest
+        (:meth:`_connected`), and is followed from its start without a blend, like the
+        executor's own moves, when the arm and its reference rest there
+        (:meth:`JointFollower.follow`).  Blended in from the held reference, the arm left
+        its rest by 0.01 rad 120-150 ms after a covering's or a fetch's first plan came, and
+        90 ms unblended (20 replayed cell runs; the moves' 20 ms delay and the acceleration
+        from rest are the 90 ms).
+        """
         self._pending_plan = None
         self._live_plan = live
         self._live_plan_until = int(plan_arrays(msg)[0][-1])  # the plan's own end, before any slowing
-        self.follower.follow(traj, now)
+        self.follower.follow(traj, now, from_rest=from_rest)
         self.paused = False
         stage = self._stage()
         if isinstance(stage, _FollowPlans):

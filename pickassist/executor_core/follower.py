@@ -128,7 +128,8 @@ class JointFollower:
     def follow(self, traj: JointTrajectory, now_ns: int, from_rest: bool = False) -> None:
         """Follow ``traj`` from now on, blending from the current reference.
 
-        ``from_rest``: ``traj`` starts at rest where the arm is (the executor's own moves),
+        ``from_rest``: ``traj`` starts at rest where the arm is (the executor's own moves,
+        and a plan behind the move from the arm to its start),
         so if the reference is at rest too (no trajectory, or the last one has ended) it is
         followed from its start without a blend: blended in from a held reference, a 0.5 s
         move lagged 0.06 rad behind its own start (the blend's weight still rising) and
