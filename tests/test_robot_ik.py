@@ -142,3 +142,7 @@ def test_a_chain_stops_at_its_first_pose_out_of_reach(arm):
     assert len(qs) == 70
     ref, _ = arm.ik_chain(ps[:70], os_[:70], HOME_Q)
     assert np.array_equal(qs, ref)
+    # without the numerical solver the pose with no closed-form solution fails at once
+    qs_fast, failed_fast = arm.ik_chain(ps, os_, HOME_Q, numeric=False)
+    assert failed_fast[0] == 70 and failed_fast[1].position_error == np.inf
+    assert np.array_equal(qs_fast, qs)
