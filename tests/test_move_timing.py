@@ -122,3 +122,31 @@ def test_a_joint_segment_is_the_time_optimal_trapezoid_on_its_line(dq, trapezoid
 def test_a_joint_segment_that_goes_nowhere_holds_one_step():
     t, q = joint_segment(HOME_Q, HOME_Q, 0, 2.5, 4.0)
     assert list(t) == [0, 20_000_000] and np.allclose(q, [HOME_Q, HOME_Q])
+
+
+def test_a_paths_tail_is_solved_backwards_from_its_end(arm):
+    """path_tail_joints: the last tail_m of a rounded route every step_m, from the end's IK
+    solution backwards, each posture putting the TCP on the path; the whole of a path
+    shorter than the tail; None for a path of no length."""
+    from pickassist.executor_core.tcp_path import TcpPath
+    from pickassist.executor_core.timing import path_joints, path_tail_joints
+
+    p0, _ = arm.fk(HOME_Q)
+    pts = [p0, p0 + [0.25, 0.0, -0.05], p0 + [0.30, -0.20, -0.15]]
+    path = TcpPath(pts, [down_quat()] * 3, 0.05)
+    end = arm.ik(path.position(1.0), path.orientation(1.0), seed=HOME_Q)
+    assert end.ok
+    tcp, qs = path_tail_joints(arm, path, end.q, 0.10)
+    assert np.array_equal(qs[0], end.q) and len(qs) == 11  # the end, then every 1 cm back
+    np.testing.assert_allclose(arm.tcp_positions(qs), tcp, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(tcp, axis=0), axis=1), 0.01, atol=2e-3)
+    # the same postures the whole path's forward solution reaches there (one branch)
+    ss, full = path_joints(arm, HOME_Q, path)
+    assert np.max(np.abs(full[-1] - end.q)) < 1e-6
+    short = TcpPath([p0, p0 + [0.04, 0.0, 0.0]], [down_quat()] * 2, 0.05)
+    end_s = arm.ik(short.position(1.0), short.orientation(1.0), seed=HOME_Q)
+    tcp_s, qs_s = path_tail_joints(arm, short, end_s.q, 0.10)
+    np.testing.assert_allclose(tcp_s[-1], p0, atol=1e-6)  # back to the start
+    np.testing.assert_allclose(qs_s[-1], HOME_Q, atol=1e-3)
+    still = TcpPath([p0, p0], [down_quat()] * 2, 0.05)
+    assert path_tail_joints(arm, still, HOME_Q, 0.10) is None
