@@ -827,6 +827,7 @@ class ExecutorCore:
             self._diag("warning", "plan_rejected", f"seq {msg.get('seq')}: {v.describe()}", now)
             return v
         self._blend = self._blend_next = None  # (checks made for the motion before this one)
+        # (a new trajectory only when the move from the arm at rest was put before the plan)
         self._take_plan(msg, connected, live, now, from_rest=connected is not traj)
         return v
 

@@ -274,10 +274,14 @@ class UR5eArm:
         8 us a configuration against 57-76 us for :meth:`fk` through pybullet, which the
         swept clearance check called for every waypoint of every plan.
         """
-        qs = np.atleast_2d(np.asarray(qs, dtype=float))
-        flange = np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
+        flange = self._flange_poses(qs)
         tcp = flange[:, :3, :3] @ self._tcp_in_flange[:3, 3] + flange[:, :3, 3]  # TCP in the UR base
         return tcp @ self._base[:3, :3].T + self._base[:3, 3]
+
+    def _flange_poses(self, qs) -> np.ndarray:
+        """(N, 4, 4) flange poses in the UR base at each row of joints ``qs``, in closed form."""
+        qs = np.atleast_2d(np.asarray(qs, dtype=float))
+        return np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
 
     def joint_reach(self) -> np.ndarray:
         """Per arm joint, a bound (m) on how far any point of the links it moves lies from
@@ -461,8 +465,7 @@ class UR5eArm:
     def _pose_errors(self, qs, positions, orientations) -> tuple[np.ndarray, np.ndarray]:
         """Position (m) and orientation (rad) errors of the TCP at joints ``qs`` (N, 6) from
         the wanted poses, in closed form."""
-        flange = np.array([self._analytic.forward_kinematics(*q) for q in qs]).reshape(-1, 4, 4)
-        tcp = self._base @ flange @ self._tcp_in_flange  # world <- TCP
+        tcp = self._base @ self._flange_poses(qs) @ self._tcp_in_flange  # world <- TCP
         pe = np.linalg.norm(tcp[:, :3, 3] - positions, axis=1)
         want = np.array([_mat(o) for o in orientations])
         # the chord: |R - W|_F = 2 sqrt(2) sin(angle / 2) (well conditioned near 0)
