@@ -14,7 +14,8 @@ Per hand sample, while a motion is under way (Qian et al., §4):
 4. the decided task (the last one whose probability passed ``decide_probability`` on
    ``decide_samples`` samples in a row - ``decide_samples_alone`` when the start gate
    admitted that task alone, ``revise_samples`` samples of a moving hand to replace a
-   decided one - at an estimated phase of ``decide_min_phase`` or more, or the likeliest
+   decided one - at an estimated phase of ``decide_min_phase`` or more and, alone,
+   ``decide_min_samples`` hand samples into the motion, or the likeliest
    task that is done when the hand rests short of the decided one's end,
    ``stopped_phase``; the most likely one until then) is conditioned on the observation
    and, if an obstacle has been measured and the model has an environment regression, on ``e* = (w, h)``
@@ -27,10 +28,11 @@ Per hand sample, while a motion is under way (Qian et al., §4):
    replace it on this sample (``revise_samples``), the decided task's plan is computed
    before the other candidates are scored.
 
-A motion starts when the hand has moved ``start_distance`` from where it rested (the
-observation then begins at the last resting sample, the shared start of Assumption 2)
-and ends when it rests again near the end of its phase (or rests for ``stop_rest_s``
-anywhere), or when samples stop coming.
+A motion starts when the hand has moved ``start_distance`` (``start_distance_alone`` where
+the start gate admits one task only) from where it rested (the observation then begins
+at the last resting sample, the shared start of Assumption 2) and ends when it rests
+again near the end of its phase (or rests for ``stop_rest_s`` anywhere), or when samples
+stop coming.
 
 **Start gate.**  Recognition by likelihood (Qian et al., §4) compares the tasks with each
 other: the posterior ``p(task | obs)`` sums to one even when the observation fits no
@@ -46,7 +48,7 @@ task ``k``'s primitive at phase 0:
 
 with ``mu_k(0), Sigma_k(0)`` the human marginal of the (E)IProMP prior at ``z = 0``
 (Maeda et al. 2017, §3) and ``r = start_tolerance`` the uncertainty of the resting point
-itself (tracker bias, the 2 cm start threshold).  Tasks that fail it get likelihood 0;
+itself (tracker bias, the start threshold).  Tasks that fail it get likelihood 0;
 a motion that no task's start admits (a resting hand's tracker drift, a second motion
 from where the first ended) is followed for its end but publishes nothing, so it can
 neither decide nor replace the decision of the motion before it.  In the 40 recorded
@@ -98,12 +100,27 @@ class PredictorConfig:
     """Thresholds of the motion segmentation and the decision (SI units)."""
 
     start_distance: float = 0.02
-    """The hand must move this far (m) from its resting point for a motion to start.
-    Was 3 cm.  Replayed through this core (every hand sample of 40 cell runs at ~11 Hz,
-    series final8, and 24 at ~17 Hz), 2 cm decided OHTR_screwdriver at phase 0.34 instead
-    of 0.39 (medians; 0.34 / 0.40 at 17 Hz) and OCWC at 0.23 instead of 0.24 (17 Hz), the
-    others unchanged, with no decision of a wrong task added: the start gate (below)
-    still turns the spurious motions away.  1.5 cm gained only in OHTR (0.32)."""
+    """The hand must move this far (m) from its resting point for a motion to start (where
+    the start gate admits more than one task: the hand-overs).  Was 3 cm.  Replayed through
+    this core (every hand sample of 40 cell runs at ~11 Hz, series final8, and 24 at ~17
+    Hz), 2 cm decided OHTR_screwdriver at phase 0.34 instead of 0.39 (medians; 0.34 / 0.40
+    at 17 Hz) and OCWC at 0.23 instead of 0.24 (17 Hz), the others unchanged, with no
+    decision of a wrong task added: the start gate (below) still turns the spurious motions
+    away."""
+    start_distance_alone: float = 0.01
+    """``start_distance`` from a resting point the start gate admits one task from (the
+    covering's, the fetch's): that task is already told by where the hand rests, so all the
+    motion has to show is that it began.  Replayed through this core over the hand samples
+    of three 40-run series (~20 Hz), with ``decide_min_phase`` 0.02 and
+    ``decide_min_samples`` 2, 1 cm decided OCWC at a median phase of 0.166 instead of 0.186
+    (series 2; 1 cm for every start: 0.164 / 0.170 / 0.161 against 0.186 / 0.177 / 0.187)
+    and OHTR_screwdriver at 0.241 instead of 0.272 (0.215 / 0.222 / 0.224 against 0.272 /
+    0.268 / 0.248), with no decision of a wrong task and no intent while the person
+    rested; the executor replayed on those intents and plans (same hand samples) ended
+    every fetch sooner (median 0.44 s after the person against 0.47, 7 within 0.5 s
+    against 6) and 7 of 10 coverings 0.01-0.15 s sooner.  Not for the hand-overs: a 1 cm
+    start decided the screwdriver later (0.354 against 0.333) and their hand-overs ended a
+    median 0.025 s later.  A resting glove's samples scatter by up to +-3 mm a coordinate."""
     rest_speed: float = 0.03
     """Below this speed (m/s) the hand rests …"""
     speed_window_s: float = 0.25
@@ -126,8 +143,8 @@ class PredictorConfig:
     decide_samples_alone: int = 1
     """``decide_samples`` of a motion whose start only one task admits (the start gate):
     the others then have likelihood 0 and its posterior is 1 on every sample, so a
-    second sample adds no evidence of the task; ``decide_min_phase`` and ``min_points``
-    still keep a one-sample tracker jump from deciding.  Replayed through this core (the
+    second sample adds no evidence of the task; ``decide_min_samples`` still keeps a
+    one-sample tracker jump from deciding.  Replayed through this core (the
     hand samples of 60 covering and fetching cell runs), 1 instead of 2 decided OCWC at
     phase 0.236 instead of 0.276 and OHTR_screwdriver at 0.312 instead of 0.365 (medians;
     earliest 0.19 and 0.25), no wrong or early decision added; the hand-overs, whose start
@@ -139,10 +156,21 @@ class PredictorConfig:
     consecutive samples (cell run OHTH_screw seed 1: two samples of the screwdriver
     mid-reach were a wrong decision; the executor, already picking up the screw box,
     ignored it)."""
-    decide_min_phase: float = 0.05
-    """… and once the task's estimated phase has reached this: a 3 cm tracker drift of the
-    resting hand (the robot's gripper hiding part of the glove) started a "motion" that
-    decided OCWC at 2 % of a covering sweep."""
+    decide_min_phase: float = 0.02
+    """… and once the task's estimated phase has reached this.  Was 0.05, from before the
+    start gate: a 3 cm tracker drift of the resting hand after a hand-over (the robot's
+    gripper hiding part of the glove) started a "motion" that decided OCWC at 2 % of a
+    covering sweep; the gate now turns such motions away (23 cm or more from any task's
+    start in 40 runs).  At 0.05 a covering whose motion started at 1 cm
+    (``start_distance_alone``) was decided where one started at 2 cm was: its first ~2.3 cm
+    are 5 % of the sweep (0.186 / 0.177 / 0.187 in three series replayed, both ways)."""
+    decide_min_samples: int = 2
+    """… and, a task the start gate admitted alone (decided on ``decide_samples_alone``
+    sample), once the motion has this many hand samples after its resting start: one sample
+    1 cm from the rest (``start_distance_alone``) and beyond ``decide_min_phase`` may be a
+    tracker jump (a 5 cm one for one sample at the covering's start: its SUII phase is
+    2/99, the grid's first step past the start), the second one is the motion going on.
+    (Where the gate admits more, ``decide_samples`` in a row already need two.)"""
     stopped_phase: float = 0.65
     """A hand that has rested ``end_rest_s`` ends the motion of no task whose estimated
     phase is below this: the decided task is replaced by the likeliest candidate at or
@@ -294,7 +322,7 @@ class PredictorCore:
             return
         a_stamp, a_pos = self._rest_anchor
         moved = np.linalg.norm(p - a_pos)
-        if moved < cfg.start_distance:
+        if moved < self._start_distance(a_pos):
             if speed < cfg.rest_speed:
                 self._rest_anchor = (stamp, p)  # still resting: the motion will start here
             return
@@ -305,6 +333,12 @@ class PredictorCore:
         self._candidates = self.start_candidates(a_pos)
         self._trackers = {name: SUIITracker(self._suii(self.models[name])) for name in self._candidates}
         yield from self._moving(stamp, p, key, msg, speed)
+
+    def _start_distance(self, rest) -> float:
+        """How far the hand must move from ``rest`` for a motion to start: ``start_distance_alone``
+        where the start gate admits one task only, else ``start_distance``."""
+        alone = len(self.start_candidates(rest)) == 1
+        return self.config.start_distance_alone if alone else self.config.start_distance
 
     @property
     def candidates(self) -> tuple[str, ...]:
@@ -461,7 +495,8 @@ class PredictorCore:
             stopped = self._stopped_short(stamp, estimates, loglik)
             if stopped is not None:
                 self._decided = stopped
-        elif probs[best] >= self.config.decide_probability and phase_best >= self.config.decide_min_phase:
+        elif (probs[best] >= self.config.decide_probability and phase_best >= self.config.decide_min_phase
+              and (len(self._candidates) > 1 or len(self._x) - 1 >= self.config.decide_min_samples)):
             self._leading = (best, self._leading[1] + 1 if self._leading[0] == best else 1)
         else:
             self._leading = (None, 0)

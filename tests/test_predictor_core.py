@@ -200,8 +200,8 @@ def test_a_motion_only_one_task_starts_like_is_decided_on_one_sample(setup):
     does), its posterior is 1 from the motion's first sample on: a second sample adds no
     evidence of the task.  It is decided on ``decide_samples_alone`` (1) sample, one
     sample sooner; a hand-over, which both hand-over tasks' starts admit, still needs two.
-    A one-sample tracker jump at the covering's start decides nothing (too few points,
-    too little phase)."""
+    A one-sample tracker jump at the covering's start decides nothing: its SUII phase
+    passes ``decide_min_phase`` (2/99), but it is one sample (``decide_min_samples``)."""
     from pickassist.predictor_core import PredictorConfig
 
     models, held = setup
@@ -225,6 +225,31 @@ def test_a_motion_only_one_task_starts_like_is_decided_on_one_sample(setup):
         started |= core.candidates == ("OCWC",)
     assert started  # the jump did start a "motion" that only the covering admits
     assert decided - {None} == set()
+
+
+def test_a_covering_and_a_fetch_are_decided_nearer_their_start(setup):
+    """A motion from a start only one task admits starts 1 cm from where the hand rested
+    (``start_distance_alone``) and is decided at 2 % of its phase (``decide_min_phase``) on
+    its second sample or later: the covering and the fetch are decided with the hand half a
+    centimetre or more nearer its start than with the 2 cm start and 5 % phase before."""
+    from pickassist.predictor_core import PredictorConfig
+
+    models, held = setup
+    for label in ("OCWC", "fetch_screwdriver"):
+        msgs, _, _ = stream(held[label], rest_s=0.5)
+        start = np.asarray(held[label].human[0], float)
+        moved = {}
+        for name, cfg in (("now", PredictorConfig()),
+                          ("before", PredictorConfig(start_distance_alone=0.02, decide_min_phase=0.05))):
+            core = PredictorCore(models, cfg)
+            if label == "OCWC":
+                core.on_obstacle(obstacle_of(held[label]), "env/obstacle")
+            k, intents = _first_decided(core, msgs)
+            assert intents[k]["decided"] == CELL_NAME[label]
+            sample = next(m for m in msgs if m["seq"] == intents[k]["inputs"][0]["seq"])
+            moved[name] = float(np.linalg.norm(np.asarray(sample["position"]) - start))
+        # (30 Hz: covering 2.0 against 4.0 cm, fetch 2.4 against 3.4 cm)
+        assert 0.01 <= moved["now"] <= moved["before"] - 0.005 and moved["before"] >= 0.02, (label, moved)
 
 
 def test_a_motion_from_where_no_task_starts_decides_nothing(setup):
