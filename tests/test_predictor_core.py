@@ -252,6 +252,24 @@ def test_a_covering_and_a_fetch_are_decided_nearer_their_start(setup):
         assert 0.01 <= moved["now"] <= moved["before"] - 0.005 and moved["before"] >= 0.02, (label, moved)
 
 
+def test_a_motion_starts_at_1_cm_where_one_task_starts_and_at_2_cm_where_both_hand_overs_do(setup):
+    """``start_distance_alone`` (1 cm) where the start gate admits one task, ``start_distance``
+    (2 cm) where it admits more: the hand stepping 1.5 cm from the covering's start starts a
+    motion, from the hand-overs' start it does not (and 2.5 cm does)."""
+    models, held = setup
+    for label, step, starts in (("OCWC", 0.015, True), ("handover_screwdriver", 0.015, False),
+                                ("handover_screwdriver", 0.025, True)):
+        rest = np.asarray(held[label].human[0], float)
+        core = PredictorCore(models)
+        n_admitted = len(core.start_candidates(rest))
+        assert (n_admitted == 1) == (label == "OCWC") and n_admitted >= 1
+        msgs = [{"stamp_ns": T0 + k * 50_000_000, "seq": k, "detected": True, "confidence": 0.9, "side": "right",
+                 "position": (rest + ([0.0, step, 0.0] if k >= 10 else [0.0, 0.0, 0.0])).tolist()}
+                for k in range(12)]
+        run(core, msgs)
+        assert core.moving == starts, (label, step)
+
+
 def test_a_motion_from_where_no_task_starts_decides_nothing(setup):
     """Cell runs (series final3, OHTH_screwdriver seeds 5 and 9): after the reach, the robot's
     gripper hid part of the resting glove and the tracked hand moved 4-5 cm over a few
