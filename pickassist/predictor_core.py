@@ -112,14 +112,13 @@ class PredictorConfig:
     covering's, the fetch's): that task is already told by where the hand rests, so all the
     motion has to show is that it began.  Replayed through this core over the hand samples
     of three 40-run series (~20 Hz), with ``decide_min_phase`` 0.02 and
-    ``decide_min_samples`` 2, 1 cm decided OCWC at a median phase of 0.166 instead of 0.186
-    (series 2; 1 cm for every start: 0.164 / 0.170 / 0.161 against 0.186 / 0.177 / 0.187)
-    and OHTR_screwdriver at 0.241 instead of 0.272 (0.215 / 0.222 / 0.224 against 0.272 /
-    0.268 / 0.248), with no decision of a wrong task and no intent while the person
-    rested; the executor replayed on those intents and plans (same hand samples) ended
-    every fetch sooner (median 0.44 s after the person against 0.47, 7 within 0.5 s
-    against 6) and 7 of 10 coverings 0.01-0.15 s sooner.  Not for the hand-overs: a 1 cm
-    start decided the screwdriver later (0.354 against 0.333) and their hand-overs ended a
+    ``decide_min_samples`` 2, 1 cm decided OCWC at a median phase of 0.166 / 0.170 / 0.164
+    instead of 0.186 / 0.177 / 0.187 and OHTR_screwdriver at 0.241 / 0.255 / 0.254 instead
+    of 0.272 / 0.268 / 0.248, with no decision of a wrong task and no intent while the
+    person rested; the executor replayed on those intents and plans (one series, the same
+    hand samples both ways) ended every fetch sooner (median 0.44 s after the person
+    against 0.47) and 7 of 10 coverings 0.01-0.15 s sooner.  Not for the hand-overs: 1 cm
+    there decided the screwdriver later (0.354 against 0.333) and ended its hand-overs a
     median 0.025 s later.  A resting glove's samples scatter by up to +-3 mm a coordinate."""
     rest_speed: float = 0.03
     """Below this speed (m/s) the hand rests …"""
