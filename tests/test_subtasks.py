@@ -1667,3 +1667,37 @@ def test_a_revised_intent_before_the_grasp_replaces_the_pick_up(arm, revise_at):
     side = [np.linalg.norm(p[:2] - after[0][:2]) for p in after[:k + 1]]
     assert max(side) < 0.01, max(side)
     assert min(p[2] for p in after[:k + 1]) < g_driver[2] + 0.02  # (it had come down onto it)
+
+
+def test_no_first_move_is_prepared_to_a_tool_held_up_above_the_table(arm):
+    """A grasp more than ``ready_move_max_height`` above the table is of a tool in someone's
+    hand (the person's, after a hand-over): the idle executor plans no pick-up to it ahead,
+    at any of its new grasps, and still prepares one to the same tool back on the table."""
+    from pickassist.executor_core import core as core_module
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    plans = []
+    orig = core_module.ExecutorCore._first_move
+
+    def counting(self, grasp, now, dry, report=True):
+        plans.append(grasp["pose"]["position"][2] - CELL.table_top_z)
+        return orig(self, grasp, now, dry, report)
+
+    core_module.ExecutorCore._first_move = counting
+    try:
+        t = T0
+        for k in range(5):  # the person moves the tool in the air: a new grasp every 0.2 s
+            held = CELL.on_table(CELL.screwdriver_xy, 0.20 + 0.01 * k) + np.array([0.01 * k, 0.0, 0.0])
+            core.on_grasp(_grasp_msg("screwdriver", held, 0.030), t)
+            for _ in range(20):
+                core.step(t)
+                t += DT
+        assert plans == [] and "screwdriver" not in core._ready_moves
+        core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), t)
+        for _ in range(20):
+            core.step(t)
+            t += DT
+    finally:
+        core_module.ExecutorCore._first_move = orig
+    assert len(plans) == 1 and abs(plans[0] - 0.055) < 1e-9
+    assert core._ready_moves["screwdriver"][1] is not None

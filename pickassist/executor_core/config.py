@@ -184,6 +184,13 @@ class ExecutorConfig:
     if no task has started this long after it set off."""
     prepare_lift: float = 0.03
     """How far the prepared object is lifted (m): the cloth's edge just off the table."""
+    ready_move_max_height: float = 0.10
+    """PUO's first move is planned ahead while idle (``ExecutorCore._prepare_first_moves``)
+    only to a grasp at most this high (m) above the table top, where the cell's tools rest
+    (their grasps 3-6 cm up).  A grasp higher up is of a tool in someone's hand: after a
+    hand-over the person's, whose every move brought a new grasp/pose and planned the
+    pick-up again (30-100 ms control steps, replayed, while the arm rested).  Its pick-up,
+    if a task asks for it, is planned then."""
     connect_lifts: tuple[float, ...] = (0.06, 0.12)
     """Heights (m) the TCP may rise first on the move onto a plan's start when the direct
     move is not clear (see ``ExecutorCore._connected``)."""
