@@ -1340,9 +1340,10 @@ class ExecutorCore:
     def _prepare_first_moves(self, now: int) -> None:
         """While idle and at rest, plan and check PUO's first move to each object a task
         may pick up that rests on the table (``ready_move_max_height``), one object per
-        control step, again whenever its grasp, the box or the arm changes.  When the intent comes, that move starts at once (a cell run: planning
-        it then kept robot/state from going out for 100-220 ms at the start of every
-        pick-up).  A move that fails is planned again, and reported, when it is needed."""
+        control step, again whenever its grasp, the box or the arm changes.  When the intent
+        comes, that move starts at once (a cell run: planning it then kept robot/state from
+        going out for 100-220 ms at the start of every pick-up).  A move that fails is
+        planned again, and reported, when it is needed."""
         for obj in self._pickable:
             g = self.grasps.get(obj)
             if g is None or obj == self.held_object or \
