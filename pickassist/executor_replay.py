@@ -20,12 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pickassist.bus.schemas import SCHEMA_VERSION
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
 from pickassist.executor_core.core import ExecutorCore
 from pickassist.geometry import Box
-from pickassist.recording.reader import iter_messages
+from pickassist.recording.reader import RecordedMessage, iter_messages
 
-__all__ = ["ExecutorReplay", "replay_executor"]
+__all__ = ["ExecutorReplay", "replay_executor", "repredicted_inputs"]
 
 INPUT_KEYS = ("task/intent", "plan/robot", "grasp/pose", "env/obstacle", "hands/*")
 PREPARE_PREFIX = "prepare_"
@@ -53,21 +54,63 @@ def _prepare_of(recording: str | Path) -> str | None:
     return None
 
 
+PREDICTED = {"task_intent": "task/intent", "robot_plan": "plan/robot"}
+"""The predictor's outputs the executor takes (message type -> key)."""
+
+
+def repredicted_inputs(recording: str | Path, predictor) -> list[RecordedMessage]:
+    """The recording's executor inputs with ``task/intent`` and ``plan/robot`` made anew.
+
+    ``predictor`` (a fresh :class:`~pickassist.predictor_core.PredictorCore`, any model or
+    configuration) is fed the recorded hand samples and boxes in log-time order; each
+    output is delivered at its hand sample's log time plus the run's median recorded delay
+    from a hand sample to its plan (the predictor's compute and the bus).  With the
+    predictor the run had, the outputs are the recorded ones, field for field.
+    """
+    everything = list(iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True))
+    hand_log = {(m.key, m.message["seq"]): m.log_time_ns for m in everything if m.msg_type == "hand_observation"}
+    delays = []
+    for m in everything:
+        if m.msg_type == "robot_plan":
+            hand = m.message["inputs"][0]  # the hand sample it was made for
+            if (hand["key"], hand["seq"]) in hand_log:
+                delays.append(m.log_time_ns - hand_log[(hand["key"], hand["seq"])])
+    delay = int(np.median(delays)) if delays else 0
+    out = [m for m in everything if m.msg_type not in PREDICTED]
+    seq = dict.fromkeys(PREDICTED, 0)
+    for m in everything:
+        if m.msg_type == "obstacle":
+            predictor.on_obstacle(m.message, m.key)
+        elif m.msg_type == "hand_observation":
+            for kind, msg in predictor.on_hand(m.message, m.key):
+                if kind in PREDICTED:
+                    msg = dict(msg, schema_version=SCHEMA_VERSION, seq=seq[kind])
+                    seq[kind] += 1
+                    out.append(RecordedMessage(PREDICTED[kind], kind, m.log_time_ns + delay, msg["stamp_ns"],
+                                               msg["seq"], b"", msg))
+    return out
+
+
 def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_ACCELERATION_SCALE,
                     tick_ms: float = 10.0, tail_s: float = 5.0,
-                    config: ExecutorConfig | None = None) -> ExecutorReplay:
+                    config: ExecutorConfig | None = None, predictor=None) -> ExecutorReplay:
     """Run a fresh executor core (the cell's configuration) on a recording's inputs.
 
     ``acceleration_scale`` is the executor service's ``--acceleration-scale`` (the cell's
     default, 2); the object held before the task is the one the recording shows prepared.
-    The core keeps stepping ``tail_s`` after the last input.
+    The core keeps stepping ``tail_s`` after the last input.  With ``predictor`` (a fresh
+    predictor core), the intents and plans are that core's for the recorded hands
+    (:func:`repredicted_inputs`): what today's predictor and executor would do with the
+    run's person (who, recorded, does not react to the robot).
     """
     if config is None:
         config = cell_config(acceleration_scale, _prepare_of(recording))
     core = ExecutorCore(config=config)
     handlers = {"task_intent": core.on_intent, "robot_plan": core.on_plan, "grasp_set": core.on_grasp,
                 "obstacle": core.on_obstacle, "hand_observation": core.on_hand}
-    inputs = [m for m in iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True) if m.msg_type in handlers]
+    given = repredicted_inputs(recording, predictor) if predictor is not None else \
+        iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True)
+    inputs = [m for m in given if m.msg_type in handlers]
     truths = [m.message for m in iter_messages(recording, keys=("sim/truth",), skip_invalid=True)]
     box = None
     if truths and truths[-1].get("obstacle"):

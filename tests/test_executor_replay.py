@@ -44,3 +44,40 @@ def test_the_command_reports_and_refuses_a_missing_file(tmp_path, capsys):
     bad.write_bytes(b"not an mcap file")
     assert main(["regress", "executor", str(bad)]) == 2
     assert "bad.mcap" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_repredicted_inputs_of_the_run_s_own_predictor_are_the_recorded_ones():
+    """The kept covering run's hands through a fresh predictor core with the run's model give
+    its intents and plans field for field, each within a few ms of when the executor got
+    it; replayed on them, the executor does the same subtasks."""
+    from pickassist.executor_replay import repredicted_inputs
+    from pickassist.models import load_model
+    from pickassist.predictor_core import PredictorCore
+    from pickassist.recording.reader import iter_messages
+
+    rec = RECORDINGS / "OCWC.mcap"
+    models, _ = load_model(RECORDINGS / "model.msgpack")
+    made = repredicted_inputs(rec, PredictorCore(models))
+    for kind, key in (("task_intent", "task/intent"), ("robot_plan", "plan/robot")):
+        recorded = [m for m in iter_messages(rec, keys=(key,), skip_invalid=True)]
+        again = [m for m in made if m.msg_type == kind]
+        assert len(again) == len(recorded) > 10
+        for a, b in zip(recorded, again):
+            assert b.message == a.message, kind
+            assert abs(b.log_time_ns - a.log_time_ns) < 20_000_000, kind
+    r = replay_executor(rec, predictor=PredictorCore(models))
+    assert r.done() == ["prepare_cloth/PUO", "OCWC/PUO", "OCWC/OC", "OCWC/CO-R"], r.done()
+    assert r.min_box_distance is not None and r.min_box_distance >= 0.02
+
+
+@pytest.mark.slow
+def test_the_command_repredicts_with_a_model_and_refuses_a_bad_one(tmp_path, capsys):
+    rec = str(RECORDINGS / "OCWC.mcap")
+    assert main(["regress", "executor", rec, "--repredict", str(RECORDINGS / "model.msgpack")]) == 0
+    assert "subtasks done: prepare_cloth/PUO, OCWC/PUO, OCWC/OC, OCWC/CO-R" in capsys.readouterr().out
+    bad = tmp_path / "model.msgpack"
+    bad.write_bytes(b"\x93not a model")
+    assert main(["regress", "executor", rec, "--repredict", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "Traceback" not in err

@@ -42,6 +42,10 @@ def register(sub) -> None:
     e.add_argument("--acceleration-scale", type=float, default=None,
                    help="the executor service's --acceleration-scale (default: the cell's)")
     e.add_argument("--all-diagnostics", action="store_true", help="also plan_slowed and control_late")
+    e.add_argument("--repredict", type=Path, default=None, metavar="MODEL",
+                   help="make the intents and plans anew with today's predictor and this model from the "
+                        "recorded hands (each at its hand's log time plus the run's median hand-to-plan "
+                        "delay) instead of replaying the recorded ones")
     e.set_defaults(func=executor)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -93,7 +97,14 @@ def executor(args) -> int:
         from pickassist.executor_replay import replay_executor
 
         scale = DEFAULT_ACCELERATION_SCALE if args.acceleration_scale is None else args.acceleration_scale
-        r = replay_executor(args.recording, acceleration_scale=scale)
+        predictor = None
+        if args.repredict is not None:
+            from pickassist.models import load_model
+            from pickassist.predictor_core import PredictorCore
+
+            models, _ = load_model(args.repredict)  # a bad or mismatched file: UserError naming it
+            predictor = PredictorCore(models)
+        r = replay_executor(args.recording, acceleration_scale=scale, predictor=predictor)
     t0 = min([s["stamp_ns"] for s in r.statuses + r.diagnostics], default=0)
     quiet = set() if args.all_diagnostics else {"plan_slowed", "control_late"}
     events = sorted([(s["stamp_ns"], f"{s['task']} {s['subtask']} {s['state']} {s.get('event', '')}".rstrip())
