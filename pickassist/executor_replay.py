@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pickassist.bus.keys import key_for
 from pickassist.bus.schemas import SCHEMA_VERSION
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
 from pickassist.executor_core.core import ExecutorCore
@@ -54,7 +55,7 @@ def _prepare_of(recording: str | Path) -> str | None:
     return None
 
 
-PREDICTED = {"task_intent": "task/intent", "robot_plan": "plan/robot"}
+PREDICTED = {name: key_for(name) for name in ("task_intent", "robot_plan")}
 """The predictor's outputs the executor takes (message type -> key)."""
 
 
@@ -69,12 +70,9 @@ def repredicted_inputs(recording: str | Path, predictor) -> list[RecordedMessage
     """
     everything = list(iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True))
     hand_log = {(m.key, m.message["seq"]): m.log_time_ns for m in everything if m.msg_type == "hand_observation"}
-    delays = []
-    for m in everything:
-        if m.msg_type == "robot_plan":
-            hand = m.message["inputs"][0]  # the hand sample it was made for
-            if (hand["key"], hand["seq"]) in hand_log:
-                delays.append(m.log_time_ns - hand_log[(hand["key"], hand["seq"])])
+    made_for = ((m, hand_log.get((m.message["inputs"][0]["key"], m.message["inputs"][0]["seq"])))
+                for m in everything if m.msg_type == "robot_plan")  # the hand sample it was made for
+    delays = [m.log_time_ns - hand for m, hand in made_for if hand is not None]
     delay = int(np.median(delays)) if delays else 0
     out = [m for m in everything if m.msg_type not in PREDICTED]
     seq = dict.fromkeys(PREDICTED, 0)
