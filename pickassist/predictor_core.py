@@ -77,7 +77,8 @@ __all__ = ["PredictorConfig", "PredictorCore", "GRIPPER_DOWN"]
 GRIPPER_DOWN = tuple(float(v) for v in Rotation.from_euler("xyz", [np.pi, 0.0, -np.pi / 2]).as_quat())
 """End-effector orientation (x, y, z, w) of every plan point: the robot's home tool
 orientation, approach axis straight down (``pickassist.robot.arm.down_quat()``, tested
-equal).  The demonstrations carry positions only."""
+equal).  The demonstrations carry positions only; the executor keeps a held object's grasp
+orientation instead (``ExecutorConfig.hold_grasp_orientation``)."""
 
 PLAN_DT_S = 0.05
 """Plan points are resampled every 50 ms: SUII's index grid is uniform in space, not in

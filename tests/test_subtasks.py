@@ -17,7 +17,7 @@ from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import check_plan
 from pickassist.executor_core.stages import _Lift
 from pickassist.geometry import CELL, obstacle_box
-from pickassist.robot import down_quat
+from pickassist.robot import down_quat, quat_angle
 
 T0 = 1_000_000_000_000
 DT = 10_000_000
@@ -32,11 +32,12 @@ def lift_stops(monkeypatch):
     monkeypatch.setattr(_Lift, "meets_on_course", False)
 
 
-def _grasp_msg(obj, position, width):
+def _grasp_msg(obj, position, width, orientation=None):
+    o = down_quat() if orientation is None else np.asarray(orientation, float)
     return {"schema_version": 1, "stamp_ns": T0, "seq": 0,
             "inputs": [{"key": "camera/scene/rgbd", "seq": 0}],
             "objects": [{"object": obj, "candidates": [
-                {"pose": {"position": list(map(float, position)), "orientation": down_quat().tolist()},
+                {"pose": {"position": list(map(float, position)), "orientation": o.tolist()},
                  "width": width, "score": 0.9},
                 {"pose": {"position": [0.0, 0.0, 2.0], "orientation": down_quat().tolist()},
                  "width": width, "score": 0.1}]}]}
@@ -270,6 +271,39 @@ def test_covering_PUO_OC_COR(arm):
     events, diags, _ = run(core, "OCWC", "OC", plan_fn, hand)
     assert _sequence(events) == ["PUO", "OC", "CO-R"], (events, diags)
     assert core.completed == ["OCWC"]
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_held_cloth_keeps_the_orientation_it_was_grasped_with(arm, hold):
+    """``hold_grasp_orientation``: the cloth's handle, grasped 45 deg from home (as the cell's
+    grasp service finds it), is carried through the covering at that orientation although
+    every plan point asks for the home one; without it the wrist turns to the plan's."""
+    box = obstacle_box(0.14, 0.185)
+    core = ExecutorCore(arm=arm, obstacle=box, config=replace(ExecutorConfig(), hold_grasp_orientation=hold))
+    off = np.asarray(CELL.covering_robot_offset)
+    grasped = down_quat(-np.pi / 4)
+    core.on_grasp(_grasp_msg("cloth", CELL.covering_start + off, 0.024, grasped), T0)
+    z_over = box.top_z + 0.09
+    end = CELL.covering_end + off
+    turned = []  # the TCP's angle from the grasp's orientation, during OC
+
+    def plan_fn(t0, p0):  # every point at the home orientation (the predictor's GRIPPER_DOWN)
+        return _waypoint_plan([p0, [end[0], -0.16, z_over], [end[0], 0.16, z_over], end], t0, [2.0, 2.0, 2.0])
+
+    def hand(t, core):
+        if core.subtask == "OC":
+            turned.append(np.degrees(quat_angle(core._tcp_o, grasped)))
+        if core.subtask in ("OC", "CO-R"):
+            return core.tcp_position - off
+        return CELL.covering_start
+
+    events, diags, _ = run(core, "OCWC", "OC", plan_fn, hand)
+    assert _sequence(events) == ["PUO", "OC", "CO-R"], (events, diags)
+    assert len(turned) > 100 and turned[0] < 1.0
+    if hold:
+        assert max(turned) < 1.0, max(turned)
+    else:
+        assert abs(turned[-1] - 45.0) < 1.0, turned[-1]
 
 
 def test_rejected_plan_nothing_moves_and_reported(arm):

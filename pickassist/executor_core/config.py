@@ -192,6 +192,16 @@ class ExecutorConfig:
     pick-up again while the arm rested (40 runs replayed: 12 plans of up to 47 ms, in 4
     runs; every run's subtasks the same without them).  Its pick-up, if a task asks for
     it, is planned then."""
+    hold_grasp_orientation: bool = True
+    """While the gripper holds an object, every plan/robot point is checked and followed at
+    the orientation the object was grasped with, not the plan's own.  The demonstrations
+    carry positions only, and the predictor's orientation is the home one
+    (``pickassist.predictor_core.GRIPPER_DOWN``): turning the wrist to it turned what the
+    robot held.  The cloth's round handle is grasped 45 deg from home, and every covering
+    began by turning the wrist 0.72 rad on a joint move of 0.84 s onto the first plan (30
+    replayed covering runs: the covering ended a median 0.30 s after the person, 0.03 s
+    holding the grasp's orientation).  The cell's tools are grasped at the home
+    orientation, so nothing changes for them."""
     connect_lifts: tuple[float, ...] = (0.06, 0.12)
     """Heights (m) the TCP may rise first on the move onto a plan's start when the direct
     move is not clear (see ``ExecutorCore._connected``)."""

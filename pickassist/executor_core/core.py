@@ -136,6 +136,7 @@ class ExecutorCore:
         self.gripper_width = self.arm.model.max_opening
         self.gripper_target = self.gripper_width
         self.held_object: str | None = None
+        self.held_orientation: np.ndarray | None = None  # the TCP's when held_object was grasped
         self.task: str | None = None
         self.subtask: str | None = None
         self.subtask_index = 0
@@ -778,6 +779,7 @@ class ExecutorCore:
     def _try_plan(self, msg: dict, now: int) -> Verdict:
         """Check a plan; on success follow it (blending), else report and keep still."""
         self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
+        msg = self._at_held_orientation(msg)
         v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
         self.last_verdict = v
         stage = self._stage()
@@ -830,6 +832,18 @@ class ExecutorCore:
         # (a new trajectory only when the move from the arm at rest was put before the plan)
         self._take_plan(msg, connected, live, now, from_rest=connected is not traj)
         return v
+
+    def _at_held_orientation(self, msg: dict) -> dict:
+        """``msg`` with every point at the held object's grasp orientation
+        (``hold_grasp_orientation``), or as it is: nothing held, or no positions to count
+        (a malformed plan, refused by its check)."""
+        if not self.cfg.hold_grasp_orientation or self.held_object is None or self.held_orientation is None:
+            return msg
+        try:
+            n = np.asarray(as_array(msg["positions"]), dtype=float).reshape(-1, 3).shape[0]
+        except (KeyError, DecodeError, ValueError, TypeError):
+            return msg
+        return dict(msg, orientations=[[float(v) for v in self.held_orientation]] * n)
 
     def _take_plan(self, msg: dict, traj: JointTrajectory, live: bool, now: int,
                    from_rest: bool = False) -> None:

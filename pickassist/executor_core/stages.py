@@ -232,6 +232,7 @@ class _Gripper(_Stage):
             return False
         if self.attach:
             core.held_object = self.attach
+            core.held_orientation = core._tcp_o.copy()
             core._event("grasped", f"holding {self.attach}", now)
         if self.release and core.held_object is not None:
             core._event("released", f"released {core.held_object}", now)
