@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pickassist.bus.keys import key_for
+from pickassist.bus.keys import key_for, subscription_key
 from pickassist.bus.schemas import SCHEMA_VERSION
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
 from pickassist.executor_core.core import ExecutorCore
@@ -29,7 +29,8 @@ from pickassist.recording.reader import RecordedMessage, iter_messages
 
 __all__ = ["ExecutorReplay", "replay_executor", "repredicted_inputs"]
 
-INPUT_KEYS = ("task/intent", "plan/robot", "grasp/pose", "env/obstacle", "hands/*")
+INPUT_KEYS = tuple(subscription_key(t) for t in ("task_intent", "robot_plan", "grasp_set", "obstacle",
+                                                   "hand_observation"))
 PREPARE_PREFIX = "prepare_"
 
 
@@ -48,7 +49,7 @@ class ExecutorReplay:
 
 def _prepare_of(recording: str | Path) -> str | None:
     """The object the executor held before the task (a ``prepare_<object>`` status)."""
-    for m in iter_messages(recording, keys=("task/status",), skip_invalid=True):
+    for m in iter_messages(recording, keys=(key_for("task_status"),), skip_invalid=True):
         task = m.message.get("task") or ""
         if task.startswith(PREPARE_PREFIX):
             return task[len(PREPARE_PREFIX):]
@@ -109,7 +110,7 @@ def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_A
     given = repredicted_inputs(recording, predictor) if predictor is not None else \
         iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True)
     inputs = [m for m in given if m.msg_type in handlers]
-    truths = [m.message for m in iter_messages(recording, keys=("sim/truth",), skip_invalid=True)]
+    truths = [m.message for m in iter_messages(recording, keys=(key_for("sim_truth"),), skip_invalid=True)]
     box = None
     if truths and truths[-1].get("obstacle"):
         ob = truths[-1]["obstacle"]

@@ -19,6 +19,7 @@ from typing import Mapping
 import numpy as np
 
 from pickassist.bus.examples import example
+from pickassist.bus.keys import key_for
 from pickassist.models import TaskModel
 from pickassist.predictor_core import PredictorConfig, PredictorCore
 
@@ -44,7 +45,7 @@ def synthetic_motion(model: TaskModel, rate_hz: float = RATE_HZ, rest_s: float =
     for i, p in enumerate(mean):
         msg = example("hand_observation")
         msg.update(seq=i, stamp_ns=t0 + int(round(i * 1e9 / rate_hz)), position=[float(v) for v in p[:3]],
-                   inputs=[{"key": "camera/hand/rgbd", "seq": i}])
+                   inputs=[{"key": key_for("camera_frame", name="hand"), "seq": i}])
         out.append(msg)
     return out
 
@@ -57,9 +58,9 @@ def warm_up(models: Mapping[str, TaskModel], config: PredictorConfig = Predictor
     for name, model in sorted(models.items()):
         core = PredictorCore(models, config)
         if model.env_names:
-            core.on_obstacle(example("obstacle"), "env/obstacle")  # the EIProMP path
+            core.on_obstacle(example("obstacle"), key_for("obstacle"))  # the EIProMP path
         n = 0
         for msg in synthetic_motion(model):
-            n += sum(1 for msg_type, _ in core.outputs(msg, "hands/right") if msg_type == "robot_plan")
+            n += sum(1 for msg_type, _ in core.outputs(msg, key_for("hand_observation", side="right")) if msg_type == "robot_plan")
         plans[name] = n
     return {"plans": plans, "seconds": time.perf_counter() - t_start}

@@ -27,6 +27,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pickassist.bus.keys import key_for, subscription_key
 from pickassist.models import load_model
 from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
@@ -36,15 +37,17 @@ __all__ = ["ReplayResult", "replay_predictor", "replay_tracker", "replay_obstacl
            "PREDICTOR_OUTPUTS"]
 
 PREDICTOR_OUTPUTS = ("task_intent", "human_prediction", "robot_plan")
-OUTPUT_KEYS = {"task_intent": "task/intent", "human_prediction": "predict/human", "robot_plan": "plan/robot"}
-KEEP_KEYS = ("hands/*", "env/obstacle", "task/intent", "predict/human", "plan/robot", "robot/state",
-             "task/status", "sim/truth", "grasp/pose", "diag/*")
-TRACKER_CAMERA_KEY = "camera/hand/rgbd"
+OUTPUT_KEYS = {t: key_for(t) for t in ("task_intent", "human_prediction", "robot_plan")}
+KEEP_KEYS = tuple(subscription_key(t) for t in ("hand_observation", "obstacle", "task_intent", "human_prediction",
+                                                 "robot_plan", "robot_state", "task_status", "sim_truth",
+                                                 "grasp_set", "diagnostic"))
+OBSTACLE_KEY = key_for("obstacle")
+TRACKER_CAMERA_KEY = key_for("camera_frame", name="hand")
 KEEP_FRAMES = 12
 """Hand-camera frames kept: the tracker's first 12 (about a second at the ~11 frames/s
 the loaded world renders; the first two came 2.9 s apart in a cell run, while the world
 started up, so the count is fixed, not the time)."""
-OBSTACLE_CAMERA_KEY = "camera/scene/rgbd"
+OBSTACLE_CAMERA_KEY = key_for("camera_frame", name="scene")
 KEEP_OBSTACLE_FRAMES = (2, 4)
 """Scene frames kept: those of the first 2 and the last 4 ``env/obstacle`` messages
 (~19 KB each)."""
@@ -93,7 +96,7 @@ def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: i
     obstacle_for: dict[tuple[str, int], int] = {}
     for msg in recorded["human_prediction"]:
         ins = msg["inputs"]
-        obs = [i["seq"] for i in ins if i["key"].endswith("env/obstacle")]
+        obs = [i["seq"] for i in ins if i["key"].endswith(OBSTACLE_KEY)]
         if obs:
             obstacle_for[(ins[0]["key"], ins[0]["seq"])] = obs[0]
     produced: dict[str, list[dict]] = {t: [] for t in PREDICTOR_OUTPUTS}
@@ -126,9 +129,10 @@ def replay_tracker(recording: str | Path, side: str = "right", max_mismatches: i
     from pickassist.perception.frames import decode_frame
     from pickassist.perception.tracker import HandTracker, TrackerConfig
 
+    hand_key = key_for("hand_observation", side=side)
     frames: dict[int, dict] = {}
     recorded: list[dict] = []
-    for m in iter_messages(recording, keys=(TRACKER_CAMERA_KEY, f"hands/{side}"), skip_invalid=True):
+    for m in iter_messages(recording, keys=(TRACKER_CAMERA_KEY, hand_key), skip_invalid=True):
         if m.msg_type == "camera_frame":
             frames[m.message["seq"]] = m.message
         elif m.msg_type == "hand_observation":
@@ -141,7 +145,7 @@ def replay_tracker(recording: str | Path, side: str = "right", max_mismatches: i
         kept.append(msg)
     result = ReplayResult({"hand_observation": len(kept)}, {"hand_observation": 0})
     if recorded and recorded[0]["seq"] != 0:
-        result.mismatches.append(f"hands/{side}: the recording starts at seq {recorded[0]['seq']}, "
+        result.mismatches.append(f"{hand_key}: the recording starts at seq {recorded[0]['seq']}, "
                                  "not at the tracker's first message")
         return result
     core = HandTracker(TrackerConfig(), side=side)
@@ -150,7 +154,7 @@ def replay_tracker(recording: str | Path, side: str = "right", max_mismatches: i
         frame = decode_frame(frames[ref["seq"]])
         out = dict(core.message(core.step(frame), frame, ref["key"]), seq=result.produced["hand_observation"])
         result.produced["hand_observation"] += 1
-        if _differs(result, f"hands/{side}", msg, out, max_mismatches):
+        if _differs(result, hand_key, msg, out, max_mismatches):
             break
     return result
 
@@ -165,7 +169,7 @@ def replay_obstacle(recording: str | Path, max_mismatches: int = 5) -> ReplayRes
     frames: dict[int, dict] = {}
     states: dict[tuple[str, int], dict] = {}
     recorded: list[dict] = []
-    for m in iter_messages(recording, keys=(OBSTACLE_CAMERA_KEY, "env/obstacle", "robot/state"),
+    for m in iter_messages(recording, keys=(OBSTACLE_CAMERA_KEY, OBSTACLE_KEY, key_for("robot_state")),
                            skip_invalid=True):
         if m.msg_type == "camera_frame":
             frames[m.message["seq"]] = m.message
@@ -188,14 +192,14 @@ def replay_obstacle(recording: str | Path, max_mismatches: int = 5) -> ReplayRes
         frame = decode_frame(frames[ref["seq"]])
         out = dict(core.message(core.measure(frame, robot), frame, ref["key"]), seq=msg["seq"])
         result.produced["obstacle"] += 1
-        if _differs(result, "env/obstacle", msg, out, max_mismatches):
+        if _differs(result, OBSTACLE_KEY, msg, out, max_mismatches):
             break
     return result
 
 
 def _obstacle_frames(src: str | Path, first_last: tuple[int, int]) -> set[int]:
     """Seqs of the scene frames of the first and last ``env/obstacle`` messages."""
-    obs = sorted((m.message for m in iter_messages(src, keys=("env/obstacle",), skip_invalid=True)
+    obs = sorted((m.message for m in iter_messages(src, keys=(OBSTACLE_KEY,), skip_invalid=True)
                   if m.msg_type == "obstacle"), key=lambda o: o["seq"])
     first, last = first_last
     chosen = obs[:first] + (obs[-last:] if last else [])
@@ -204,7 +208,7 @@ def _obstacle_frames(src: str | Path, first_last: tuple[int, int]) -> set[int]:
 
 def _tracker_frames(src: str | Path, count: int) -> set[int]:
     """Seqs of the hand-camera frames of the tracker's first ``count`` messages."""
-    hands = sorted((m.message for m in iter_messages(src, keys=("hands/*",), skip_invalid=True)
+    hands = sorted((m.message for m in iter_messages(src, keys=(subscription_key("hand_observation"),), skip_invalid=True)
                     if m.msg_type == "hand_observation"), key=lambda h: h["seq"])
     return {h["inputs"][0]["seq"] for h in hands[:count] if h["inputs"][0]["key"] == TRACKER_CAMERA_KEY}
 

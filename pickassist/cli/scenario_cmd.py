@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+from pickassist.bus.keys import key_for
 from pickassist.errors import UserError
 
 SCENARIO_FILES = {
@@ -107,8 +108,8 @@ class _Watch:
             if m.get("phase") is not None and m["phase"] >= 1.0 and self.person_end_mono is None:
                 self.person_end_mono = time.monotonic()
 
-        self.subs = [session.declare_subscriber("task/status", on_status),
-                     session.declare_subscriber("sim/truth", on_truth)]
+        self.subs = [session.declare_subscriber(key_for("task_status"), on_status),
+                     session.declare_subscriber(key_for("sim_truth"), on_truth)]
 
     def close(self):
         for s in self.subs:

@@ -60,8 +60,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pickassist.bus.keys import key_for
+
 __all__ = ["Capsule", "HeldBox", "RobotPose", "RobotSelfFilter", "RobotStateHistory", "held_box",
            "link_capsules"]
+
+ROBOT_STATE_KEY = key_for("robot_state")
 
 
 # --------------------------------------------------------------------------- geometry
@@ -431,10 +435,10 @@ class RobotPose:
     joints: np.ndarray
     gripper_width: float
     held_object: str | None = None
-    key: str = "robot/state"
+    key: str = ROBOT_STATE_KEY
 
     @classmethod
-    def from_message(cls, msg: dict, key: str = "robot/state") -> "RobotPose":
+    def from_message(cls, msg: dict, key: str = ROBOT_STATE_KEY) -> "RobotPose":
         """From a decoded ``robot/state`` message (schema ``robot_state``)."""
         return cls(int(msg["stamp_ns"]), int(msg.get("seq", 0)),
                    np.asarray(msg["joints"]["positions"][:6], float),
@@ -462,7 +466,7 @@ class RobotStateHistory:
     def __len__(self) -> int:
         return len(self._poses)
 
-    def add(self, msg: dict, key: str = "robot/state") -> RobotPose:
+    def add(self, msg: dict, key: str = ROBOT_STATE_KEY) -> RobotPose:
         """Keep one ``robot/state`` message (in stamp order; late ones are placed where they belong)."""
         pose = RobotPose.from_message(msg, key)
         i = bisect.bisect_right(self._stamps, pose.stamp_ns)
@@ -498,7 +502,7 @@ class RobotStateHistory:
             older than the horizon): the arm in it cannot be told from an obstacle.
         """
         named = [int(i["seq"]) for i in frame_msg.get("inputs") or ()
-                 if str(i.get("key", "")).endswith("robot/state")]
+                 if str(i.get("key", "")).endswith(ROBOT_STATE_KEY)]
         if not named:
             return self.nearest(int(frame_msg["stamp_ns"]))
         for pose in reversed(self._poses):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pickassist.bus.keys import key_for
 from pickassist.world_core.camera import Camera
 from pickassist.world_core.scenario import Scenario
 from pickassist.world_core.scene import WorldScene
@@ -147,7 +148,7 @@ class WorldSim:
         must remove the arm as it was rendered.
         """
         rs = self._rendered_state
-        return [{"key": "robot/state", "seq": int(rs["seq"])}] if rs is not None and "seq" in rs else []
+        return [{"key": key_for("robot_state"), "seq": int(rs["seq"])}] if rs is not None and "seq" in rs else []
 
     def encoded_camera_message(self, name: str, jpeg: bytes, png16: bytes, stamp_ns: int,
                                inputs: list | None = None) -> dict:
