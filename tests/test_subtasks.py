@@ -1641,6 +1641,37 @@ def test_the_first_move_of_a_pick_up_is_prepared_while_idle(arm):
     assert a.times_ns[0] == t + 20_000_000  # a control step ahead, as a move planned now
 
 
+@pytest.mark.parametrize("crept,used", [(5e-4, True), (5e-3, False)])
+def test_a_prepared_first_move_is_used_from_an_arm_that_crept_under_a_millimetre(arm, crept, used):
+    """An arm at rest after a task still creeps onto its goal (1-3e-4 rad over a second in
+    replayed cell runs): the prepared move starts from where the arm is, and is planned
+    again, while idle, only once the arm is farther than ``_READY_Q_TOL`` from where it was
+    planned."""
+    from pickassist.executor_core import core as core_module
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    t = T0
+    while t < T0 + 1_000_000_000:
+        core.step(t)
+        t += DT
+    planned_from = core._ready_moves["screwdriver"][4].copy()
+    core.follower.q = core.follower.q + np.array([0.0, 0.0, crept, 0.0, 0.0, 0.0])
+    core.follower.hold()  # at rest there
+    calls = []
+    orig = core_module.check_plan
+    core_module.check_plan = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    try:
+        core.step(t)  # idle: planned again here, or not
+        core.on_intent({"decided": "OHTH_screwdriver"}, t)
+        core.step(t + DT)
+    finally:
+        core_module.check_plan = orig
+    assert (calls == []) == used  # else planned again in the idle step, from where the arm is
+    assert core.first_moves_prepared == 1
+    np.testing.assert_allclose(core.follower.traj.q[0], planned_from + [0, 0, crept, 0, 0, 0], atol=1e-9)
+
+
 def test_a_prepared_first_move_is_not_used_once_the_grasp_has_changed(arm):
     g1 = CELL.on_table(CELL.screwdriver_xy, 0.055) + np.array([0.01, 0.0, 0.0])
     core, checks, t = _idle_then_pick(arm, 1.0, regrasp=g1)

@@ -88,9 +88,13 @@ _READY_AFTER_NS = 500_000_000
 just come to rest still creeps onto its goal (1.8e-4 rad, settling over 0.2-0.3 s at
 home), and each step of that changed where the move would start from."""
 
-_READY_Q_TOL = 1e-4
+_READY_Q_TOL = 1e-3
 """Largest joint difference (rad) from where a prepared first move was planned at which it
-is still made (a TCP offset of under 0.1 mm)."""
+is still made, from where the arm is (a TCP offset of under 1 mm, against the plan checks'
+2 cm margin).  An arm come to rest after a task creeps on by 1-3e-4 rad over the next
+second: at 1e-4 the moves were planned again, 80-100 ms each, as it crept (40 replayed
+cell runs: 269 of 456 idle plans; none at 1e-3, and every run's subtask ends, warnings and
+least box distance the same)."""
 
 
 # ------------------------------------------------------------------------------ core
@@ -1346,8 +1350,8 @@ class ExecutorCore:
     def _ready_move_holds(self, ready, grasp: dict) -> bool:
         """A prepared first move (:meth:`_prepare_first_moves`) is still the one to make:
         same grasp, gripper and box, and the arm within ``_READY_Q_TOL`` of where it was
-        planned from (an arm "at rest" still creeps by up to 1e-4 rad while it settles:
-        keyed on its exact joints, the move was planned again at every control step)."""
+        planned from (an arm "at rest" still creeps while it settles: keyed on its exact
+        joints, the move was planned again at every control step)."""
         return (ready is not None and ready[0] == self._first_move_key(grasp)
                 and float(np.max(np.abs(ready[4] - self.follower.q))) <= _READY_Q_TOL)
 
