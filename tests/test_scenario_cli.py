@@ -1,4 +1,4 @@
-"""``pickassist scenario``: stopping it stops every service it started."""
+"""``pickassist scenario``: stopping it stops every service it started; bad arguments are usage errors."""
 
 import os
 import re
@@ -6,6 +6,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import pytest
 
 from pickassist.bus.testing import REPO, wait_until
 
@@ -66,3 +68,18 @@ def test_services_stop_when_their_launcher_is_killed(tmp_path):
         assert wait_until(lambda: not any(_alive(p) for p in pids), 45), [p for p in pids if _alive(p)]
     finally:
         _cleanup(proc, pids)
+
+
+
+@pytest.mark.parametrize("value,says", [("1,2,3", "expected WIDTH,HEIGHT"), ("wide,0.2", "expected WIDTH,HEIGHT"),
+                                        ("0.5,0.2", "0.02..0.4 m")])
+def test_a_bad_obstacle_is_a_usage_error_naming_the_option(capsys, value, says):
+    """``scenario --obstacle``: a malformed or out-of-range size is refused while the
+    arguments are parsed, one line naming the option, exit 2, no traceback, no cell."""
+    from pickassist.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["scenario", "OCWC", "--obstacle", value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --obstacle" in err and says in err and "Traceback" not in err

@@ -9,6 +9,7 @@ plays one generated with seed ``1000 + seed``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import threading
 import time
@@ -38,12 +39,14 @@ and the predictor's start gate, rightly, recognised nothing."""
 
 
 def _obstacle(text: str) -> dict:
+    # argparse turns ArgumentTypeError into a usage error naming the option (a UserError
+    # raised here, while the arguments are parsed, came out as a traceback)
     try:
         w, h = (float(v) for v in text.split(","))
     except ValueError:
-        raise UserError(f"--obstacle {text!r}: expected WIDTH,HEIGHT in metres, e.g. 0.175,0.222") from None
+        raise argparse.ArgumentTypeError(f"expected WIDTH,HEIGHT in metres, e.g. 0.175,0.222; got {text!r}") from None
     if not (0.02 <= w <= 0.4 and 0.02 <= h <= 0.4):
-        raise UserError(f"--obstacle {text!r}: width and height must lie in 0.02..0.4 m")
+        raise argparse.ArgumentTypeError(f"width and height must lie in 0.02..0.4 m; got {text!r}")
     return {"width": w, "height": h}
 
 
