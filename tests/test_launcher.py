@@ -101,6 +101,45 @@ def test_up_refuses_bad_arguments(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["up", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
     assert "pickassist train" in capsys.readouterr().err
+    # read at launch: refused with the file's own fault, not by a service restarted for good
+    (tmp_path / "bad.json").write_text("{not json")
+    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "bad.json")]) == 2
+    assert "bad.json: line 1, column 2: not valid JSON" in capsys.readouterr().err
+    (tmp_path / "nope.json").write_text('{"task": "NOPE"}')
+    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert "task 'NOPE' is not one of" in capsys.readouterr().err
+    (tmp_path / "bad.msgpack").write_bytes(b"garbage")
+    assert main(["up", "--services", "predictor", "--model", str(tmp_path / "bad.msgpack")]) == 2
+    assert "bad.msgpack: not a PickAssist model file" in capsys.readouterr().err
+    assert main(["run", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert "task 'NOPE' is not one of" in capsys.readouterr().err
+
+
+def test_up_from_another_directory_gives_the_services_absolute_paths(tmp_path, monkeypatch, capsys):
+    """The services run in the repository: the cell's own scenarios are found from any
+    directory, and the user's relative paths (a scenario, the runs folder) are the user's."""
+    import shutil
+
+    import pickassist.launcher
+    from pickassist.cell import REPO
+    from pickassist.errors import UserError
+
+    seen = []
+
+    class Stop(pickassist.launcher.Launcher):
+        def __init__(self, names, opts, **kwargs):
+            seen.append(opts)
+            raise UserError("stopped before starting")
+
+    monkeypatch.setattr(pickassist.launcher, "Launcher", Stop)
+    monkeypatch.chdir(tmp_path)
+    assert main(["up", "--services", "world,recorder"]) == 2
+    assert seen[-1].scenario == str(REPO / "scenarios" / "ocwc_env5.json")
+    assert seen[-1].runs_dir == str(tmp_path / "runs")
+    shutil.copy(REPO / "scenarios" / "ocwc_env5.json", tmp_path / "mine.json")
+    assert main(["up", "--services", "world", "--scenario", "mine.json", "--runs", "rec"]) == 2
+    assert seen[-1].scenario == str(tmp_path / "mine.json") and seen[-1].runs_dir == str(tmp_path / "rec")
+    assert "stopped before starting" in capsys.readouterr().err
 
 
 def _thread_niceness(pid: int) -> set[int]:

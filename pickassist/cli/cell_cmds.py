@@ -53,6 +53,9 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     if path != DEFAULT_MODEL:
         if not p.exists():
             raise UserError(f"--model {path}: no such file (write one with `pickassist train`)")
+        from pickassist.models import load_model
+
+        load_model(p)  # a bad file is refused here, not by a predictor restarted over and over
         return path
     from pickassist.demos.format import demo_set_hash, load_demo_set, save_demo_set
     from pickassist.demos.synth import synth_assembly_all, synth_ocwc
@@ -85,6 +88,22 @@ def _check_file(path: str, what: str) -> None:
         raise UserError(f"{what} {path}: no such file")
 
 
+def scenario_file(path: str) -> str:
+    """``--scenario``'s file as an absolute path, read and checked: a relative path is the
+    user's, else one of the cell's own scenarios (``scenarios/...`` from any directory).
+    The services run in the repository, so a path relative to the user's directory meant
+    another file there; a bad file is refused here, not by a world restarted over and over."""
+    from pickassist.cell import REPO
+    from pickassist.world_core.scenario import load_scenario
+
+    p = Path(path)
+    if not p.is_file() and not p.is_absolute() and (REPO / p).is_file():
+        p = REPO / p
+    _check_file(str(p), "--scenario")
+    load_scenario(p)
+    return str(p.resolve())
+
+
 def up(args) -> int:
     from pickassist.cell import CELL_SERVICES, CellOptions
     from pickassist.launcher import Launcher
@@ -97,10 +116,10 @@ def up(args) -> int:
         names = [s for s in names if s != "recorder"]
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} outside 0..65535")
-    if "world" in names:
-        _check_file(args.scenario, "--scenario")
-    model = ensure_model(args.model) if "predictor" in names else args.model
-    opts = CellOptions(scenario=args.scenario, model=model, runs_dir=args.runs)
+    # absolute paths: the services run in the repository, not in the user's directory
+    scenario = scenario_file(args.scenario) if "world" in names else args.scenario
+    model = str(Path(ensure_model(args.model)).resolve()) if "predictor" in names else args.model
+    opts = CellOptions(scenario=scenario, model=model, runs_dir=str(Path(args.runs).resolve()))
     launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
                         realtime={} if args.no_realtime else None).start()
     ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)
@@ -120,11 +139,16 @@ def up(args) -> int:
 def run_one(args) -> int:
     from pickassist.cell import CellOptions, service_command
 
+    scenario, model = args.scenario, args.model
     if args.service == "predictor":
-        _check_file(args.model, "--model")
-    if args.service == "world":
-        _check_file(args.scenario, "--scenario")
-    cmd = service_command(args.service, CellOptions(scenario=args.scenario, model=args.model),
+        _check_file(model, "--model")
+        from pickassist.models import load_model
+
+        load_model(model)  # refused here with its reason, not by the service
+        model = str(Path(model).resolve())
+    if args.service in ("world", "executor"):  # (the executor takes what it prepares from it)
+        scenario = scenario_file(scenario)
+    cmd = service_command(args.service, CellOptions(scenario=scenario, model=model),
                           connect=args.connect, namespace=args.namespace)
     sys.stdout.flush()
     os.execv(cmd[0], cmd)  # the service replaces this process: signals go straight to it
