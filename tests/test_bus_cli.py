@@ -136,7 +136,7 @@ def _until(pred, timeout_s):
 def test_replay_refuses_a_missing_or_non_mcap_file_before_connecting(tmp_path, capsys):
     """No router runs here: the file is checked first, so the error names the file."""
     assert main(["replay", str(tmp_path / "missing.mcap"), "--wait", "0.1"]) == 2
-    assert "missing.mcap: cannot read the recording" in capsys.readouterr().err
+    assert "missing.mcap not found" in capsys.readouterr().err
     (tmp_path / "notes.mcap").write_text("not a recording\n")
     assert main(["replay", str(tmp_path / "notes.mcap"), "--wait", "0.1"]) == 2
     err = capsys.readouterr().err

@@ -127,6 +127,31 @@ def test_truncated_anywhere_never_crashes_and_keeps_whole_chunks(tmp_path_factor
     assert summary(out)["complete"]
 
 
+def test_a_file_that_is_no_recording_is_refused_and_left_as_it_is(tmp_path):
+    """Recover rewrites a recording in place: handed another file (a log, a rosbag), it
+    must refuse it rather than replace it with an empty recording; export must not leave
+    a file behind, nor overwrite the recording it reads."""
+    from pickassist.errors import UserError
+
+    notes = tmp_path / "notes.mcap"
+    notes.write_bytes(b"garbage, not a recording\n")
+    for fn in (lambda: recover(notes), lambda: scan(notes), lambda: summary(notes), lambda: list(iter_messages(notes)),
+               lambda: export_json(notes, tmp_path / "out.json")):
+        with pytest.raises(UserError, match="notes.mcap: not an MCAP recording"):
+            fn()
+    assert notes.read_bytes() == b"garbage, not a recording\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.mcap"]
+    real = tmp_path / "real.mcap"
+    _write(real, n=3)
+    before = real.read_bytes()
+    with pytest.raises(UserError, match="the recording being exported"):
+        export_json(real, real)
+    assert real.read_bytes() == before
+    head = tmp_path / "head.mcap"  # cut off inside the magic: still a (cut-off) recording
+    head.write_bytes(before[:4])
+    assert not scan(head).complete
+
+
 def test_replay_spacing_rate_keys_and_namespace(tmp_path):
     path = tmp_path / "r.mcap"
     _write(path, n=10)

@@ -128,25 +128,12 @@ def _rate(text: str) -> float | None:
     return rate
 
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first bytes of every MCAP file (MCAP specification)
-
-
-def _check_recording(path: str) -> None:
-    """Refuse a missing file or one that is no MCAP recording before anything connects."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the recording ({exc.strerror})") from None
-    if head != MCAP_MAGIC:
-        raise UserError(f"{path}: not an MCAP recording (it does not start with the MCAP magic bytes)")
-
-
 def _replay(args) -> int:
+    from pickassist.recording.reader import check_recording
     from pickassist.recording.replay import replay
 
     rate = _rate(args.rate)
-    _check_recording(args.file)
+    check_recording(args.file)  # before connecting: the error names the file
     session = _session(args)
     pubs: dict = {}
 

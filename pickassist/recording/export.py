@@ -21,7 +21,8 @@ from mcap.writer import CompressionType, Writer
 
 from pickassist.bus.arrays import as_array
 from pickassist.bus.schemas import bundled_schema
-from pickassist.recording.reader import iter_messages, metadata
+from pickassist.errors import UserError
+from pickassist.recording.reader import check_recording, iter_messages, metadata
 from pickassist.recording.writer import LIBRARY, schema_name
 
 COMPRESSED_IMAGE_SCHEMA = {
@@ -69,9 +70,25 @@ def _json_schema(msg_type: str) -> bytes:
 
 
 def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = True) -> dict:
-    """Write ``dst``: a json-encoded copy of ``src``; returns counts."""
+    """Write ``dst``: a json-encoded copy of ``src``; returns counts.
+
+    The copy is written beside ``dst`` and renamed onto it once complete, so a failed
+    export leaves no half-written file (nor a truncated one where ``dst`` existed)."""
+    check_recording(src)
     dst = Path(dst)
+    if dst.exists() and dst.resolve() == Path(src).resolve():
+        raise UserError(f"{dst}: that is the recording being exported; give another output file")
     dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".exporting")
+    try:
+        out = _export_to(src, tmp, images)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dict(out, out=str(dst))
+
+
+def _export_to(src, dst: Path, images: bool) -> dict:
     written, skipped = 0, 0
     with open(dst, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)

@@ -68,11 +68,28 @@ class ScanResult:
     chunks: int
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The first bytes of every MCAP file (the MCAP specification's magic)."""
+
+
 def _open(path: str | os.PathLike):
+    """The recording opened for reading; UserError if it is missing or not an MCAP file
+    (a file cut off within its first 8 bytes still counts as one)."""
     p = Path(path)
     if not p.exists():
         raise UserError(f"recording {p} not found")
-    return open(p, "rb")
+    f = open(p, "rb")
+    head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC and not (len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head)):
+        f.close()
+        raise UserError(f"{p}: not an MCAP recording (it does not start with the MCAP magic bytes)")
+    f.seek(0)
+    return f
+
+
+def check_recording(path: str | os.PathLike) -> None:
+    """UserError, naming the file, if ``path`` is missing or not an MCAP recording."""
+    _open(path).close()
 
 
 def scan(path: str | os.PathLike) -> ScanResult:
