@@ -141,11 +141,7 @@ def run_one(args) -> int:
 
     scenario, model = args.scenario, args.model
     if args.service == "predictor":
-        _check_file(model, "--model")
-        from pickassist.models import load_model
-
-        load_model(model)  # refused here with its reason, not by the service
-        model = str(Path(model).resolve())
+        model = str(Path(ensure_model(model)).resolve())  # as `up` does: read, or trained
     if args.service in ("world", "executor"):  # (the executor takes what it prepares from it)
         scenario = scenario_file(scenario)
     cmd = service_command(args.service, CellOptions(scenario=scenario, model=model),
