@@ -109,7 +109,8 @@ def service_args(name: str, opts: CellOptions) -> list[str]:
         prep = _scenario_prepare(opts.scenario)
         return ["--prepare", prep] if prep else []
     if name == "recorder":
-        out = ["--out", opts.record_file] if opts.record_file else ["--dir", opts.runs_dir]
+        # --force: a recorder the launcher restarts writes its run's file again
+        out = ["--out", opts.record_file, "--force"] if opts.record_file else ["--dir", opts.runs_dir]
         return out + ["--seed", f"cell={opts.seed}", "--meta", f"scenario={opts.scenario}",
                       "--meta", f"model={opts.model}"]
     if name in CELL_SERVICES:

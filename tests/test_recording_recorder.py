@@ -198,3 +198,39 @@ def test_replay_through_router_keeps_order_and_spacing(zenoh_router, tmp_path):
     assert [g[0] for g in got] == list(range(20))
     span = got[-1][1] - got[0][1]
     assert 0.30 < span < 0.9, span  # recorded span 0.38 s
+
+
+def test_an_existing_out_file_is_refused_unless_forced_and_default_names_never_collide(tmp_path, monkeypatch):
+    """``record --out`` on a file that exists (a run recorded before) is refused, naming
+    it, without connecting; ``--force`` takes it.  Default names get ``-2``, ``-3``
+    within one second (a recorder restarted at once), so no run overwrites another."""
+    import argparse
+
+    from pickassist.errors import UserError
+    from services.recorder.recorder import add_arguments, default_path, from_args
+
+    old = tmp_path / "run.mcap"
+    old.write_bytes(b"a run recorded before")
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    with pytest.raises(UserError, match="run.mcap exists: give another file, or --force"):
+        from_args(ap.parse_args(["--out", str(old), "--connect", "tcp/127.0.0.1:9"]))
+    assert old.read_bytes() == b"a run recorded before"
+    import datetime
+    import types
+
+    import services.recorder.recorder as recorder_module
+
+    class Frozen(datetime.datetime):  # both names in the same second
+        @classmethod
+        def now(cls, tz=None):
+            return datetime.datetime(2026, 12, 23, 12, 0, 0, tzinfo=tz)
+
+    monkeypatch.setattr(recorder_module, "_dt", types.SimpleNamespace(datetime=Frozen, timezone=datetime.timezone))
+    first = default_path(tmp_path)
+    first.write_bytes(b"")
+    second = default_path(tmp_path)
+    assert first.name == "all-20261223-120000.mcap" and second.name == "all-20261223-120000-2.mcap"
+    from pickassist.cell import CellOptions, service_args
+
+    assert service_args("recorder", CellOptions(record_file=str(old)))[:3] == ["--out", str(old), "--force"]

@@ -30,9 +30,15 @@ ZENOH_FIFO = 200_000
 
 
 def default_path(directory: str | os.PathLike = "runs", namespace: str | None = None) -> Path:
-    """``runs/<namespace or all>-<UTC time>.mcap``."""
+    """``runs/<namespace or all>-<UTC time>.mcap``, or ``...-2.mcap`` and on if that exists
+    (a recorder restarted within the same second)."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    return Path(directory) / f"{(namespace or 'all').replace('/', '_')}-{stamp}.mcap"
+    base = Path(directory) / f"{(namespace or 'all').replace('/', '_')}-{stamp}"
+    path, k = base.with_name(base.name + ".mcap"), 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}.mcap")
+    return path
 
 
 class Recorder:
@@ -114,6 +120,7 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-o", "--out", help="output file (default runs/<namespace>-<UTC time>.mcap)")
+    ap.add_argument("--force", action="store_true", help="overwrite --out if it exists (else refused)")
     ap.add_argument("--dir", default="runs", help="directory for the default file name (default %(default)s)")
     ap.add_argument("--namespace", default=None, help="record only this namespace (default: everything)")
     ap.add_argument("--config", default=None, help="Zenoh configuration name or file (default client)")
@@ -139,6 +146,8 @@ def from_args(args: argparse.Namespace) -> Recorder:
     if not 0 < args.flush_interval <= 1.0:
         raise UserError("--flush-interval must be in (0, 1] seconds")
     path = Path(args.out) if args.out else default_path(args.dir, args.namespace)
+    if path.exists() and not args.force:  # a run recorded before is not lost to a typo
+        raise UserError(f"{path} exists: give another file, or --force to overwrite it")
     cfg = load_config(args.config, connect=args.connect)
     return Recorder(path, cfg, namespace=args.namespace, metadata=meta, flush_interval_s=args.flush_interval)
 
