@@ -34,6 +34,7 @@ from pickassist.bus.arrays import pack_array
 from pickassist.demos.format import DemoSet, demo_set_hash
 from pickassist.errors import UserError
 from pickassist.forecast import ForecastConfig, IndexForecaster
+from pickassist.paths import input_file, output_file
 from pickassist.phase.suii import SUII
 from pickassist.primitives.basis import GaussianBasis
 from pickassist.primitives.environment import EIProMP
@@ -123,8 +124,7 @@ def save_model(path: str | Path, models: Mapping[str, TaskModel], config: Foreca
            "created_from": {"paths": list(sources), "hashes": list(sources.values())},
            "config": asdict(config),
            "tasks": {name: _task_to_dict(m) for name, m in sorted(models.items())}}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = output_file(path)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(msgpack.packb(doc, use_bin_type=True))
     tmp.replace(path)  # never leave a half-written model where the predictor looks
@@ -237,7 +237,7 @@ def load_model(path: str | Path, expect_hash: str | None = None) -> tuple[dict[s
 
     ``expect_hash`` refuses a model trained on another demonstration set.
     """
-    path = Path(path)
+    path = input_file(path, kind="model file")
     r = _Reader(path)
     try:
         size = path.stat().st_size

@@ -94,7 +94,7 @@ def test_garbage_and_truncated_files(model_file, tmp_path):
     cut.write_bytes(model_file.read_bytes()[:1000])
     with pytest.raises(UserError, match="not a PickAssist model file"):
         load_model(cut)
-    with pytest.raises(UserError, match="cannot read model file"):
+    with pytest.raises(UserError, match="no such model file"):
         load_model(tmp_path / "missing.msgpack")
 
 

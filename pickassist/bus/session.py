@@ -78,6 +78,8 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
             text = path.read_text()
         except FileNotFoundError:
             raise UserError(f"Zenoh configuration {path} not found (configurations live in {CONFIG_DIR})") from None
+        except OSError as exc:  # a folder, or not readable
+            raise UserError(f"Zenoh configuration {path}: {exc.strerror}") from None
         try:
             cfg = json5.loads(text)
         except ValueError as exc:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from pickassist.errors import UserError
+from pickassist.paths import input_file
 
 DEFAULT_MODEL = "out/model.msgpack"
 
@@ -53,6 +54,7 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     if path != DEFAULT_MODEL:
         if not p.exists():
             raise UserError(f"--model {path}: no such file (write one with `pickassist train`)")
+        input_file(p, "--model", "model file")
         from pickassist.models import load_model
 
         load_model(p)  # a bad file is refused here, not by a predictor restarted over and over
@@ -83,11 +85,6 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     return path
 
 
-def _check_file(path: str, what: str) -> None:
-    if not Path(path).is_file():
-        raise UserError(f"{what} {path}: no such file")
-
-
 def scenario_file(path: str) -> str:
     """``--scenario``'s file as an absolute path, read and checked: a relative path is the
     user's, else one of the cell's own scenarios (``scenarios/...`` from any directory).
@@ -99,7 +96,7 @@ def scenario_file(path: str) -> str:
     p = Path(path)
     if not p.is_file() and not p.is_absolute() and (REPO / p).is_file():
         p = REPO / p
-    _check_file(str(p), "--scenario")
+    input_file(p, "--scenario")
     load_scenario(p)
     return str(p.resolve())
 

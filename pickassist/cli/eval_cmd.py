@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from pickassist.errors import UserError
+from pickassist.paths import output_folder
 
 HELP = """Reproduce the paper's experiments (§5.1-5.2) on a demonstration set and write
 report.json, report.md, trials.jsonl and PNG plots into OUT."""
@@ -81,7 +82,7 @@ def run(args) -> int:
     demo_set = load_demo_set(args.demos)
     unseen = load_demo_set(args.unseen) if args.unseen else None
     out = args.out or args.demos.with_name(args.demos.name + "-eval")
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out, "-o")
     config = ForecastConfig(n_basis=args.n_basis, n_points=args.n_points, obs_noise=args.obs_noise)
     ratios = tuple(args.ratios) if args.ratios else DEFAULT_RATIOS
     plan = plan_for(demo_set, test_demos=args.test_demos, all_demos=args.all, trials=args.trials,

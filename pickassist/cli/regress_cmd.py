@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 from pickassist.errors import UserError
+from pickassist.paths import output_folder
 
 RECORDINGS = Path(__file__).resolve().parents[2] / "tests" / "recordings"
 
@@ -138,7 +139,7 @@ def regenerate(args) -> int:
     if unknown:
         raise UserError(f"--tasks: unknown {unknown}; choose from {', '.join(SCENARIO_FILES)}")
     model = Path(ensure_model(args.model))
-    args.dir.mkdir(parents=True, exist_ok=True)
+    output_folder(args.dir, "--dir")
     shutil.copyfile(model, args.dir / "model.msgpack")
     run_args = argparse.Namespace(env=None, obstacle=None, model=str(model), timeout=20.0, port=0)
     with tempfile.TemporaryDirectory() as tmp:

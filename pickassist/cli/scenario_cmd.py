@@ -17,6 +17,7 @@ from pathlib import Path
 
 from pickassist.bus.keys import key_for
 from pickassist.errors import UserError
+from pickassist.paths import output_folder
 
 SCENARIO_FILES = {
     "OHTH_screwdriver": "scenarios/ohth_screwdriver.json",
@@ -197,7 +198,7 @@ def run(args) -> int:
     if args.env is not None and not 1 <= args.env <= 9:
         raise UserError(f"--env {args.env}: Table 1 has env1..env9")
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
-    args.out.mkdir(parents=True, exist_ok=True)
+    output_folder(args.out, "--out")
     # SIGTERM stops the run like Ctrl-C does: the running cell's services are stopped by
     # the launcher on the way out (by default SIGTERM would end this process alone and
     # leave its services running).

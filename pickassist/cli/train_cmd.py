@@ -24,9 +24,11 @@ def run(args) -> int:
     from pickassist.errors import UserError
     from pickassist.forecast import ForecastConfig
     from pickassist.models import save_model, train
+    from pickassist.paths import output_file
 
     if args.n_basis < 2 or args.n_points < 10 or not args.obs_noise > 0:
         raise UserError("--n-basis must be >= 2, --n-points >= 10, --obs-noise > 0")
+    output_file(args.out, "-o")  # before the training, not after it
     sets = {str(p): load_demo_set(p) for p in args.demos}
     config = ForecastConfig(n_basis=args.n_basis, n_points=args.n_points, obs_noise=args.obs_noise)
     models = train(sets, config, kind=args.kind)

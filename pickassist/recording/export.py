@@ -22,6 +22,7 @@ from mcap.writer import CompressionType, Writer
 from pickassist.bus.arrays import as_array
 from pickassist.bus.schemas import bundled_schema
 from pickassist.errors import UserError
+from pickassist.paths import output_file
 from pickassist.recording.reader import check_recording, iter_messages, metadata
 from pickassist.recording.writer import LIBRARY, schema_name
 
@@ -78,7 +79,7 @@ def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = T
     dst = Path(dst)
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise UserError(f"{dst}: that is the recording being exported; give another output file")
-    dst.parent.mkdir(parents=True, exist_ok=True)
+    output_file(dst)
     tmp = dst.with_name(dst.name + ".exporting")
     try:
         out = _export_to(src, tmp, images)

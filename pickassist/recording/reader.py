@@ -21,6 +21,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from pickassist.bus.codec import DecodeError, decode
 from pickassist.bus.keys import key_matches
 from pickassist.errors import UserError
+from pickassist.paths import input_file
 
 
 @dataclass
@@ -78,7 +79,7 @@ def _open(path: str | os.PathLike):
     p = Path(path)
     if not p.exists():
         raise UserError(f"recording {p} not found")
-    f = open(p, "rb")
+    f = open(input_file(p, kind="recording"), "rb")
     head = f.read(len(MCAP_MAGIC))
     if head != MCAP_MAGIC and not (len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head)):
         f.close()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from pickassist.paths import output_file
 from pickassist.recording.reader import scan
 from pickassist.recording.writer import LIBRARY, PROFILE
 
@@ -28,7 +29,7 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
     """
     src = Path(path)
     res = scan(src)
-    dst = Path(out) if out else src.with_name(src.name + ".recovering")
+    dst = output_file(out, "-o") if out else src.with_name(src.name + ".recovering")
     with open(dst, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=LIBRARY + " (recovered)")

@@ -21,6 +21,7 @@ import json5
 from pickassist.bus.runtime import Service
 from pickassist.bus.session import load_config
 from pickassist.errors import UserError
+from pickassist.paths import input_file, output_file, output_folder
 from pickassist.recording.writer import RecordingWriter
 
 #: Queue depth between Zenoh and the writer (messages); overflow is counted as dropped.
@@ -136,16 +137,17 @@ def from_args(args: argparse.Namespace) -> Recorder:
     meta: dict = _pairs(args.meta, "--meta")
     meta["seeds"] = _pairs(args.seed, "--seed", as_int=True)
     if args.run_config:
-        p = Path(args.run_config)
+        p = input_file(args.run_config, "--run-config")
         try:
             meta["run_config"] = json5.loads(p.read_text())
-        except FileNotFoundError:
-            raise UserError(f"--run-config {p} not found") from None
         except ValueError as exc:
             raise UserError(f"--run-config {p}: {exc}") from None
     if not 0 < args.flush_interval <= 1.0:
         raise UserError("--flush-interval must be in (0, 1] seconds")
-    path = Path(args.out) if args.out else default_path(args.dir, args.namespace)
+    if args.out:
+        path = output_file(args.out, "--out")
+    else:
+        path = default_path(output_folder(args.dir, "--dir"), args.namespace)
     if path.exists() and not args.force:  # a run recorded before is not lost to a typo
         raise UserError(f"{path} exists: give another file, or --force to overwrite it")
     cfg = load_config(args.config, connect=args.connect)

@@ -1,0 +1,67 @@
+"""Checks of the files and folders a user names on the command line.
+
+A folder given where a file belongs (``--model runs/``), or a file where a folder belongs
+(``--out report.json``), otherwise ends in ``IsADirectoryError`` or ``FileExistsError``
+deep inside a writer, with a traceback.  These checks turn it into one
+:class:`~pickassist.errors.UserError` naming the option and the path, before anything
+is read or written.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pickassist.errors import UserError
+
+__all__ = ["input_file", "output_file", "output_folder"]
+
+
+def _named(path: Path, what: str | None) -> str:
+    return f"{what} {path}" if what else str(path)
+
+
+def input_file(path: str | os.PathLike, what: str | None = None, kind: str = "file") -> Path:
+    """``path`` as a Path if it is a readable file, else UserError naming it.
+
+    ``what`` names the option it came from (``"--model"``); ``kind`` what the file is
+    (``"recording"``), for the message.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{_named(p, what)}: is a folder, not a {kind}")
+    if not p.exists():
+        raise UserError(f"{_named(p, what)}: no such {kind}")
+    if not os.access(p, os.R_OK):
+        raise UserError(f"{_named(p, what)}: not readable (permission denied)")
+    return p
+
+
+def output_file(path: str | os.PathLike, what: str | None = None) -> Path:
+    """``path`` as a Path a file can be written to, its folder made; UserError if it is a
+    folder or its folder cannot be made (a file is in the way)."""
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{_named(p, what)}: is a folder; give a file name")
+    _make_folder(p.parent, what, p)
+    return p
+
+
+def output_folder(path: str | os.PathLike, what: str | None = None) -> Path:
+    """``path`` as a Path of an existing folder (made with its parents if missing);
+    UserError if it or one of its parents is a file."""
+    p = Path(path)
+    _make_folder(p, what, p)
+    return p
+
+
+def _make_folder(folder: Path, what: str | None, named: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        where = "" if folder == named else f" {folder}"
+        raise UserError(f"{_named(named, what)}:{where} is a file, not a folder") from None
+    except NotADirectoryError:
+        raise UserError(f"{_named(named, what)}: a part of {folder} is a file, not a folder") from None
+    except PermissionError:
+        raise UserError(f"{_named(named, what)}: cannot make folder {folder} (permission denied)") from None

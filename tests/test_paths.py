@@ -1,0 +1,75 @@
+"""A folder where a file belongs, or a file where a folder belongs: one line naming the
+option and the path, exit status 2, nothing written (pickassist.paths)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pickassist.cli import main
+from pickassist.demos.format import save_demo_set
+from pickassist.demos.synth import synth_ocwc
+from pickassist.errors import UserError
+from pickassist.paths import input_file, output_file, output_folder
+
+RECORDING = Path(__file__).parent / "recordings" / "OCWC.mcap"
+
+
+def test_input_file_names_a_folder_a_missing_file_and_passes_a_file(tmp_path):
+    f = tmp_path / "a.json"
+    f.write_text("{}")
+    assert input_file(f) == f
+    with pytest.raises(UserError, match=r"^--model .*: is a folder, not a model file$"):
+        input_file(tmp_path, "--model", "model file")
+    with pytest.raises(UserError, match=r"no\.json: no such file$"):
+        input_file(tmp_path / "no.json")
+
+
+def test_output_file_makes_its_folder_and_refuses_a_folder_or_a_file_in_the_way(tmp_path):
+    out = output_file(tmp_path / "new" / "deeper" / "m.msgpack", "-o")
+    assert out.parent.is_dir() and not out.exists()
+    with pytest.raises(UserError, match=r"^-o .*: is a folder; give a file name$"):
+        output_file(tmp_path, "-o")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(UserError, match=r"afile/m\.msgpack: .*afile is a file, not a folder$"):
+        output_file(tmp_path / "afile" / "m.msgpack", "-o")
+
+
+def test_output_folder_makes_it_and_refuses_a_file(tmp_path):
+    assert output_folder(tmp_path / "a" / "b").is_dir()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(UserError, match=r"^--out .*afile: is a file, not a folder$"):
+        output_folder(tmp_path / "afile", "--out")
+    with pytest.raises(UserError, match=r"a part of .* is a file"):
+        output_folder(tmp_path / "afile" / "sub", "--out")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["info", "{dir}"], "{dir}: is a folder, not a recording"),
+    (["replay", "{dir}"], "{dir}: is a folder, not a recording"),
+    (["record", "recover", "{dir}"], "{dir}: is a folder, not a recording"),
+    (["export", str(RECORDING), "{dir}"], "{dir}: is a folder; give a file name"),
+    (["record", "recover", str(RECORDING), "-o", "{dir}"], "-o {dir}: is a folder; give a file name"),
+    (["record", "--out", "{dir}", "--force"], "--out {dir}: is a folder; give a file name"),
+    (["record", "--dir", "{file}"], "--dir {file}: is a file, not a folder"),
+    (["record", "--run-config", "{dir}"], "--run-config {dir}: is a folder, not a file"),
+    (["train", "{demos}", "-o", "{file}/m.msgpack"], "-o {file}/m.msgpack: {file} is a file, not a folder"),
+    (["eval", "{demos}", "-o", "{file}"], "-o {file}: is a file, not a folder"),
+    (["regress", "regenerate", "--dir", "{file}"], "--dir {file}: is a file, not a folder"),
+    (["up", "--model", "{dir}"], "--model {dir}: is a folder, not a model file"),
+    (["up", "--scenario", "{dir}"], "--scenario {dir}: is a folder, not a file"),
+    (["run", "predictor", "--model", "{dir}"], "--model {dir}: is a folder, not a model file"),
+    (["topics", "--config", "{dir}"], "Zenoh configuration {dir}: Is a directory"),
+])
+def test_a_folder_or_file_in_the_wrong_place_is_one_line_naming_it(tmp_path, capsys, argv, expected):
+    folder, afile, demos = tmp_path / "folder", tmp_path / "afile", tmp_path / "demos"
+    folder.mkdir()
+    afile.write_text("not a folder")
+    save_demo_set(synth_ocwc(seed=1, n_per_env=1), demos)
+    fill = {"dir": str(folder), "file": str(afile), "demos": str(demos)}
+    assert main([a.format(**fill) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"pickassist {argv[0]}: error: {expected.format(**fill)}"
+    assert "Traceback" not in "\n".join(err)
+    assert afile.read_text() == "not a folder" and list(folder.iterdir()) == []
