@@ -28,7 +28,7 @@ import numpy as np
 
 from pickassist.geometry import CELL, Box
 
-__all__ = ["analyse_run"]
+__all__ = ["MATCHING_SUBTASKS", "analyse_run", "person_span"]
 
 MOVE_THRESHOLD_RAD = 0.01
 STILL_STEP_RAD = 1e-4
@@ -54,6 +54,16 @@ def _truth_phase_at(truths: list[dict], stamp: int) -> float | None:
     return None if best is None or best.get("phase") is None else float(best["phase"])
 
 
+def person_span(truths: list[dict]) -> tuple[int | None, int | None, np.ndarray | None]:
+    """The person's motion in the world's ``sim/truth`` messages (in stamp order): the
+    stamp of its first sample past phase 0, of its first at phase 1, and the hand there
+    (None for what the messages do not reach)."""
+    moving = [t for t in truths if t.get("phase") is not None and 0.0 < t["phase"]]
+    ended = [t for t in truths if t.get("phase") is not None and t["phase"] >= 1.0]
+    return (moving[0]["stamp_ns"] if moving else None, ended[0]["stamp_ns"] if ended else None,
+            np.array(ended[0]["hand"]) if ended else None)
+
+
 def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...]) -> dict:
     """Report of one run; ``messages`` are :class:`~pickassist.recording.reader.RecordedMessage`."""
     by_type: dict[str, list[dict]] = {}
@@ -71,11 +81,7 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         report["error"] = "no sim/truth in the recording"
         return report
 
-    moving = [t for t in truths if t.get("phase") is not None and 0.0 < t["phase"]]
-    start_ns = moving[0]["stamp_ns"] if moving else None
-    ended = [t for t in truths if t.get("phase") is not None and t["phase"] >= 1.0]
-    end_ns = ended[0]["stamp_ns"] if ended else None
-    hand_end = np.array(ended[0]["hand"]) if ended else None
+    start_ns, end_ns, hand_end = person_span(truths)
     report["person"] = {"start_ns": start_ns, "end_ns": end_ns,
                         "duration_s": None if not (start_ns and end_ns) else (end_ns - start_ns) * 1e-9}
 
