@@ -342,8 +342,10 @@ class _FollowPlans(_Stage):
                                             "meeting it again when it is seen resting", now)
         stalled = self.accepted == 0 or (core.paused and core.follower.at_rest)
         self.stalled_since = (self.stalled_since or now) if stalled else None
+        # The first meeting is tried as soon as no plan is coming (plans_stopped) or the
+        # person is done (person_done: the newest plan ended, and the hand rests)
         waited = stalled and (now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
-                              or (not self.meet_tried and core.plans_stopped(now)))
+                              or (not self.meet_tried and (core.plans_stopped(now) or core.person_done(now))))
         if (waited and self.meet_resting_hand
                 and (core.follower.done(now) or core.paused) and core.hand_resting(now)):
             self.meet_tried = True
