@@ -1776,32 +1776,22 @@ def test_a_stalled_hand_over_meets_the_resting_hand_once_the_newest_plan_has_end
     the workspace, and is too late to be caught up once the plans end in the past) while
     the plans still run on; once the newest one has ended with the hand at rest (the
     person done) the hand is met at once."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
-    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
-    hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
     too_high = HO_POINT + [0.0, 0.0, 0.9]  # out of the workspace: HO cannot take it
-    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
-    events, diags, t, seq, ho_start = [], [], T0, 0, None
-    while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
-        core.step(t)
-        if ho_start is None and core.subtask == "HO":
-            ho_start = t
-        ended = ho_start is not None and t > ho_start + 500_000_000
-        if (t // DT) % 10 == 0:  # a plan every 100 ms throughout: running on, then ended 0.2 s ago
-            seq += 1
-            t0 = t - 2_200_000_000 if ended else t
-            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t0, [2.0])
-            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
-        if (t // DT) % 3 == 0:
-            core.on_hand(_hand_msg(t, hand(t, core)), t)
-        for kind, msg in core.drain():
-            (events if kind == "task_status" else diags).append(msg)
-        t += DT
+    seen_ho = []
+
+    def plans(t, core):  # a plan every 100 ms throughout: running on, then ended 0.2 s ago
+        if core.subtask == "HO" and not seen_ho:
+            seen_ho.append(t)
+        ended = bool(seen_ho) and t > seen_ho[0] + 500_000_000
+        return _waypoint_plan([core.tcp_position, too_high], t - 2_200_000_000 if ended else t, [2.0])
+
+    events, diags, _, core = _handover_run(arm, lambda t, core: True, plans, t_max_s=20.0)
+    ho_start = seen_ho[0]
     assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
     rejected = [d for d in diags if d["code"] == "plan_rejected"]
     assert rejected and all("workspace" in d["message"] for d in rejected)
     assert not any(d["code"] == "plan_caught_up" for d in diags)  # none was followed
-    assert not core.plans_stopped(t)  # the plans never stopped coming
+    assert not core.plans_stopped(events[-1]["stamp_ns"])  # the plans never stopped coming
     met = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "meet_hand")
     # not before the newest plan had ended; at once then, not meet_after_ns after HO began
     assert ho_start + 500_000_000 < met < ho_start + 700_000_000 < ho_start + core.cfg.meet_after_ns
