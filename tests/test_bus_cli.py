@@ -141,3 +141,33 @@ def test_replay_refuses_a_missing_or_non_mcap_file_before_connecting(tmp_path, c
     assert main(["replay", str(tmp_path / "notes.mcap"), "--wait", "0.1"]) == 2
     err = capsys.readouterr().err
     assert "notes.mcap: not an MCAP recording" in err and "router" not in err
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["echo", "a//b"], "argument key: 'a//b' is not a key expression: Invalid Key Expr `a//b`: empty chunks"),
+    (["echo", ""], "argument key: '' is not a key expression"),
+    (["hz", "hands/right?x"], "argument key: 'hands/right?x' is not a key expression"),
+    (["replay", "run.mcap", "--keys", "hands/*", "a#b"], "argument --keys: 'a#b' is not a key expression"),
+    (["hz", "hands/right", "--window", "0"], "argument --window: must be over 0, got '0'"),
+    (["hz", "hands/right", "--duration", "-1"], "argument --duration: must be over 0, got '-1'"),
+    (["echo", "hands/right", "--count", "x"], "argument --count: expected a whole number, got 'x'"),
+    (["topics", "--wait", "0"], "argument --wait: must be over 0, got '0'"),
+])
+def test_bad_keys_and_numbers_are_usage_errors_before_connecting(capsys, argv, expected):
+    """Zenoh refused these key expressions with a ZError traceback at subscription, and
+    ``hz --window 0`` failed formatting its first report; nothing connects now."""
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--connect", "tcp/127.0.0.1:9", "--wait", "0.1"] if argv[0] != "topics" else argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"pickassist {argv[0]}: error: {expected}" in err and "Traceback" not in err
+
+
+def test_a_rate_of_one_message_so_far_has_no_interval():
+    """``hz`` on a key that has sent one message: no interval yet, reported as none (it
+    printed min/max of None and failed)."""
+    from pickassist.cli.bus_cmds import _rate_stats
+
+    assert _rate_stats([])["window"] == 0 and _rate_stats([1.0])["window"] == 0
+    st = _rate_stats([1.0, 1.5, 2.5])
+    assert st["window"] == 2 and st["rate_hz"] == pytest.approx(1 / 0.75, abs=1e-3) and st["min_s"] == 0.5
