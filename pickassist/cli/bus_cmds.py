@@ -29,43 +29,14 @@ from collections import defaultdict
 from pickassist.bus import keys as bus_keys
 from pickassist.bus.codec import DecodeError, decode
 from pickassist.bus.session import load_config, open_session
+from pickassist.cli.arg_types import key_expr, namespace, positive
 from pickassist.errors import UserError
-
-
-def _key_expr(text: str) -> str:
-    """argparse type: a Zenoh key expression (Zenoh's own parser says what is wrong with
-    one), else a usage error naming the option, not ZError's traceback at subscription."""
-    import zenoh
-
-    try:
-        zenoh.KeyExpr(text)
-    except zenoh.ZError as exc:
-        reason = str(exc).split(" at /")[0]  # (the rest is the Rust source line)
-        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {reason}") from None
-    return text
-
-
-_KIND_NAMES = {int: "a whole number", float: "a number"}
-
-
-def _positive(kind):
-    """argparse type: a number of ``kind`` (float, int) over 0."""
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {_KIND_NAMES[kind]}, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be over 0, got {text!r}")
-        return value
-    parse.__name__ = f"positive {kind.__name__}"
-    return parse
 
 
 def _bus_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="Zenoh configuration name or file (default client)")
     p.add_argument("--connect", default=None, help="router endpoint(s), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--wait", type=_positive(float), default=5.0, metavar="S",
+    p.add_argument("--wait", type=positive(float), default=5.0, metavar="S",
                    help="seconds to wait for the router (default 5)")
 
 
@@ -88,34 +59,34 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("replay", help="republish a recording with its original spacing")
     p.add_argument("file")
-    p.add_argument("--keys", nargs="+", type=_key_expr, default=None, metavar="KEY",
+    p.add_argument("--keys", nargs="+", type=key_expr, default=None, metavar="KEY",
                    help="key expressions to replay (default all)")
     p.add_argument("--rate", default="1", help="playback speed: 1 = real time, 2 = double, max = no waiting")
-    p.add_argument("--namespace", default=None, help="republish under this namespace")
+    p.add_argument("--namespace", type=namespace, default=None, help="republish under this namespace")
     _bus_args(p)
     p.set_defaults(func=_replay)
 
     p = subparsers.add_parser("topics", help="live keys with rates and publishers")
-    p.add_argument("--namespace", default=None, help="only this namespace")
-    p.add_argument("--duration", type=_positive(float), default=2.0, metavar="S",
+    p.add_argument("--namespace", type=namespace, default=None, help="only this namespace")
+    p.add_argument("--duration", type=positive(float), default=2.0, metavar="S",
                    help="seconds to measure rates (default 2)")
     p.add_argument("--json", action="store_true", help="print JSON")
     _bus_args(p)
     p.set_defaults(func=_topics)
 
     p = subparsers.add_parser("echo", help="print decoded messages of a key, one per line")
-    p.add_argument("key", type=_key_expr, help="key expression, e.g. hands/right or cell1/camera/*/rgbd")
+    p.add_argument("key", type=key_expr, help="key expression, e.g. hands/right or cell1/camera/*/rgbd")
     p.add_argument("--json", action="store_true", help="full JSON (bytes as base64) with key and receive time")
-    p.add_argument("--count", type=_positive(int), default=None, metavar="N", help="exit after N messages")
-    p.add_argument("--duration", type=_positive(float), default=None, metavar="S", help="exit after S seconds")
+    p.add_argument("--count", type=positive(int), default=None, metavar="N", help="exit after N messages")
+    p.add_argument("--duration", type=positive(float), default=None, metavar="S", help="exit after S seconds")
     _bus_args(p)
     p.set_defaults(func=_echo)
 
     p = subparsers.add_parser("hz", help="receive rate of a key, every second")
-    p.add_argument("key", type=_key_expr)
-    p.add_argument("--window", type=_positive(int), default=1000, help="intervals kept for statistics (default 1000)")
-    p.add_argument("--count", type=_positive(int), default=None, metavar="N", help="exit after N reports")
-    p.add_argument("--duration", type=_positive(float), default=None, metavar="S", help="exit after S seconds")
+    p.add_argument("key", type=key_expr)
+    p.add_argument("--window", type=positive(int), default=1000, help="intervals kept for statistics (default 1000)")
+    p.add_argument("--count", type=positive(int), default=None, metavar="N", help="exit after N reports")
+    p.add_argument("--duration", type=positive(float), default=None, metavar="S", help="exit after S seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per report")
     _bus_args(p)
     p.set_defaults(func=_hz)

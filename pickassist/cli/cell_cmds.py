@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+from pickassist.cli.arg_types import namespace, positive
 from pickassist.errors import UserError
 from pickassist.paths import input_file
 
@@ -24,12 +25,12 @@ def register(sub) -> None:
                    help=f"predictor model (default {DEFAULT_MODEL}; trained from the synthetic sets "
                         "if it does not exist)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (0: any free port)")
-    p.add_argument("--namespace", default=None, help="key prefix of this cell")
+    p.add_argument("--namespace", type=namespace, default=None, help="key prefix of this cell")
     p.add_argument("--runs", default="runs", help="folder for the recordings")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--services", default=",".join(CELL_SERVICES),
                    help="comma-separated services to start (default: all)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=positive(float), default=None, help="stop after this many seconds")
     p.add_argument("--no-realtime", action="store_true",
                    help="run the router and the predictor fair-scheduled, not at SCHED_FIFO "
                         "(pickassist.cell.CELL_REALTIME)")
@@ -42,7 +43,7 @@ def register(sub) -> None:
     r.add_argument("--scenario", default="scenarios/ocwc_env5.json")
     r.add_argument("--model", default=DEFAULT_MODEL)
     r.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    r.add_argument("--namespace", default=None)
+    r.add_argument("--namespace", type=namespace, default=None)
     r.set_defaults(func=run_one)
 
 
@@ -109,6 +110,8 @@ def up(args) -> int:
     unknown = [s for s in names if s not in CELL_SERVICES]
     if unknown:
         raise UserError(f"--services: unknown {unknown}; choose from {', '.join(CELL_SERVICES)}")
+    if not names:
+        raise UserError(f"--services: none given; choose from {', '.join(CELL_SERVICES)}")
     if args.no_record:
         names = [s for s in names if s != "recorder"]
     if not 0 <= args.port <= 65535:

@@ -15,6 +15,7 @@ import argparse
 
 import numpy as np
 
+from pickassist.cli.arg_types import non_negative_int
 from pickassist.errors import UserError
 
 SYNTH_KINDS = ("ocwc", "ocwc-unseen", "handover_screwdriver", "handover_screw", "fetch_screwdriver", "assembly")
@@ -27,7 +28,7 @@ def register(subparsers) -> None:
     s = sub.add_parser("synth", help="write a seeded synthetic demonstration set")
     s.add_argument("kind", choices=SYNTH_KINDS)
     s.add_argument("out", help="folder to write (demos.json + one CSV per demo)")
-    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     s.add_argument("--force", action="store_true", help="overwrite an existing set's files")
     s.set_defaults(func=_synth)
     c = sub.add_parser("check", help="validate a demonstration folder and print a summary")

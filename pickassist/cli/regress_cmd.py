@@ -136,8 +136,9 @@ def regenerate(args) -> int:
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     unknown = [t for t in tasks if t not in SCENARIO_FILES]
-    if unknown:
-        raise UserError(f"--tasks: unknown {unknown}; choose from {', '.join(SCENARIO_FILES)}")
+    if unknown or not tasks:
+        raise UserError(f"--tasks: {'unknown ' + str(unknown) if unknown else 'none given'}; "
+                        f"choose from {', '.join(SCENARIO_FILES)}")
     model = Path(ensure_model(args.model))
     output_folder(args.dir, "--dir")
     shutil.copyfile(model, args.dir / "model.msgpack")

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from pickassist.bus.keys import key_for
+from pickassist.cli.arg_types import non_negative_int, positive
 from pickassist.errors import UserError
 from pickassist.paths import output_folder
 
@@ -55,14 +56,14 @@ def register(sub) -> None:
     p = sub.add_parser("scenario", help="run a task end to end in the simulated cell and report",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("name", choices=[*SCENARIO_FILES, "all"])
-    p.add_argument("--seed", type=int, default=0, help="first seed (held-out person = 1000 + seed)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="first seed (held-out person = 1000 + seed)")
     p.add_argument("--runs", type=int, default=1, help="seeded runs per scenario")
     p.add_argument("--env", type=int, default=None, help="OCWC: Table 1 obstacle env1..env9")
     p.add_argument("--obstacle", type=_obstacle, default=None,
                    help="OCWC: WIDTH,HEIGHT (m), e.g. an unseen 0.175,0.222")
     p.add_argument("--model", default="out/model.msgpack")
     p.add_argument("--out", type=Path, default=Path("out/scenarios"))
-    p.add_argument("--timeout", type=float, default=40.0,
+    p.add_argument("--timeout", type=positive(float), default=40.0,
                    help="seconds after the person's motion to wait for the robot")
     p.add_argument("--port", type=int, default=0, help="router port (0: a free one)")
     p.add_argument("--no-realtime", action="store_true",

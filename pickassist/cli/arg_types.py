@@ -1,0 +1,62 @@
+"""argparse types shared by the sub-commands: a bad value is a usage error naming the
+option (argparse turns ``ArgumentTypeError`` into one), before anything starts or
+connects."""
+
+from __future__ import annotations
+
+import argparse
+
+from pickassist.errors import UserError
+
+_KIND_NAMES = {int: "a whole number", float: "a number"}
+
+
+def _number(kind, text: str):
+    try:
+        return kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {_KIND_NAMES[kind]}, got {text!r}") from None
+
+
+def positive(kind):
+    """A number of ``kind`` (``int``, ``float``) over 0: durations, timeouts, counts."""
+    def parse(text: str):
+        value = _number(kind, text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be over 0, got {text!r}")
+        return value
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
+
+
+def non_negative_int(text: str) -> int:
+    """A whole number of 0 or more: seeds (numpy's generators take no negative seed)."""
+    value = _number(int, text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text!r}")
+    return value
+
+
+def key_expr(text: str) -> str:
+    """A Zenoh key expression: Zenoh's own parser says what is wrong with one (it raised
+    ZError, with a traceback, only when the subscriber was declared)."""
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(text)
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at /")[0]  # (the rest is the Rust source line)
+        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {reason}") from None
+    return text
+
+
+def namespace(text: str) -> str:
+    """A cell's key prefix (:func:`pickassist.bus.keys.check_namespace`): refused at the
+    command, not by every service the launcher then restarts over and over."""
+    from pickassist.bus.keys import check_namespace
+
+    try:
+        check_namespace(text)
+    except UserError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

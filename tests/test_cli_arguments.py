@@ -1,0 +1,41 @@
+"""Bad option values of the cell's commands are usage errors naming the option, before a
+router, a service or a training starts (pickassist.cli.arg_types)."""
+
+from __future__ import annotations
+
+import pytest
+
+from pickassist.cli import main
+
+SEGMENT_RULE = "is not a valid key segment (letters, digits, '_', '.', '-'"
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["up", "--duration", "-1"], "argument --duration: must be over 0, got '-1'"),
+    (["up", "--namespace", "a//b"], f"argument --namespace: namespace segment '' {SEGMENT_RULE}"),
+    (["up", "--namespace", "x y"], f"argument --namespace: namespace segment 'x y' {SEGMENT_RULE}"),
+    (["run", "world", "--namespace", "*"], f"argument --namespace: namespace segment '*' {SEGMENT_RULE}"),
+    (["scenario", "OCWC", "--timeout", "0"], "argument --timeout: must be over 0, got '0'"),
+    (["scenario", "OCWC", "--seed", "-2"], "argument --seed: must be 0 or more, got '-2'"),
+    (["scenario", "OCWC", "--seed", "two"], "argument --seed: expected a whole number, got 'two'"),
+    (["demos", "synth", "ocwc", "out/x", "--seed", "-1"], "argument --seed: must be 0 or more, got '-1'"),
+    (["topics", "--namespace", "a//b"], f"argument --namespace: namespace segment '' {SEGMENT_RULE}"),
+])
+def test_a_bad_option_value_is_a_usage_error(capsys, argv, expected):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f": error: {expected}" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["up", "--services", ""], "--services: none given; choose from world, tracker"),
+    (["up", "--services", " , "], "--services: none given"),
+    (["regress", "regenerate", "--tasks", ""], "--tasks: none given; choose from OHTH_screwdriver"),
+])
+def test_an_empty_list_is_refused_not_run_as_nothing(capsys, argv, expected):
+    """``up --services ''`` reported "all 0 services alive" and ran a router alone;
+    ``regress regenerate --tasks ''`` regenerated nothing and said nothing."""
+    assert main(argv) == 2
+    assert expected in capsys.readouterr().err
