@@ -1117,10 +1117,10 @@ def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
 def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     """A route is swept for clearance (its end pose first) before TOPP-RA times it: of the
     routes tried to meet a hand at the box's corner, only the one taken is timed."""
-    import pickassist.executor_core.core as core_module
+    import pickassist.executor_core.own_moves as moves_module
 
     timed, meetings = [], []
-    real_time_path, real_meet = core_module.time_path, ExecutorCore._meet
+    real_time_path, real_meet = moves_module.time_path, ExecutorCore._meet
 
     def time_path(*args, **kwargs):
         timed.append(1)
@@ -1132,7 +1132,7 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
         meetings.append((len(timed) - before, traj is not None))
         return traj
 
-    monkeypatch.setattr(core_module, "time_path", time_path)
+    monkeypatch.setattr(moves_module, "time_path", time_path)
     monkeypatch.setattr(ExecutorCore, "_meet", meet)
     events, diags = _hand_over_at_the_box_corner(arm)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
@@ -1179,10 +1179,10 @@ def test_meeting_routes_refused_near_their_end_are_refused_before_their_whole_pa
     last 10 cm, solved backwards from the end, refuses them before the whole joint path
     is solved (``tail_check``).  The meeting moves taken and the hand-over are those of
     the check without it."""
-    import pickassist.executor_core.core as core_module
+    import pickassist.executor_core.own_moves as moves_module
 
     solved, taken = [], []
-    real_path_joints, real_meet = core_module.path_joints, ExecutorCore._meet
+    real_path_joints, real_meet = moves_module.path_joints, ExecutorCore._meet
 
     def path_joints(*args, **kwargs):
         solved.append(1)
@@ -1194,7 +1194,7 @@ def test_meeting_routes_refused_near_their_end_are_refused_before_their_whole_pa
             taken.append(traj)
         return traj
 
-    monkeypatch.setattr(core_module, "path_joints", path_joints)
+    monkeypatch.setattr(moves_module, "path_joints", path_joints)
     monkeypatch.setattr(ExecutorCore, "_meet", meet)
     runs = {}
     for tail in (0.10, 0.0):
@@ -1601,7 +1601,7 @@ def _idle_then_pick(arm, idle_s, regrasp=None):
     """Step an idle core for ``idle_s`` with the screwdriver's grasp known, then decide the
     hand-over (after a new grasp ``regrasp``, if given) and step once: (core, checks run
     in that step)."""
-    from pickassist.executor_core import core as core_module
+    from pickassist.executor_core import own_moves as moves_module
 
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     g0 = CELL.on_table(CELL.screwdriver_xy, 0.055)
@@ -1613,18 +1613,18 @@ def _idle_then_pick(arm, idle_s, regrasp=None):
     if regrasp is not None:
         core.on_grasp(_grasp_msg("screwdriver", regrasp, 0.030), t)
     calls = []
-    orig = core_module.check_plan
+    orig = moves_module.check_plan
 
     def counting(*a, **k):
         calls.append(1)
         return orig(*a, **k)
 
-    core_module.check_plan = counting
+    moves_module.check_plan = counting
     try:
         core.on_intent({"decided": "OHTH_screwdriver"}, t)
         core.step(t)
     finally:
-        core_module.check_plan = orig
+        moves_module.check_plan = orig
     return core, len(calls), t
 
 
@@ -1645,9 +1645,9 @@ def test_the_first_move_of_a_pick_up_is_prepared_while_idle(arm):
 def test_a_prepared_first_move_is_used_from_an_arm_that_crept_under_a_millimetre(arm, crept, used):
     """An arm at rest after a task still creeps onto its goal (1-3e-4 rad over a second in
     replayed cell runs): the prepared move starts from where the arm is, and is planned
-    again, while idle, only once the arm is farther than ``_READY_Q_TOL`` from where it was
+    again, while idle, only once the arm is farther than ``READY_Q_TOL`` from where it was
     planned."""
-    from pickassist.executor_core import core as core_module
+    from pickassist.executor_core import own_moves as moves_module
 
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
@@ -1659,14 +1659,14 @@ def test_a_prepared_first_move_is_used_from_an_arm_that_crept_under_a_millimetre
     core.follower.q = core.follower.q + np.array([0.0, 0.0, crept, 0.0, 0.0, 0.0])
     core.follower.hold()  # at rest there
     calls = []
-    orig = core_module.check_plan
-    core_module.check_plan = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    orig = moves_module.check_plan
+    moves_module.check_plan = lambda *a, **k: calls.append(1) or orig(*a, **k)
     try:
         core.step(t)  # idle: planned again here, or not
         core.on_intent({"decided": "OHTH_screwdriver"}, t)
         core.step(t + DT)
     finally:
-        core_module.check_plan = orig
+        moves_module.check_plan = orig
     assert (calls == []) == used  # else planned again in the idle step, from where the arm is
     assert core.first_moves_prepared == 1
     np.testing.assert_allclose(core.follower.traj.q[0], planned_from + [0, 0, crept, 0, 0, 0], atol=1e-9)
