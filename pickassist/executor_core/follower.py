@@ -29,8 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pickassist.executor_core.plans import min_jerk
-
 __all__ = ["FollowerConfig", "JointFollower", "JointTrajectory"]
 
 
