@@ -190,7 +190,8 @@ def _moved(scene, name, dxy):
 
 
 def test_scene_gate_detects_only_on_change(scene):
-    from pickassist.perception.grasp import OBJECTS, SceneGate
+    from pickassist.perception.grasp import OBJECTS
+    from pickassist.perception.scene_gate import SceneGate
 
     gate = SceneGate(refresh_s=5.0)
     s = 1_000_000_000
@@ -277,15 +278,15 @@ def test_service_publishes_at_once_then_only_on_change(scene, detector, monkeypa
 
 def test_gripper_model_cache_round_trip(detector, tmp_path, monkeypatch):
     """The on-disk gripper model is the built one; a broken cache file is rebuilt."""
-    from pickassist.perception import grasp as grasp_mod
+    from pickassist.perception import gripper_model as gm
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    path = grasp_mod._gripper_cache_path(detector.config.approach_height)
+    path = gm._gripper_cache_path(detector.config.approach_height)
     assert path.parent == tmp_path / "pickassist" and not path.exists()
-    built = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    built = gm.gripper_model.__wrapped__(detector.config.approach_height)
     assert path.exists()
     path_size = path.stat().st_size
-    loaded = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    loaded = gm.gripper_model.__wrapped__(detector.config.approach_height)
     ref = detector.gripper
     for g in (built, loaded):
         assert np.array_equal(g.openings, ref.openings) and np.array_equal(g.lowest, ref.lowest)
@@ -295,5 +296,5 @@ def test_gripper_model_cache_round_trip(detector, tmp_path, monkeypatch):
             for (pa, la, ua), (pb_, lb, ub) in zip(ha, hb, strict=True):
                 assert np.array_equal(pa, pb_) and np.array_equal(la, lb) and np.array_equal(ua, ub)
     path.write_bytes(b"not an npz")
-    again = grasp_mod._gripper_model.__wrapped__(detector.config.approach_height)
+    again = gm.gripper_model.__wrapped__(detector.config.approach_height)
     assert np.array_equal(again.lowest, ref.lowest) and path.stat().st_size == path_size

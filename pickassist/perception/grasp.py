@@ -44,7 +44,7 @@ task to parts of the object, the parts labelled with affordances as in Myers et 
    taken as a convex rod and the closing direction must be perpendicular to its axis.
 5. **Collision check** of the 2F-85 against the whole scene cloud, the completed object
    and the table plane: the gripper is bounding polytopes (k-DOPs) of the airo-models
-   URDF's link collision meshes (:class:`GripperModel`) at the opening the executor uses
+   URDF's link collision meshes (:class:`~pickassist.perception.gripper_model.GripperModel`) at the opening the executor uses
    (``w + 2 cm``), swept along the approach from ``approach_height`` above.
 6. **Task constraint** by part: for a handover (``OHTH_*``) no point of the part the
    person needs (the screwdriver's ``grasp`` part) may lie within ``part_margin`` of the
@@ -69,31 +69,26 @@ cheap tests leave, and only as far as its clearance matters (1 cm, where the sco
 saturates); the result is the same as checking candidate after candidate (the same
 candidates on 60 of 60 object detections of perturbed rendered frames).  Measured back
 to back on those frames: 495 ms of CPU a frame before, 138 ms after (p50; p99 684 and
-186 ms).  :class:`SceneGate` tells the grasp service when a new frame needs a
+186 ms).  :class:`~pickassist.perception.scene_gate.SceneGate` tells the grasp service when a new frame needs a
 detection at all.
 """
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import os
 import zlib
 from dataclasses import dataclass, field, replace
-from functools import cached_property, lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from pickassist.geometry import CELL
 from pickassist.perception.frames import Frame
+from pickassist.perception.gripper_model import GripperModel, gripper_model
 from pickassist.perception.tracker import glove_mask
 
-__all__ = ["GraspCandidate", "GraspConfig", "GraspDetector", "GripperModel", "OBJECTS", "ObjectSpec", "ObjectStats",
-           "SceneGate",
-           "PartSpec", "grasp_quaternion"]
-
+__all__ = ["GraspCandidate", "GraspConfig", "GraspDetector", "OBJECTS", "ObjectSpec", "PartSpec", "grasp_quaternion",
+           "search_regions"]
 
 
 def _o3d():
@@ -178,10 +173,7 @@ def search_regions(spec: ObjectSpec, table_z: float, hand=None) -> list[tuple]:
     return regions
 
 
-# ----------------------------------------------------------------------------- gripper
-_DOP_DIRS = np.array([d for d in ((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1))
-                      if any(d)], float)
-_DOP_DIRS /= np.linalg.norm(_DOP_DIRS, axis=1, keepdims=True)
+# ----------------------------------------------------------------------------- helpers
 
 _CLEAR_SAT = 0.01
 """Clearance (m) at which the score's clearance term ``c = min(1, clearance / 1 cm)`` saturates."""
@@ -221,258 +213,6 @@ def grasp_quaternion(a: np.ndarray) -> np.ndarray:
     z = np.array([0.0, 0.0, -1.0])
     y = np.cross(z, x)
     return Rotation.from_matrix(np.column_stack([x, y, z])).as_quat()
-
-
-@dataclass(frozen=True)
-class GripperModel:
-    """The 2F-85 as bounding polytopes in the TCP frame (x closing, y along the pads' width, z approach).
-
-    Built by :meth:`from_robot` from the airo-models URDF: for a table of openings, the
-    gripper alone is posed by pybullet forward kinematics (mimic joints spread with the
-    URDF multipliers) and every link's collision mesh vertices (``getMeshData``, the
-    pads' boxes by their corners) are taken to the TCP frame; each link, swept along the
-    approach by ``approach`` metres (its vertices and the vertices moved back along -z),
-    is bounded by a k-DOP (Klosowski et al. 1998) whose directions are the 26 of a cube
-    and the link's own hull facet normals (coarsened), kept as half-spaces
-    ``A x + b <= 0``.  A wrist column over the palm stands for the arm.
-    """
-
-    openings: np.ndarray            # (K,)
-    hulls: tuple                    # K tuples of ((F_i, 4) planes [A | b], box lo, box hi)
-    lowest: np.ndarray              # (K,) largest TCP-frame z of any vertex (the fingertips)
-    pad_half_width: float           # along y
-    pad_z: tuple[float, float]      # pad extent along the approach (TCP frame z)
-    max_opening: float
-    approach: float
-
-    @classmethod
-    def from_robot(cls, approach: float = 0.10) -> "GripperModel":
-        import pybullet as pb
-        from airo_models import get_urdf_path
-        from scipy.spatial import ConvexHull
-
-        from pickassist.robot.model import GRIPPER_PREFIX, robot_model
-
-        m = robot_model()
-        cid = pb.connect(pb.DIRECT)
-        try:
-            body = pb.loadURDF(get_urdf_path("robotiq_2f_85"), useFixedBase=True, physicsClientId=cid)
-            nj = pb.getNumJoints(body, physicsClientId=cid)
-            idx = {pb.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j for j in range(nj)}
-            mult = {idx[m.finger_joint[len(GRIPPER_PREFIX):]]: 1.0}
-            mult.update({idx[k[len(GRIPPER_PREFIX):]]: v for k, v in m.mimic.items()})
-            pads = (idx["left_inner_finger_pad_joint"], idx["right_inner_finger_pad_joint"])
-            meshes = {}
-            for j in range(nj):
-                n, verts = pb.getMeshData(body, j, physicsClientId=cid)
-                if n:
-                    meshes[j] = np.asarray(verts, float)
-            openings = np.linspace(0.0, m.max_opening, 18)
-            hulls, lowest = [], []
-            pad_info = None
-            sweep = np.array([0.0, 0.0, -approach])
-            for w in openings:
-                a = m.finger_angle(w)
-                for j, k in mult.items():
-                    pb.resetJointState(body, j, k * a, physicsClientId=cid)
-                parts = []
-                for j in range(nj):
-                    if j in meshes:
-                        # mesh vertices are in the link's inertial frame
-                        ls = pb.getLinkState(body, j, computeForwardKinematics=True, physicsClientId=cid)
-                        r = np.array(pb.getMatrixFromQuaternion(ls[1])).reshape(3, 3)
-                        v = meshes[j] @ r.T + np.asarray(ls[0])
-                    elif j in pads:
-                        lo, hi = (np.array(x) for x in pb.getAABB(body, j, physicsClientId=cid))
-                        v = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                                      for z in (lo[2], hi[2])])
-                        if w == openings[-1] and pad_info is None:
-                            pad_info = (float((hi[1] - lo[1]) / 2), (float(lo[2] - m.tcp_offset[2]),
-                                                                     float(hi[2] - m.tcp_offset[2])))
-                    else:
-                        continue
-                    parts.append(v - m.tcp_offset)
-                low = max(float(v[:, 2].max()) for v in parts)
-                top = min(float(v[:, 2].min()) for v in parts)
-                h = 0.045
-                parts.append(np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (top - 0.25, top)]))
-                eqs = []
-                for v in parts:
-                    pts = np.vstack([v, v + sweep])
-                    lo, hi = pts.min(axis=0), pts.max(axis=0)
-                    # a k-DOP with data-adaptive directions (Klosowski et al. 1998): the 26
-                    # axis, edge and corner directions of a cube plus the link's own convex
-                    # hull facet normals, coarsened to ~7 deg; each plane is pushed out to
-                    # the support of the vertices, so the polytope contains the hull
-                    hn = ConvexHull(pts).equations[:, :3]
-                    hn = np.unique(np.round(hn * 8.0), axis=0)
-                    hn = hn[np.linalg.norm(hn, axis=1) > 0]
-                    dirs = np.vstack([_DOP_DIRS, hn / np.linalg.norm(hn, axis=1, keepdims=True)])
-                    planes = np.column_stack([dirs, -(pts @ dirs.T).max(axis=0)])
-                    eqs.append((planes, lo, hi))
-                hulls.append(tuple(eqs))
-                lowest.append(low)
-        finally:
-            pb.disconnect(cid)
-        return cls(openings, tuple(hulls), np.array(lowest), pad_info[0], pad_info[1], float(m.max_opening),
-                   float(approach))
-
-    @cached_property
-    def reach(self) -> float:
-        """Largest horizontal distance (m) from the TCP axis of any hull's bounding box, at any opening."""
-        r = 0.0
-        for eqs in self.hulls:
-            for _planes, lo, hi in eqs:
-                r = max(r, float(np.hypot(max(abs(lo[0]), abs(hi[0])), max(abs(lo[1]), abs(hi[1])))))
-        return r
-
-    def index(self, opening: float) -> int:
-        """Index of the table opening nearest above ``opening`` (conservative)."""
-        k = int(np.searchsorted(self.openings, min(opening, self.openings[-1]) - 1e-9))
-        return min(k, len(self.openings) - 1)
-
-    def distance(self, local: np.ndarray, opening: float) -> np.ndarray:
-        """Lower bound of the distance (N,) from TCP-frame points to the swept gripper; 0 inside.
-
-        For one convex polytope ``max_f (a_f . p + b_f)`` is the distance to the farthest
-        face plane, never more than the Euclidean distance to the polytope.
-        """
-        if len(local) == 0:
-            return np.zeros(0)
-        best = np.full(len(local), np.inf)
-        for eq, lo, hi in self.hulls[self.index(opening)]:
-            # the distance to the polytope's bounding box bounds the distance to it from
-            # below; only points within 1 cm of the box need the planes
-            d = np.maximum(np.maximum(lo - local, local - hi), 0.0)
-            dbox = np.sqrt((d * d).sum(axis=1))
-            near = dbox < 0.01
-            val = dbox
-            if near.any():
-                val = dbox.copy()
-                val[near] = np.maximum((local[near] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
-            np.minimum(best, val, out=best)
-        return best
-
-    @cached_property
-    def boxes(self) -> tuple:
-        """The hulls' bounding boxes stacked over the table of openings.
-
-        ``(lo, hi, union_lo, union_hi)``: (K, H, 3) lows and highs of each opening's H
-        hulls, (K, 3) lows and highs of their union.
-        """
-        lo = np.array([[l_ for _e, l_, _h in eqs] for eqs in self.hulls])
-        hi = np.array([[h_ for _e, _l, h_ in eqs] for eqs in self.hulls])
-        return lo, hi, lo.min(axis=1), hi.max(axis=1)
-
-    def clearances(self, local: np.ndarray, group: np.ndarray, k_open: np.ndarray, cap: float) -> np.ndarray:
-        """Per group ``g``: ``min(cap, min distance)`` of its TCP-frame points to the gripper at opening ``k_open[g]``.
-
-        The same lower bound as :meth:`distance`, computed only where it can fall under
-        ``cap``, for many grasps at once (``group`` gives each point's grasp, ``k_open``
-        each grasp's index in :attr:`openings`).  A point farther than ``cap`` outside
-        the union of the hulls' boxes along an axis is at least ``cap`` from every hull
-        (each k-DOP has its box's faces among its planes), so it is left out; the rest
-        get all boxes at once and the planes where a box is within 1 cm.  Measured on a
-        rendered scene frame: 800 points a grasp, 280 of them in the union box + 1 cm, 56
-        within 1 cm of a hull's box, 4 of the 12 hulls involved; :meth:`distance` per
-        grasp took 1 ms, 60 % of a detection.
-        """
-        k_open = np.asarray(k_open, np.int64)
-        out = np.full(len(k_open), float(cap))
-        if len(local) == 0:
-            return out
-        lo, hi, ulo, uhi = self.boxes
-        kp = k_open[group]
-        sel = np.all((local >= ulo[kp] - cap) & (local <= uhi[kp] + cap), axis=1)
-        local, group, kp = local[sel], group[sel], kp[sel]
-        if len(local) == 0:
-            return out
-        p = local[:, None, :]
-        d = np.maximum(np.maximum(lo[kp] - p, p - hi[kp]), 0.0)
-        val = (d * d).sum(axis=2)  # squared (the square root only of each point's minimum)
-        pi, hj = np.nonzero(val < 0.01 ** 2)
-        n_h = lo.shape[1]
-        key = kp[pi] * n_h + hj
-        for u in np.unique(key):
-            at = key == u
-            rows, h = pi[at], int(u % n_h)
-            eq = self.hulls[int(u // n_h)][h][0]
-            val[rows, h] = np.maximum((local[rows] @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0) ** 2
-        np.minimum.at(out, group, np.sqrt(val.min(axis=1)))
-        return out
-
-    def clearance(self, local: np.ndarray, opening: float, cap: float) -> float:
-        """``min(cap, min distance)`` of TCP-frame points to the gripper at ``opening`` (one grasp of :meth:`clearances`)."""
-        return float(self.clearances(local, np.zeros(len(local), np.int64), [self.index(opening)], cap)[0])
-
-
-def _gripper_cache_path(approach: float) -> Path:
-    """Cache file of the gripper model: named by what it is built from (URDF, meshes, the code, ``approach``)."""
-    import inspect
-
-    from airo_models import get_urdf_path
-
-    from pickassist.robot.model import robot_model
-
-    urdf = Path(get_urdf_path("robotiq_2f_85"))
-    h = hashlib.sha256()
-    h.update(repr(float(approach)).encode())
-    h.update(inspect.getsource(GripperModel.from_robot).encode())
-    h.update(repr(robot_model()).encode())
-    for f in sorted(urdf.parent.parent.rglob("*")):  # the URDF and its meshes
-        if f.is_file():
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pickassist"
-    return root / f"gripper-2f85-{h.hexdigest()[:16]}.npz"
-
-
-def _save_gripper(g: GripperModel, path: Path) -> None:
-    planes = [eq for eqs in g.hulls for eq, _l, _h in eqs]
-    lo, hi, _ul, _uh = g.boxes
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(tmp, openings=g.openings, planes=np.vstack(planes), n_planes=np.array([len(p) for p in planes]),
-             lo=lo, hi=hi, lowest=g.lowest, pad=np.array([g.pad_half_width, *g.pad_z]),
-             scalars=np.array([g.max_opening, g.approach]))
-    os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
-
-
-def _load_gripper(path: Path) -> GripperModel:
-    with np.load(path, allow_pickle=False) as z:
-        planes = np.split(z["planes"], np.cumsum(z["n_planes"])[:-1])
-        lo, hi = z["lo"], z["hi"]
-        k, n_h = lo.shape[:2]
-        hulls = tuple(tuple((planes[i * n_h + j], lo[i, j], hi[i, j]) for j in range(n_h)) for i in range(k))
-        pad = z["pad"]
-        return GripperModel(z["openings"], hulls, z["lowest"], float(pad[0]), (float(pad[1]), float(pad[2])),
-                            float(z["scalars"][0]), float(z["scalars"][1]))
-
-
-@lru_cache(maxsize=4)
-def _gripper_model(approach: float) -> GripperModel:
-    """:meth:`GripperModel.from_robot`, once per process and cached on disk.
-
-    Building it takes 0.57 s of CPU at every service start (pybullet, the URDF's meshes,
-    convex hulls), loading the cache (``$XDG_CACHE_HOME/pickassist``, an ``.npz`` of
-    plain arrays) 10 ms.  The file's name is a hash of everything the model is built
-    from, so a changed URDF, mesh or builder makes a new one; an unwritable or broken
-    cache only means building it.
-    """
-    try:
-        path = _gripper_cache_path(approach)
-    except (OSError, RuntimeError):  # RuntimeError: no home directory to cache in
-        return GripperModel.from_robot(approach)
-    try:
-        return _load_gripper(path)
-    except (OSError, ValueError, KeyError):
-        pass
-    g = GripperModel.from_robot(approach)
-    try:
-        _save_gripper(g, path)
-    except OSError:
-        pass
-    return g
 
 
 # --------------------------------------------------------------------------- detection
@@ -540,7 +280,7 @@ class GraspDetector:
 
     def __post_init__(self):
         if self.gripper is None:
-            self.gripper = _gripper_model(self.config.approach_height)
+            self.gripper = gripper_model(self.config.approach_height)
 
     def warm_up(self) -> None:
         """Import and run once what the first detection would otherwise pay for.
@@ -960,163 +700,3 @@ class GraspDetector:
                  "width": float(gc.width), "score": float(gc.score), "part": gc.part} for gc in cands]}
                 for name, cands in result.items()],
         }
-
-
-# --------------------------------------------------------------------------- scheduling
-@dataclass(frozen=True)
-class ObjectStats:
-    """Cheap statistics of one object's cloud in a frame, compared between frames by :class:`SceneGate`.
-
-    Attributes
-    ----------
-    points : int
-        Points of the object's part colours (soft parts included) in its search regions
-        (:func:`search_regions`).
-    centroid : ndarray (3,)
-        Their mean (m); NaN without points.
-    roi : (int, int, int, int) or None
-        Their image bounding box grown by :attr:`SceneGate.roi_margin_px` (u0, v0, u1, v1).
-    roi_depth : float
-        Mean depth (m) of all pixels with a reading in the reference's ``roi`` (anything
-        reaching in over the object - a hand, the arm - changes it).
-    """
-
-    points: int
-    centroid: np.ndarray
-    roi: tuple | None
-    roi_depth: float
-
-
-def _roi_depth(depth: np.ndarray, roi: tuple | None) -> float:
-    if roi is None:
-        return float("nan")
-    u0, v0, u1, v1 = roi
-    d = depth[v0:v1, u0:u1]
-    d = d[d > 0]
-    return float(d.mean()) if d.size else float("nan")
-
-
-@dataclass
-class SceneGate:
-    """Decides, on frame stamps, whether a frame needs a new grasp detection.
-
-    A detection costs 130-190 ms of CPU; these statistics 2.6 ms (p50 over a recorded
-    run's frames: the objects' paint masks, their pixels back-projected and kept in the
-    search regions, one depth mean per object).  A frame is detected on when
-
-    * it is the first (``first``), or the decided task changed (``task``: the
-      constraint changes);
-    * an object changed since the last detected frame (``moved:<object>``): it appeared
-      or vanished, its point count changed by more than ``count_frac`` (at least
-      ``count_min`` points), its centroid moved more than ``move_m``, or the mean depth
-      over its image region changed by more than ``depth_m``;
-    * for a fetch (``OHTR_*``), the tracked hand moved more than ``hand_m`` (``hand``);
-    * ``refresh_s`` of frame time passed since the last detection (``refresh``).
-
-    Calibration (a recorded ``OHTH_screwdriver`` cell run, the world's JPEG colour and
-    mm depth): over the 12 s before anything moves, every statistic of every object
-    stayed exactly the same from frame to frame (the renderer is deterministic); a
-    1 cm shift of the screw box moves its centroid by about 1 cm.  The thresholds are
-    under a few millimetres of motion and above the 1.5 mm depth noise of the lift
-    trials' frames.
-    """
-
-    refresh_s: float = 5.0
-    count_frac: float = 0.15
-    count_min: int = 6
-    move_m: float = 0.004
-    depth_m: float = 0.006
-    hand_m: float = 0.03
-    arm_radius_m: float = 0.10
-    arm_above_m: float = 0.25
-    roi_margin_px: int = 12
-    table_z: float = CELL.table_top_z
-    objects: tuple = OBJECTS
-    _ref: dict | None = field(default=None, repr=False)
-    _ref_ns: int | None = field(default=None, repr=False)
-    _ref_task: str | None = field(default=None, repr=False)
-    _ref_hand: np.ndarray | None = field(default=None, repr=False)
-
-    def stats(self, frame: Frame, hand=None) -> dict[str, ObjectStats]:
-        """:class:`ObjectStats` of every object; ``roi_depth`` over the reference's regions where there is one."""
-        hsv = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2HSV)
-        valid = frame.depth > 0
-        w = frame.width
-        out = {}
-        for spec in self.objects:
-            m = np.zeros(valid.shape, bool)
-            for part in spec.parts + tuple(spec.soft):
-                for lo, hi in part.hue:
-                    m |= cv2.inRange(hsv, (lo, part.s[0], part.v[0]), (hi, part.s[1], part.v[1])) > 0
-            pts, idx = frame.points(m & valid)
-            keep = np.zeros(len(pts), bool)
-            for centre, radius, (z0, z1) in search_regions(spec, self.table_z, hand):
-                keep |= (np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) <= radius) & \
-                        (pts[:, 2] >= z0) & (pts[:, 2] <= z1)
-            pts, idx = pts[keep], idx[keep]
-            roi = None
-            if len(idx):
-                v, u = np.divmod(idx, w)
-                r = self.roi_margin_px
-                roi = (max(0, int(u.min()) - r), max(0, int(v.min()) - r),
-                       min(w, int(u.max()) + r + 1), min(frame.height, int(v.max()) + r + 1))
-            ref = None if self._ref is None else self._ref.get(spec.name)
-            at = roi if ref is None or ref.roi is None else ref.roi  # the same pixels as the reference's
-            out[spec.name] = ObjectStats(int(len(pts)), pts.mean(axis=0) if len(pts) else np.full(3, np.nan),
-                                         roi, _roi_depth(frame.depth, at))
-        return out
-
-    def moved(self, a: ObjectStats, b: ObjectStats) -> bool:
-        """Whether ``b`` differs from the reference ``a`` by more than the thresholds."""
-        if (a.points == 0) != (b.points == 0):
-            return True  # appeared or vanished
-        if a.points == 0:
-            return False
-        if abs(a.points - b.points) > max(self.count_min, self.count_frac * a.points):
-            return True
-        if float(np.linalg.norm(a.centroid - b.centroid)) > self.move_m:
-            return True
-        da, db = a.roi_depth, b.roi_depth
-        return bool(np.isfinite(da) and np.isfinite(db) and abs(da - db) > self.depth_m)
-
-    def __call__(self, frame: Frame, task: str | None = None, hand=None, held=(), tcp=None) -> str | None:
-        """The reason to detect on ``frame``, or None; a frame given a reason becomes the new reference.
-
-        ``held``: objects the robot holds (``robot/state`` ``held_object``); they move with
-        the arm, which has latched its grasp when its approach started, so their motion
-        is no reason (in a recorded handover, 15 of 18 detections were of the screwdriver
-        in the gripper).  Likewise an object the robot's TCP (``tcp``, ``robot/state``
-        ``ee_pose``) is over - within ``arm_radius_m`` horizontally of its centroid and
-        less than ``arm_above_m`` above it - is not compared: the arm approaching it
-        is what changes its statistics (the other 6 of those 18).  Once released or
-        left, an object is compared with its reference from before again.
-        """
-        hand = None if hand is None else np.asarray(hand, float)
-        if tcp is not None and self._ref is not None:
-            tcp = np.asarray(tcp, float)
-            held = tuple(held) + tuple(
-                n for n, r in self._ref.items() if r.points and
-                np.hypot(tcp[0] - r.centroid[0], tcp[1] - r.centroid[1]) < self.arm_radius_m and
-                tcp[2] - r.centroid[2] < self.arm_above_m)
-        st = self.stats(frame, hand)
-        fetch = bool(task) and task.startswith("OHTR")
-        reason = None
-        if self._ref is None:
-            reason = "first"
-        elif task != self._ref_task:
-            reason = "task"
-        else:
-            reason = next((f"moved:{n}" for n, s in st.items()
-                           if n in self._ref and n not in held and self.moved(self._ref[n], s)), None)
-            if reason is None and fetch and ((hand is None) != (self._ref_hand is None) or (
-                    hand is not None and float(np.linalg.norm(hand - self._ref_hand)) > self.hand_m)):
-                reason = "hand"
-            if reason is None and not 0 <= frame.stamp_ns - self._ref_ns < self.refresh_s * 1e9:
-                reason = "refresh"
-        if reason is not None:
-            # the reference keeps the mean depth over its own regions, and a held
-            # object's statistics from before it was picked up
-            st = {n: (self._ref[n] if n in held and self._ref and n in self._ref else
-                      replace(s, roi_depth=_roi_depth(frame.depth, s.roi))) for n, s in st.items()}
-            self._ref, self._ref_ns, self._ref_task, self._ref_hand = st, int(frame.stamp_ns), task, hand
-        return reason

@@ -13,7 +13,7 @@ When it detects (all on frame stamps, DESIGN section 3):
   a first call of each open3d and scipy routine) before the service subscribes, so the
   first frame is detected on at once and at full speed;
 * then at most one frame per ``period_s`` is decoded and given to
-  :class:`~pickassist.perception.grasp.SceneGate` (a few ms of per-object cloud
+  :class:`~pickassist.perception.scene_gate.SceneGate` (a few ms of per-object cloud
   statistics); it is detected on only if an object the robot neither holds nor is over
   moved or appeared, the decided task
   changed, the hand moved during a fetch, or ``refresh_s`` passed - an unchanged scene
@@ -32,7 +32,8 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
-from pickassist.perception.grasp import GraspConfig, GraspDetector, SceneGate
+from pickassist.perception.grasp import GraspConfig, GraspDetector
+from pickassist.perception.scene_gate import SceneGate
 
 __all__ = ["GraspService", "main"]
 
