@@ -39,3 +39,13 @@ def test_an_empty_list_is_refused_not_run_as_nothing(capsys, argv, expected):
     ``regress regenerate --tasks ''`` regenerated nothing and said nothing."""
     assert main(argv) == 2
     assert expected in capsys.readouterr().err
+
+
+def test_scenario_refuses_a_bad_model_or_port_before_its_first_run(tmp_path, capsys):
+    """It printed "scenario OCWC seed 0 ..." and started the run before the model was read,
+    and the port was refused by the router of the first run."""
+    assert main(["scenario", "OCWC", "--model", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    out, err = capsys.readouterr()
+    assert "is a folder, not a model file" in err and "seed 0" not in out
+    assert main(["scenario", "OCWC", "--port", "99999", "--out", str(tmp_path / "o")]) == 2
+    assert "--port 99999 outside 0..65535" in capsys.readouterr().err

@@ -198,8 +198,13 @@ def run(args) -> int:
         raise UserError("--env and --obstacle choose the covering task's box (OCWC)")
     if args.env is not None and not 1 <= args.env <= 9:
         raise UserError(f"--env {args.env}: Table 1 has env1..env9")
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port} outside 0..65535")
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
     output_folder(args.out, "--out")
+    from pickassist.cli.cell_cmds import ensure_model
+
+    ensure_model(args.model)  # a bad --model is refused before any run, the default trained once
     # SIGTERM stops the run like Ctrl-C does: the running cell's services are stopped by
     # the launcher on the way out (by default SIGTERM would end this process alone and
     # leave its services running).
