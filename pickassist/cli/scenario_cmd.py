@@ -122,8 +122,9 @@ class _Watch:
 
 
 def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
+    """One seeded run of scenario ``name`` in a cell of its own; ``args.model`` is a model
+    file the caller has checked (``ensure_model``)."""
     from pickassist.cell import CELL_SERVICES, CellOptions
-    from pickassist.cli.cell_cmds import ensure_model
     from pickassist.executor_core.tasks import subtasks_of
     from pickassist.launcher import Launcher
     from pickassist.recording.reader import iter_messages
@@ -136,7 +137,7 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     recording = run_dir / "run.mcap"
     if recording.exists():
         recording.unlink()
-    opts = CellOptions(scenario=str(scenario.resolve()), model=str(Path(ensure_model(args.model)).resolve()),
+    opts = CellOptions(scenario=str(scenario.resolve()), model=str(Path(args.model).resolve()),
                        record_file=str(recording.resolve()), seed=seed)
     log = open(run_dir / "cell.log", "w")
     launcher = Launcher(list(CELL_SERVICES), opts, port=args.port, out=log,
@@ -204,7 +205,8 @@ def run(args) -> int:
     output_folder(args.out, "--out")
     from pickassist.cli.cell_cmds import ensure_model
 
-    ensure_model(args.model)  # a bad --model is refused before any run, the default trained once
+    # a bad --model is refused before any run; the default one is checked (trained) once
+    args.model = str(Path(ensure_model(args.model)).resolve())
     # SIGTERM stops the run like Ctrl-C does: the running cell's services are stopped by
     # the launcher on the way out (by default SIGTERM would end this process alone and
     # leave its services running).
