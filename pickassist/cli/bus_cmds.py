@@ -113,8 +113,11 @@ def _record(args) -> int:
 
 
 def _recover(args) -> int:
+    from pickassist.paths import output_file
     from pickassist.recording.recover import recover
 
+    if args.recover_out:
+        output_file(args.recover_out, "-o")  # the option named in the message
     print(json.dumps(recover(args.file, args.recover_out)))
     return 0
 

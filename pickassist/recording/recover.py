@@ -29,7 +29,7 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
     """
     src = Path(path)
     res = scan(src)
-    dst = output_file(out, "-o") if out else src.with_name(src.name + ".recovering")
+    dst = output_file(out) if out else src.with_name(src.name + ".recovering")
     with open(dst, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=LIBRARY + " (recovered)")
