@@ -11,7 +11,8 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
   against where the hand really ended (m);
 * ``endpoint_error``: where the robot's tool ended relative to where it should have
   (handover: the person's hand; covering: the hand shifted by the cloth's width),
-  at the end of the person's motion (m);
+  at the end of the person's motion (m); ``endpoint_error_at_done`` the same when the
+  robot's matching subtask ended (a hand-over's arm reaches the hand after the person);
 * ``min_obstacle_distance``: the smallest distance of the tool centre point to the
   obstacle box over the run (m; the executor checks the whole arm, this is the TCP);
 * ``collisions``: ``diag/executor`` reports of a collision or protective stop;
@@ -52,6 +53,14 @@ def _truth_phase_at(truths: list[dict], stamp: int) -> float | None:
         else:
             break
     return None if best is None or best.get("phase") is None else float(best["phase"])
+
+
+def _tool_error(task: str, states: list[dict], stamp_ns: int, hand: np.ndarray) -> float:
+    """The TCP's distance (m) at ``stamp_ns`` (nearest ``robot/state``) from where the tool
+    should be: the hand, or for covering the hand shifted by the cloth's width."""
+    at = min(states, key=lambda s: abs(s["stamp_ns"] - stamp_ns))
+    target = hand + (np.array(CELL.covering_robot_offset) if task == "OCWC" else 0.0)
+    return float(np.linalg.norm(np.array(at["ee_pose"]["position"]) - target))
 
 
 def person_span(truths: list[dict]) -> tuple[int | None, int | None, np.ndarray | None]:
@@ -124,10 +133,7 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
 
     # Where the tool should be at the end of the person's motion.
     if end_ns is not None and states and hand_end is not None:
-        at_end = min(states, key=lambda s: abs(s["stamp_ns"] - end_ns))
-        tcp = np.array(at_end["ee_pose"]["position"])
-        target = hand_end + (np.array(CELL.covering_robot_offset) if task == "OCWC" else 0.0)
-        report["endpoint_error"] = float(np.linalg.norm(tcp - target))
+        report["endpoint_error"] = _tool_error(task, states, end_ns, hand_end)
     else:
         report["endpoint_error"] = None
 
@@ -165,6 +171,11 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
     main = next((n for n in expected_subtasks if n in MATCHING_SUBTASKS), None)
     main_end = subtasks.get(main, {}).get("end_ns") if main else None
     report["finished_after_person_s"] = None if not (main_end and end_ns) else (main_end - end_ns) * 1e-9
+    if main_end and states:
+        hand = min(truths, key=lambda t: abs(t["stamp_ns"] - main_end))["hand"]
+        report["endpoint_error_at_done"] = _tool_error(task, states, main_end, np.asarray(hand, float))
+    else:
+        report["endpoint_error_at_done"] = None
     report["released_at_ns"] = last_end
     checks = {
         "recognised": report["recognised"] is not None and not wrong,

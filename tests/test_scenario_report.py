@@ -50,6 +50,7 @@ def test_measures_of_a_successful_handover():
     # the matching subtask (HO) ended 0.5 s after the person; CO-R's end is not it
     assert r["finished_after_person_s"] == pytest.approx(0.5, abs=0.011)
     assert r["endpoint_error"] == pytest.approx(np.linalg.norm(np.subtract([-0.1, 0.3, 0.9], HAND_END)), abs=1e-9)
+    assert r["endpoint_error_at_done"] == pytest.approx(0.0, abs=1e-9)  # at the hand when HO ended
     assert r["completed"] and r["success"] and not r["wrong_decisions"]
 
 
