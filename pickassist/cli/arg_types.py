@@ -37,6 +37,14 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def check_port(port: int) -> int:
+    """A router port on 127.0.0.1 (0: any free one), else UserError naming ``--port``: the
+    commands that bring up a cell check it before anything starts."""
+    if not 0 <= port <= 65535:
+        raise UserError(f"--port {port} outside 0..65535")
+    return port
+
+
 def key_expr(text: str) -> str:
     """A Zenoh key expression: Zenoh's own parser says what is wrong with one (it raised
     ZError, with a traceback, only when the subscriber was declared)."""

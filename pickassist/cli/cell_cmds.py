@@ -6,7 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-from pickassist.cli.arg_types import namespace, positive
+from pickassist.cli.arg_types import check_port, namespace, positive
 from pickassist.errors import UserError
 from pickassist.paths import input_file
 
@@ -114,8 +114,7 @@ def up(args) -> int:
         raise UserError(f"--services: none given; choose from {', '.join(CELL_SERVICES)}")
     if args.no_record:
         names = [s for s in names if s != "recorder"]
-    if not 0 <= args.port <= 65535:
-        raise UserError(f"--port {args.port} outside 0..65535")
+    check_port(args.port)
     # absolute paths: the services run in the repository, not in the user's directory
     scenario = scenario_file(args.scenario) if "world" in names else args.scenario
     model = str(Path(ensure_model(args.model)).resolve()) if "predictor" in names else args.model

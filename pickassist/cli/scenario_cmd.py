@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from pickassist.bus.keys import key_for
-from pickassist.cli.arg_types import non_negative_int, positive
+from pickassist.cli.arg_types import check_port, non_negative_int, positive
 from pickassist.errors import UserError
 from pickassist.paths import output_folder
 
@@ -199,8 +199,7 @@ def run(args) -> int:
         raise UserError("--env and --obstacle choose the covering task's box (OCWC)")
     if args.env is not None and not 1 <= args.env <= 9:
         raise UserError(f"--env {args.env}: Table 1 has env1..env9")
-    if not 0 <= args.port <= 65535:
-        raise UserError(f"--port {args.port} outside 0..65535")
+    check_port(args.port)
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
     output_folder(args.out, "--out")
     from pickassist.cli.cell_cmds import ensure_model
