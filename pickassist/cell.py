@@ -109,8 +109,9 @@ def service_args(name: str, opts: CellOptions) -> list[str]:
         prep = _scenario_prepare(opts.scenario)
         return ["--prepare", prep] if prep else []
     if name == "recorder":
-        # --force: a recorder the launcher restarts writes its run's file again
-        out = ["--out", opts.record_file, "--force"] if opts.record_file else ["--dir", opts.runs_dir]
+        # --next-free: a recorder the launcher restarts goes on in run-2.mcap (and on), so the
+        # part it wrote before it died is kept (recording_parts reads them in turn)
+        out = ["--out", opts.record_file, "--next-free"] if opts.record_file else ["--dir", opts.runs_dir]
         return out + ["--seed", f"cell={opts.seed}", "--meta", f"scenario={opts.scenario}",
                       "--meta", f"model={opts.model}"]
     if name in CELL_SERVICES:

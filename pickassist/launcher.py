@@ -62,6 +62,8 @@ class Child:
     backoff_s: float = 0.5
     next_start_mono: float = 0.0
     exit_codes: list[int] = field(default_factory=list)
+    exits_while_running: int = 0
+    """Exits noticed before the cell was stopped (each restarted, or due to be)."""
     niceness: int = 0
     """Niceness increment the service runs at once its session is open (0: the launcher's
     own priority throughout)."""
@@ -226,6 +228,7 @@ class Launcher:
             child.proc = None
             if self._stopping.is_set():
                 continue
+            child.exits_while_running += 1
             if now - child.started_mono >= self.stable_s:
                 child.backoff_s = 0.5
             if self.restart:

@@ -18,12 +18,15 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
 * ``collisions``: ``diag/executor`` reports of a collision or protective stop;
 * ``subtasks``: start and end of each subtask from ``task/status``;
 * ``finished_after_person``: seconds between the end of the person's motion and the
-  end of the robot's matching subtask (HO, FO or OC: the one planned with the person).
+  end of the robot's matching subtask (HO, FO or OC: the one planned with the person);
+* ``service_exits`` (when the caller gives them): the services that died during the run
+  (the launcher restarts them); a run with one is not a success (the cell did not work
+  as one, and its recording may have a gap).
 """
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -73,8 +76,11 @@ def person_span(truths: list[dict]) -> tuple[int | None, int | None, np.ndarray 
             np.array(ended[0]["hand"]) if ended else None)
 
 
-def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...]) -> dict:
-    """Report of one run; ``messages`` are :class:`~pickassist.recording.reader.RecordedMessage`."""
+def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...],
+                service_exits: Mapping[str, int] | None = None) -> dict:
+    """Report of one run; ``messages`` are :class:`~pickassist.recording.reader.RecordedMessage`
+    (of every part of the recording, in any order); ``service_exits`` how often each
+    service died while the cell ran, if known."""
     by_type: dict[str, list[dict]] = {}
     for m in messages:
         if m.message is not None and m.msg_type:
@@ -183,6 +189,9 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         "no_collision": not report["collisions"],
         "clearance_2cm": report["min_obstacle_distance"] is None or report["min_obstacle_distance"] >= 0.02,
     }
+    if service_exits is not None:
+        report["service_exits"] = {name: n for name, n in sorted(service_exits.items()) if n}
+        checks["no_service_exit"] = not report["service_exits"]
     report["checks"] = checks
     report["success"] = all(checks.values())
     return report

@@ -67,6 +67,54 @@ def test_services_come_up_restart_and_stop(model_path, tmp_path):
     assert launcher.children[1].exit_codes[-1] == 0, text[-3000:]
 
 
+def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kept(tmp_path):
+    """A scenario's recorder (``--out run.mcap``) that dies and is restarted writes
+    ``run-2.mcap``: what it recorded before is kept (was: the restart wrote ``run.mcap``
+    again, and the run's start was lost), and the launcher counts the exit."""
+    from pickassist.bus.examples import example
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import load_config
+    from pickassist.recording.reader import iter_messages, recording_parts
+
+    out = io.StringIO()
+    run = tmp_path / "run.mcap"
+    launcher = Launcher(["recorder"], CellOptions(record_file=str(run)), port=0, out=out, stable_s=60.0)
+    launcher.start()
+    src = Service("src", load_config("client", connect=[launcher.endpoint]))
+    diag = src.publisher("diagnostic", service="probe")
+    src.start()
+    recorder = launcher.children[0]
+    seq = [0]
+
+    def publish_until(cond, timeout_s=15.0):
+        def step():
+            diag.publish(example("diagnostic", seq=seq[0]))
+            seq[0] += 1
+            launcher.poll()
+            return cond()
+        return wait_until(step, timeout_s, 0.05)
+
+    def recorded(path):
+        return {m.message["seq"] for m in iter_messages(path, skip_invalid=True)} if path.exists() else set()
+
+    try:
+        assert launcher.wait_alive(timeout_s=15.0)[0], out.getvalue()[-2000:]
+        assert publish_until(lambda: len(recorded(run)) >= 3), out.getvalue()[-2000:]  # flushed at 0.5 s
+        before = recorded(run)
+        first_pid = recorder.proc.pid
+        os.kill(first_pid, signal.SIGKILL)
+        second = tmp_path / "run-2.mcap"
+        assert publish_until(lambda: recorder.proc is not None and recorder.proc.pid != first_pid
+                             and len(recorded(second)) >= 3), out.getvalue()[-2000:]
+    finally:
+        src.stop()
+        launcher.stop()
+    assert recorded(run) >= before, "the first part lost what it had recorded"
+    assert recording_parts(run) == [run, second]
+    assert not recorded(run) & recorded(second)
+    assert recorder.exits_while_running == 1 and recorder.restarts == 1
+
+
 def test_backoff_doubles_for_a_service_that_keeps_dying(tmp_path):
     out = io.StringIO()
     # A predictor with a missing model exits at once with status 2.

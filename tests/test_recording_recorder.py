@@ -233,4 +233,32 @@ def test_an_existing_out_file_is_refused_unless_forced_and_default_names_never_c
     assert first.name == "all-20261223-120000.mcap" and second.name == "all-20261223-120000-2.mcap"
     from pickassist.cell import CellOptions, service_args
 
-    assert service_args("recorder", CellOptions(record_file=str(old)))[:3] == ["--out", str(old), "--force"]
+    assert service_args("recorder", CellOptions(record_file=str(old)))[:3] == ["--out", str(old), "--next-free"]
+
+
+def test_next_free_goes_on_beside_an_existing_out_file_and_the_parts_are_found_in_order(tmp_path):
+    """``--next-free`` (the launcher's restarted recorder) writes ``run-2.mcap``, then
+    ``run-3.mcap``, and never touches ``run.mcap``; ``recording_parts`` lists them in the
+    order written, and only those (not another run's ``runs-2.mcap``, nor a part after a gap)."""
+    import argparse
+
+    from pickassist.errors import UserError
+    from pickassist.recording.reader import recording_parts
+    from services.recorder.recorder import add_arguments, from_args
+
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    run = tmp_path / "run.mcap"
+    assert recording_parts(run) == [run]
+    run.write_bytes(b"the first part")
+    argv = ["--out", str(run), "--next-free", "--connect", "tcp/127.0.0.1:9"]
+    assert from_args(ap.parse_args(argv)).path == tmp_path / "run-2.mcap"  # the recorder opens its file
+    assert from_args(ap.parse_args(argv)).path == tmp_path / "run-3.mcap"
+    assert run.read_bytes() == b"the first part"
+    (tmp_path / "runs-2.mcap").write_bytes(b"")
+    (tmp_path / "run-5.mcap").write_bytes(b"")  # after a gap: not a part of this run
+    assert recording_parts(run) == [run, tmp_path / "run-2.mcap", tmp_path / "run-3.mcap"]
+    with pytest.raises(SystemExit):  # both at once make no sense
+        ap.parse_args(["--out", str(run), "--next-free", "--force"])
+    with pytest.raises(UserError, match="run.mcap exists"):
+        from_args(ap.parse_args(["--out", str(run), "--connect", "tcp/127.0.0.1:9"]))

@@ -126,3 +126,20 @@ def test_the_covering_recording_holds_environment_conditioned_plans(tmp_path):
     _rewrite(src, dst, "env/obstacle", taller)
     r = replay_predictor(dst, RECORDINGS / "model.msgpack", max_mismatches=10_000)
     assert not r.ok and any(x.startswith("plan/robot") and "positions" in x for x in r.mismatches), r.mismatches
+
+
+def test_regenerate_keeps_no_recording_of_a_run_in_which_a_service_died(tmp_path, monkeypatch, capsys):
+    """A run whose recorder (or any service) died has a gap: ``regenerate`` leaves the kept
+    recording as it was, says which service died, and exits 1.  (The cell run itself is
+    replaced here by its report: what is tested is what regenerate does with it.)"""
+    import pickassist.cli.scenario_cmd as scenario_cmd
+
+    kept = tmp_path / "OCWC.mcap"
+    kept.write_bytes(FILES[0].read_bytes())
+    before = kept.read_bytes()
+    monkeypatch.setattr(scenario_cmd, "run_once", lambda task, seed, args, out: {
+        "task": task, "service_exits": {"recorder": 1}, "recording": str(out / "run.mcap")})
+    rc = main(["regress", "regenerate", "--tasks", "OCWC", "--dir", str(tmp_path),
+               "--model", str(RECORDINGS / "model.msgpack")])
+    assert rc == 1 and kept.read_bytes() == before
+    assert "OCWC: a service died during the run (recorder x1)" in capsys.readouterr().out

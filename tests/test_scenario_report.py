@@ -63,6 +63,24 @@ def test_a_later_wrong_decision_or_a_protective_stop_is_a_failure():
     assert r["collisions"] and not r["checks"]["no_collision"] and not r["success"]
 
 
+def test_a_service_that_died_during_the_run_is_a_failure_and_the_parts_may_come_in_any_order():
+    """The launcher's exit counts: a run in which a service died (restarted or not) is not
+    a success, and the report names the service; a recording in two parts (the restarted
+    recorder's) gives the same measures as one."""
+    msgs = _recording()
+    whole = analyse_run(msgs, "OHTH_screwdriver", ("PUO", "HO", "CO-R"),
+                        service_exits={"world": 0, "recorder": 0})
+    assert whole["success"] and whole["checks"]["no_service_exit"] and whole["service_exits"] == {}
+    parts = msgs[len(msgs) // 2:] + msgs[:len(msgs) // 2]
+    died = analyse_run(parts, "OHTH_screwdriver", ("PUO", "HO", "CO-R"),
+                       service_exits={"world": 0, "recorder": 1})
+    assert died["service_exits"] == {"recorder": 1} and not died["checks"]["no_service_exit"]
+    assert not died["success"]
+    same = ("recognised", "proactivity", "finished_after_person_s", "endpoint_error", "subtasks")
+    assert {k: died[k] for k in same} == {k: whole[k] for k in same}
+    assert "no_service_exit" not in analyse_run(msgs, "OHTH_screwdriver", ("PUO", "HO", "CO-R"))["checks"]
+
+
 def test_prediction_error_at_start_uses_the_last_prediction_before_the_robot_moved():
     r = analyse_run(_recording(robot_moves_at=0.7), "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
     assert r["prediction_error_at_start"] == pytest.approx(0.01, abs=1e-9)

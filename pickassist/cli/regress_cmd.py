@@ -143,10 +143,16 @@ def regenerate(args) -> int:
     output_folder(args.dir, "--dir")
     shutil.copyfile(model, args.dir / "model.msgpack")
     run_args = argparse.Namespace(env=None, obstacle=None, model=str(model), timeout=20.0, port=0)
+    failed = 0
     with tempfile.TemporaryDirectory() as tmp:
         for task in tasks:
             report = run_once(task, 0, run_args, Path(tmp))
             dst = args.dir / f"{task}.mcap"
+            if report.get("service_exits"):  # its recording may have a gap: not a test to keep
+                died = ", ".join(f"{name} x{n}" for name, n in report["service_exits"].items())
+                print(f"{task}: a service died during the run ({died}); {dst} is left as it was")
+                failed += 1
+                continue
             old = _counts(dst) if dst.exists() else {}
             old_replay = None
             if dst.exists():
@@ -163,4 +169,4 @@ def regenerate(args) -> int:
                     print(f"  {key}: {old.get(key, 0)} -> {new.get(key, 0)} messages")
             if old_replay is not None and old_replay != r.produced:
                 print(f"  predictor outputs from the old inputs: {old_replay}, now {r.produced}")
-    return 0
+    return 1 if failed else 0

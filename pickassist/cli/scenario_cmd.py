@@ -10,6 +10,7 @@ plays one generated with seed ``1000 + seed``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import threading
 import time
@@ -127,7 +128,7 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     from pickassist.cell import CELL_SERVICES, CellOptions
     from pickassist.executor_core.tasks import subtasks_of
     from pickassist.launcher import Launcher
-    from pickassist.recording.reader import iter_messages
+    from pickassist.recording.reader import iter_messages, recording_parts
     from pickassist.scenario_report import analyse_run
 
     run_dir = out_dir / f"{name}-s{seed}"
@@ -135,8 +136,8 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     scenario = run_dir / "scenario.json"
     scenario.write_text(json.dumps(_scenario_doc(name, seed, args.env, args.obstacle), indent=2) + "\n")
     recording = run_dir / "run.mcap"
-    if recording.exists():
-        recording.unlink()
+    for old in recording_parts(recording):  # a run of this name and seed recorded before
+        old.unlink(missing_ok=True)
     opts = CellOptions(scenario=str(scenario.resolve()), model=str(Path(args.model).resolve()),
                        record_file=str(recording.resolve()), seed=seed)
     log = open(run_dir / "cell.log", "w")
@@ -161,7 +162,12 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
             watch.close()
         launcher.stop()
         log.close()
-    report = analyse_run(iter_messages(recording, skip_invalid=True), name, subtasks)
+    # A recorder the launcher restarted went on in run-2.mcap (and on): read every part.
+    parts = recording_parts(recording)
+    report = analyse_run(itertools.chain.from_iterable(iter_messages(p, skip_invalid=True) for p in parts),
+                         name, subtasks, service_exits={c.name: c.exits_while_running for c in launcher.children})
+    if len(parts) > 1:
+        report["recording_parts"] = [str(p) for p in parts]
     report.update({"scenario": str(scenario), "seed": seed, "recording": str(recording),
                    "services_alive_s": alive_s if ok else None, "services_seen": sorted(seen),
                    "wall_s": time.monotonic() - t0})
@@ -187,8 +193,11 @@ def _markdown(reports: list[dict]) -> str:
                      f"{_fmt(r.get('endpoint_error_at_done'))} | {_fmt(r.get('min_obstacle_distance'))} | {_fmt(r.get('finished_after_person_s'), digits=2)} |")
     for r in reports:
         failed = [k for k, v in (r.get("checks") or {}).items() if not v]
+        died = ", ".join(f"{name} x{n}" for name, n in (r.get("service_exits") or {}).items())
         if failed or r.get("error"):
-            lines.append(f"\n- {r['task']} seed {r.get('seed')}: failed {failed} {r.get('error', '')}")
+            lines.append(f"\n- {r['task']} seed {r.get('seed')}: failed {failed}"
+                         + (f" {r['error']}" if r.get("error") else "")
+                         + (f" (died during the run: {died})" if died else ""))
     return "\n".join(lines) + "\n"
 
 

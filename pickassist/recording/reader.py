@@ -195,6 +195,17 @@ def iter_messages(path: str | os.PathLike, keys: Iterable[str] | None = None, de
         yield rm
 
 
+def recording_parts(path: str | os.PathLike) -> list[Path]:
+    """``path`` and the files a restarted recorder went on in (``<stem>-2.mcap``, ``-3``,
+    ... while they exist; the recorder's ``--next-free``), in the order they were written."""
+    path = Path(path)
+    parts, k = [path], 2
+    while (nxt := path.with_name(f"{path.stem}-{k}{path.suffix}")).exists():
+        parts.append(nxt)
+        k += 1
+    return parts
+
+
 def metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """The file's metadata records by name (``pickassist.run``, ``pickassist.run_end``)."""
     return {m.name: dict(m.metadata) for m in scan(path).metadata}

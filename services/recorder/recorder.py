@@ -34,12 +34,19 @@ def default_path(directory: str | os.PathLike = "runs", namespace: str | None = 
     """``runs/<namespace or all>-<UTC time>.mcap``, or ``...-2.mcap`` and on if that exists
     (a recorder restarted within the same second)."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    base = Path(directory) / f"{(namespace or 'all').replace('/', '_')}-{stamp}"
-    path, k = base.with_name(base.name + ".mcap"), 1
-    while path.exists():
+    return next_free(Path(directory) / f"{(namespace or 'all').replace('/', '_')}-{stamp}.mcap")
+
+
+def next_free(path: str | os.PathLike) -> Path:
+    """``path`` if no file is there, else ``<stem>-2<suffix>``, ``-3`` and on: the first
+    name not taken (the parts of a run whose recorder was restarted:
+    :func:`pickassist.recording.reader.recording_parts` finds them again)."""
+    path = Path(path)
+    out, k = path, 1
+    while out.exists():
         k += 1
-        path = base.with_name(f"{base.name}-{k}.mcap")
-    return path
+        out = path.with_name(f"{path.stem}-{k}{path.suffix}")
+    return out
 
 
 class Recorder:
@@ -121,7 +128,11 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-o", "--out", help="output file (default runs/<namespace>-<UTC time>.mcap)")
-    ap.add_argument("--force", action="store_true", help="overwrite --out if it exists (else refused)")
+    keep = ap.add_mutually_exclusive_group()
+    keep.add_argument("--force", action="store_true", help="overwrite --out if it exists (else refused)")
+    keep.add_argument("--next-free", action="store_true",
+                      help="if --out exists, write <stem>-2.mcap (or -3, ...) beside it instead: a recorder "
+                           "restarted by the launcher keeps what it recorded before")
     ap.add_argument("--dir", default="runs", help="directory for the default file name (default %(default)s)")
     ap.add_argument("--namespace", default=None, help="record only this namespace (default: everything)")
     ap.add_argument("--config", default=None, help="Zenoh configuration name or file (default client)")
@@ -148,7 +159,9 @@ def from_args(args: argparse.Namespace) -> Recorder:
         path = output_file(args.out, "--out")
     else:
         path = default_path(output_folder(args.dir, "--dir"), args.namespace)
-    if path.exists() and not args.force:  # a run recorded before is not lost to a typo
+    if args.next_free:
+        path = next_free(path)
+    elif path.exists() and not args.force:  # a run recorded before is not lost to a typo
         raise UserError(f"{path} exists: give another file, or --force to overwrite it")
     cfg = load_config(args.config, connect=args.connect)
     return Recorder(path, cfg, namespace=args.namespace, metadata=meta, flush_interval_s=args.flush_interval)
