@@ -17,6 +17,8 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
   obstacle box over the run (m; the executor checks the whole arm, this is the TCP);
 * ``collisions``: ``diag/executor`` reports of a collision or protective stop;
 * ``subtasks``: start and end of each subtask from ``task/status``;
+* ``control_gaps``: the intervals between ``robot/state`` messages while the task ran
+  (ms; the control loop's regularity);
 * ``finished_after_person``: seconds between the end of the person's motion and the
   end of the robot's matching subtask (HO, FO or OC: the one planned with the person);
 * ``service_exits`` (when the caller gives them): the services that died during the run
@@ -74,6 +76,26 @@ def person_span(truths: list[dict]) -> tuple[int | None, int | None, np.ndarray 
     ended = [t for t in truths if t.get("phase") is not None and t["phase"] >= 1.0]
     return (moving[0]["stamp_ns"] if moving else None, ended[0]["stamp_ns"] if ended else None,
             np.array(ended[0]["hand"]) if ended else None)
+
+
+LONG_CONTROL_GAP_NS = 45_000_000
+"""A ``robot/state`` interval this long is a stall of the 100 Hz control loop (under 22 Hz)."""
+
+
+def _control_gaps(states: list[dict], task_stamps: list[int]) -> dict | None:
+    """Intervals between ``robot/state`` messages while the task ran (its first to last
+    ``task/status``): median, p99 and longest (ms), and how many were
+    :data:`LONG_CONTROL_GAP_NS` or longer.  The executor plans its own moves on its control
+    thread, and a step that plans one publishes late."""
+    if not task_stamps or len(states) < 2:
+        return None
+    t = np.array([s["stamp_ns"] for s in states], dtype=np.int64)
+    t = t[(t >= min(task_stamps)) & (t <= max(task_stamps))]
+    if len(t) < 2:
+        return None
+    gaps = np.diff(t)
+    return {"median_ms": float(np.median(gaps)) * 1e-6, "p99_ms": float(np.percentile(gaps, 99)) * 1e-6,
+            "max_ms": float(gaps.max()) * 1e-6, "long": int((gaps >= LONG_CONTROL_GAP_NS).sum())}
 
 
 def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...],
@@ -167,6 +189,7 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         if entry["start_ns"] and entry["end_ns"]:
             entry["duration_s"] = (entry["end_ns"] - entry["start_ns"]) * 1e-9
     report["subtasks"] = subtasks
+    report["control_gaps"] = _control_gaps(states, [s["stamp_ns"] for s in statuses if s.get("task") == task])
     done = [subtasks.get(n, {}).get("state") == "done" for n in expected_subtasks]
     report["completed"] = all(done)
     last_end = subtasks.get(expected_subtasks[-1], {}).get("end_ns") if expected_subtasks else None

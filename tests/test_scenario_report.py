@@ -52,6 +52,18 @@ def test_measures_of_a_successful_handover():
     assert r["endpoint_error"] == pytest.approx(np.linalg.norm(np.subtract([-0.1, 0.3, 0.9], HAND_END)), abs=1e-9)
     assert r["endpoint_error_at_done"] == pytest.approx(0.0, abs=1e-9)  # at the hand when HO ended
     assert r["completed"] and r["success"] and not r["wrong_decisions"]
+    # robot/state every 10 ms from the task's first status (1.35 s) to its last (2.9 s)
+    assert r["control_gaps"] == pytest.approx({"median_ms": 10.0, "p99_ms": 10.0, "max_ms": 10.0, "long": 0})
+
+
+def test_a_stalled_control_loop_shows_in_the_control_gaps():
+    """One robot/state 60 ms after the one before it (a control step that planned a move)
+    while the task ran; one before the task started is not counted."""
+    msgs = [m for m in _recording() if not (m.msg_type == "robot_state" and (
+        T0 + 2 * S < m.message["stamp_ns"] < T0 + 2 * S + 60_000_000 or
+        T0 + S // 2 < m.message["stamp_ns"] < T0 + S // 2 + 200_000_000))]
+    gaps = analyse_run(msgs, "OHTH_screwdriver", ("PUO", "HO", "CO-R"))["control_gaps"]
+    assert gaps["max_ms"] == pytest.approx(60.0) and gaps["long"] == 1 and gaps["median_ms"] == pytest.approx(10.0)
 
 
 def test_a_later_wrong_decision_or_a_protective_stop_is_a_failure():
