@@ -21,6 +21,11 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
   (ms; the control loop's regularity);
 * ``finished_after_person``: seconds between the end of the person's motion and the
   end of the robot's matching subtask (HO, FO or OC: the one planned with the person);
+* ``object_outcome`` (recordings whose ``sim/truth`` says what the robot's gripper holds):
+  whether the world's gripper ever took the task's object, and where it ended - in the
+  person's hand (a hand-over: within 8 cm of it), put down away from the hand (a fetch:
+  20 cm or more), let go (covering); a failed check when not (the executor's own
+  statuses say what it did, the world what happened);
 * ``service_exits`` (when the caller gives them): the services that died during the run
   (the launcher restarts them); a run with one is not a success (the cell did not work
   as one, and its recording may have a gap).
@@ -32,6 +37,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from pickassist.executor_core.tasks import TASK_OBJECT
 from pickassist.geometry import CELL, Box
 
 __all__ = ["MATCHING_SUBTASKS", "analyse_run", "person_span"]
@@ -76,6 +82,32 @@ def person_span(truths: list[dict]) -> tuple[int | None, int | None, np.ndarray 
     ended = [t for t in truths if t.get("phase") is not None and t["phase"] >= 1.0]
     return (moving[0]["stamp_ns"] if moving else None, ended[0]["stamp_ns"] if ended else None,
             np.array(ended[0]["hand"]) if ended else None)
+
+
+HANDED_OVER_M = 0.08
+"""An object this close to the hand at the end was handed over (the world's own rule)."""
+PUT_AWAY_M = 0.20
+"""A fetched object this far from the hand at the end was taken away and put down."""
+
+
+def _object_outcome(task: str, truths: list[dict]) -> dict | None:
+    """What the world says became of the task's object (``object_outcome``), None for a
+    recording without ``held_by_robot``."""
+    obj = TASK_OBJECT.get(task)
+    if obj is None or not any("held_by_robot" in t for t in truths):
+        return None
+    taken = any(t.get("held_by_robot") == obj for t in truths)
+    last = truths[-1]
+    pos = (last.get("objects") or {}).get(obj, {}).get("position")
+    from_hand = None if pos is None else float(np.linalg.norm(np.subtract(pos, last["hand"])))
+    held = last.get("held_by_robot") == obj
+    if task.startswith("OHTH"):
+        ok = taken and not held and from_hand is not None and from_hand <= HANDED_OVER_M
+    elif task.startswith("OHTR"):
+        ok = taken and not held and from_hand is not None and from_hand >= PUT_AWAY_M
+    else:  # covering: the robot took the cloth's handle (before the task, prepared) and let go
+        ok = taken and not held
+    return {"object": obj, "taken": taken, "held_at_end": held, "from_hand_at_end_m": from_hand, "ok": ok}
 
 
 LONG_CONTROL_GAP_NS = 45_000_000
@@ -212,6 +244,9 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         "no_collision": not report["collisions"],
         "clearance_2cm": report["min_obstacle_distance"] is None or report["min_obstacle_distance"] >= 0.02,
     }
+    report["object_outcome"] = _object_outcome(task, truths)
+    if report["object_outcome"] is not None:
+        checks["object_outcome"] = report["object_outcome"]["ok"]
     if service_exits is not None:
         report["service_exits"] = {name: n for name, n in sorted(service_exits.items()) if n}
         checks["no_service_exit"] = not report["service_exits"]

@@ -93,6 +93,38 @@ def test_a_service_that_died_during_the_run_is_a_failure_and_the_parts_may_come_
     assert "no_service_exit" not in analyse_run(msgs, "OHTH_screwdriver", ("PUO", "HO", "CO-R"))["checks"]
 
 
+def _with_world_grasp(msgs, held_from_s=None, held_until_s=None, object_at=None):
+    """``msgs`` with sim/truth saying what the gripper holds (from ... until, s after T0)
+    and, from ``held_until_s`` on, where the screwdriver is."""
+    out = []
+    for m in msgs:
+        if m.msg_type == "sim_truth":
+            t = (m.message["stamp_ns"] - T0) / S
+            held = "screwdriver" if held_from_s is not None and held_from_s <= t < held_until_s else None
+            objs = {"screwdriver": {"position": list(object_at if held_until_s is not None and t >= held_until_s
+                                                     else [-0.12, 0.32, 0.88]), "orientation": [0, 0, 0, 1]}}
+            m = _m("sim_truth", dict(m.message, held_by_robot=held, objects=objs))
+        out.append(m)
+    return out
+
+
+def test_the_world_says_whether_the_object_was_really_handed_over():
+    """The executor's statuses say it grasped and handed over; sim/truth says whether the
+    world's gripper took the object and whether it ended in the person's hand."""
+    subs = ("PUO", "HO", "CO-R")
+    r = analyse_run(_with_world_grasp(_recording(), 1.8, 2.9, object_at=np.add(HAND_END, [0.0, 0.0, -0.03])),
+                    "OHTH_screwdriver", subs)
+    assert r["object_outcome"]["ok"] and r["object_outcome"]["taken"] and r["checks"]["object_outcome"]
+    assert r["success"]
+    never = analyse_run(_with_world_grasp(_recording()), "OHTH_screwdriver", subs)  # closed on nothing
+    assert never["object_outcome"] == {"object": "screwdriver", "taken": False, "held_at_end": False,
+                                       "from_hand_at_end_m": pytest.approx(0.526, abs=0.001), "ok": False}
+    assert not never["success"]
+    dropped = analyse_run(_with_world_grasp(_recording(), 1.8, 2.9, object_at=[0.0, 0.2, 0.8]), "OHTH_screwdriver", subs)
+    assert not dropped["object_outcome"]["ok"] and dropped["object_outcome"]["taken"]  # released away from the hand
+    assert analyse_run(_recording(), "OHTH_screwdriver", subs)["object_outcome"] is None  # an older recording
+
+
 def test_prediction_error_at_start_uses_the_last_prediction_before_the_robot_moved():
     r = analyse_run(_recording(robot_moves_at=0.7), "OHTH_screwdriver", ("PUO", "HO", "CO-R"))
     assert r["prediction_error_at_start"] == pytest.approx(0.01, abs=1e-9)

@@ -150,6 +150,8 @@ def test_grasp_then_handover_then_release(world):
     world.on_robot_state(_state(r.q, 0.028, "screwdriver"))
     world.step(T0 + 10)
     assert s.attach["screwdriver"].parent == "gripper"
+    assert world.truth()["held_by_robot"] == "screwdriver"  # sim/truth says so (the report's object_outcome)
+    check("sim_truth", dict(world.truth(), seq=0))
     # carried: lifting the TCP 20 cm lifts the screwdriver with it
     r2 = arm.ik(grasp + [0.1, 0.0, 0.2], down_quat(), seed=r.q)
     world.on_robot_state(_state(r2.q, 0.028, "screwdriver"))
@@ -162,7 +164,7 @@ def test_grasp_then_handover_then_release(world):
     world.hand_at = lambda now: hand_at  # the person holds their hand there
     world.on_robot_state(_state(r2.q, 0.08, None))
     world.step(T0 + 30)
-    assert s.attach["screwdriver"].parent == "hand"
+    assert s.attach["screwdriver"].parent == "hand" and world.truth()["held_by_robot"] is None
     hand_at = hand_at + [0.1, 0.0, 0.0]
     world.hand_at = lambda now: hand_at
     world.step(T0 + 40)

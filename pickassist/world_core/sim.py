@@ -187,5 +187,6 @@ class WorldSim:
             "hand": [float(v) for v in self.scene.hand_position],
             "obstacle": {"center": [float(v) for v in b.center], "size": [float(v) for v in b.size]},
             "objects": self.scene.truth_objects(),
+            "held_by_robot": self.held_by_robot,
             "seed": int(self.scenario.seed),
         }
