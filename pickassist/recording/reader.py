@@ -195,12 +195,17 @@ def iter_messages(path: str | os.PathLike, keys: Iterable[str] | None = None, de
         yield rm
 
 
+def part_path(path: str | os.PathLike, k: int) -> Path:
+    """The ``k``-th part of recording ``path``: ``path`` itself for 1, else ``<stem>-k<suffix>``."""
+    path = Path(path)
+    return path if k == 1 else path.with_name(f"{path.stem}-{k}{path.suffix}")
+
+
 def recording_parts(path: str | os.PathLike) -> list[Path]:
     """``path`` and the files a restarted recorder went on in (``<stem>-2.mcap``, ``-3``,
     ... while they exist; the recorder's ``--next-free``), in the order they were written."""
-    path = Path(path)
-    parts, k = [path], 2
-    while (nxt := path.with_name(f"{path.stem}-{k}{path.suffix}")).exists():
+    parts, k = [Path(path)], 2
+    while (nxt := part_path(path, k)).exists():
         parts.append(nxt)
         k += 1
     return parts

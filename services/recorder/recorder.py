@@ -22,6 +22,7 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.session import load_config
 from pickassist.errors import UserError
 from pickassist.paths import input_file, output_file, output_folder
+from pickassist.recording.reader import part_path
 from pickassist.recording.writer import RecordingWriter
 
 #: Queue depth between Zenoh and the writer (messages); overflow is counted as dropped.
@@ -41,12 +42,10 @@ def next_free(path: str | os.PathLike) -> Path:
     """``path`` if no file is there, else ``<stem>-2<suffix>``, ``-3`` and on: the first
     name not taken (the parts of a run whose recorder was restarted:
     :func:`pickassist.recording.reader.recording_parts` finds them again)."""
-    path = Path(path)
-    out, k = path, 1
-    while out.exists():
+    k = 1
+    while part_path(path, k).exists():
         k += 1
-        out = path.with_name(f"{path.stem}-{k}{path.suffix}")
-    return out
+    return part_path(path, k)
 
 
 class Recorder:
