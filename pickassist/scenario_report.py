@@ -130,6 +130,11 @@ def _control_gaps(states: list[dict], task_stamps: list[int]) -> dict | None:
             "max_ms": float(gaps.max()) * 1e-6, "long": int((gaps >= LONG_CONTROL_GAP_NS).sum())}
 
 
+def services_died(report: dict) -> str:
+    """``report``'s ``service_exits`` as text ("recorder x1, world x2"; empty if none)."""
+    return ", ".join(f"{name} x{n}" for name, n in (report.get("service_exits") or {}).items())
+
+
 def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...],
                 service_exits: Mapping[str, int] | None = None) -> dict:
     """Report of one run; ``messages`` are :class:`~pickassist.recording.reader.RecordedMessage`

@@ -133,6 +133,7 @@ def regenerate(args) -> int:
     from pickassist.cli.scenario_cmd import SCENARIO_FILES, run_once
     from pickassist.cstdout import c_stdout_to_stderr
     from pickassist.regression import replay_obstacle, replay_predictor, replay_tracker, trim_recording
+    from pickassist.scenario_report import services_died
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     unknown = [t for t in tasks if t not in SCENARIO_FILES]
@@ -148,8 +149,8 @@ def regenerate(args) -> int:
         for task in tasks:
             report = run_once(task, 0, run_args, Path(tmp))
             dst = args.dir / f"{task}.mcap"
-            if report.get("service_exits"):  # its recording may have a gap: not a test to keep
-                died = ", ".join(f"{name} x{n}" for name, n in report["service_exits"].items())
+            died = services_died(report)
+            if died:  # its recording may have a gap: not a test to keep
                 print(f"{task}: a service died during the run ({died}); {dst} is left as it was")
                 failed += 1
                 continue

@@ -181,6 +181,8 @@ def _fmt(v, unit="", digits=3):
 
 
 def _markdown(reports: list[dict]) -> str:
+    from pickassist.scenario_report import services_died
+
     lines = ["| task | seed | success | recognised at phase | robot moved at phase | pred. error at start (m) "
              "| endpoint error (m) | error when done (m) | min dist to box (m) | HO/FO/OC done after person (s) "
              "| longest control gap (ms) |",
@@ -195,7 +197,7 @@ def _markdown(reports: list[dict]) -> str:
                      f"{_fmt((r.get('control_gaps') or {}).get('max_ms'), digits=0)} |")
     for r in reports:
         failed = [k for k, v in (r.get("checks") or {}).items() if not v]
-        died = ", ".join(f"{name} x{n}" for name, n in (r.get("service_exits") or {}).items())
+        died = services_died(r)
         if failed or r.get("error"):
             lines.append(f"\n- {r['task']} seed {r.get('seed')}: failed {failed}"
                          + (f" {r['error']}" if r.get("error") else "")
