@@ -5,7 +5,7 @@ import pybullet as pb
 
 from pickassist.geometry import CELL, Box
 from pickassist.robot import HOME_Q, box_body, down_quat, quat_angle, robot_model
-from pickassist.robot.model import ARM_JOINT_NAMES
+from pickassist.robot.model import ARM_JOINT_NAMES, gripper_urdf_path
 
 
 def test_urdf_comes_from_airo_models():
@@ -17,6 +17,29 @@ def test_urdf_comes_from_airo_models():
     # every mesh is airo-models' own file
     assert text.count(root) > 10
     assert 'name="tool0-gripper"' in text and 'name="tcp"' in text
+
+
+
+def test_loading_the_models_prints_no_missing_inertia_warnings(capfd):
+    # pybullet writes them to the process's stdout: nine lines in each service's log
+    import airo_models
+
+    capfd.readouterr()
+    for path in (gripper_urdf_path(), robot_model().urdf_path, airo_models.get_urdf_path("robotiq_2f_85")):
+        cid = pb.connect(pb.DIRECT)
+        try:
+            body = pb.loadURDF(path, useFixedBase=True, physicsClientId=cid)
+            names = {pb.getJointInfo(body, j, physicsClientId=cid)[12].decode()
+                     for j in range(pb.getNumJoints(body, physicsClientId=cid))}
+        finally:
+            pb.disconnect(cid)
+        out = capfd.readouterr().out
+        if path == airo_models.get_urdf_path("robotiq_2f_85"):
+            assert "No inertial data" in out  # the check sees pybullet's warning
+        else:
+            assert "No inertial data" not in out, path
+            assert all(any(n.endswith(pad) for n in names) for pad in ("left_inner_finger_pad",
+                                                                       "right_inner_finger_pad"))
 
 
 def test_joint_limits_from_urdf():

@@ -553,7 +553,10 @@ class GraspDetector:
         fail(ez - g.lowest[k_open] < cfg.table_z + cfg.collision_margin, "table")
         qn = (q_anti - cos_f) / (1 - cos_f)
         qn[thin] *= 0.5  # the rod assumption is weaker evidence than measured normals
-        tcps = c1[ec] + (0.5 * (smin + smax))[:, None] * a_e
+        # an empty region (failed above) has no middle: inf + -inf would be NaN (a warning in the log)
+        seen = count > 0
+        mid = 0.5 * (np.where(seen, smin, 0.0) + np.where(seen, smax, 0.0))
+        tcps = c1[ec] + mid[:, None] * a_e
         tcps[:, 2] = ez
 
         # -- the gripper check on the survivors.  The table top is checked as a plane;

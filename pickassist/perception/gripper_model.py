@@ -48,15 +48,14 @@ class GripperModel:
     @classmethod
     def from_robot(cls, approach: float = 0.10) -> "GripperModel":
         import pybullet as pb
-        from airo_models import get_urdf_path
         from scipy.spatial import ConvexHull
 
-        from pickassist.robot.model import GRIPPER_PREFIX, robot_model
+        from pickassist.robot.model import GRIPPER_PREFIX, gripper_urdf_path, robot_model
 
         m = robot_model()
         cid = pb.connect(pb.DIRECT)
         try:
-            body = pb.loadURDF(get_urdf_path("robotiq_2f_85"), useFixedBase=True, physicsClientId=cid)
+            body = pb.loadURDF(gripper_urdf_path(), useFixedBase=True, physicsClientId=cid)
             nj = pb.getNumJoints(body, physicsClientId=cid)
             idx = {pb.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j for j in range(nj)}
             mult = {idx[m.finger_joint[len(GRIPPER_PREFIX):]]: 1.0}

@@ -238,6 +238,42 @@ def _cache_dir() -> Path:
     return d
 
 
+def _cached_urdf(text: str, stem: str) -> str:
+    """Path of ``text`` written once to the URDF cache, under ``stem`` and its digest."""
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    path = _cache_dir() / f"{stem}_{digest}.urdf"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)  # atomic: concurrent processes never read a half file
+    return str(path)
+
+
+def _give_inertia(links: list[dict]) -> None:
+    """A negligible inertia for each link without one.
+
+    pybullet prints three lines to the process's stdout for each link it loads without
+    one (the Robotiq's ``base_link`` and pads: nine lines in each service's log at
+    start).  Kinematics and meshes are unaffected, and these models are never simulated
+    dynamically (the grasp lift test, :mod:`pickassist.perception.lift`, loads the
+    gripper's own URDF).
+    """
+    for link in links:
+        link.setdefault("inertial", {"mass": {"@value": "0.001"},
+                                     "inertia": {"@ixx": "1e-7", "@ixy": "0", "@ixz": "0",
+                                                 "@iyy": "1e-7", "@iyz": "0", "@izz": "1e-7"}})
+
+
+def gripper_urdf_path() -> str:
+    """Path of the Robotiq 2F-85 alone (airo-models' URDF, links given an inertia where
+    they have none: :func:`_give_inertia`), for its kinematics and meshes."""
+    from airo_models import urdf as airo_urdf
+
+    grip, _ = _read("robotiq_2f_85")
+    _give_inertia(_as_list(grip["robot"]["link"]))
+    return _cached_urdf(airo_urdf.dict_to_xml_str(grip), "robotiq_2f85")
+
+
 _MODELS: dict[str, RobotModel] = {}
 
 
@@ -256,7 +292,7 @@ def robot_model(visuals: str = "collision") -> RobotModel:
     if visuals in _MODELS:
         return _MODELS[visuals]
     arm, _ = _read("ur5e")
-    grip, grip_path = _read("robotiq_2f_85")
+    grip, _ = _read("robotiq_2f_85")
     limits = _limits(arm)
 
     g = grip["robot"]
@@ -264,7 +300,7 @@ def robot_model(visuals: str = "collision") -> RobotModel:
                  for j in _as_list(g["joint"]) if "mimic" in j}
     drivers = {j["mimic"]["@joint"] for j in _as_list(g["joint"]) if "mimic" in j}
     (finger,) = drivers
-    tcp, table = _gripper_kinematics(grip_path, mimic_raw, finger)
+    tcp, table = _gripper_kinematics(gripper_urdf_path(), mimic_raw, finger)
 
     # Rename gripper links/joints (base_link and base_link_inertia clash with the arm's).
     for link in _as_list(g["link"]):
@@ -286,12 +322,7 @@ def robot_model(visuals: str = "collision") -> RobotModel:
             _collision_as_visual(link, _PAD_RGBA if "pad" in link["@name"] else _GRIPPER_RGBA)
 
     links = _as_list(a["link"]) + _as_list(g["link"]) + [{"@name": TCP_LINK}]
-    for link in links:
-        # frame-only links get a negligible inertia (pybullet warns about missing ones;
-        # kinematics are unaffected and the robot is never simulated dynamically)
-        link.setdefault("inertial", {"mass": {"@value": "0.001"},
-                                     "inertia": {"@ixx": "1e-7", "@ixy": "0", "@ixz": "0",
-                                                 "@iyy": "1e-7", "@iyz": "0", "@izz": "1e-7"}})
+    _give_inertia(links)
     joints = _as_list(a["joint"]) + _as_list(g["joint"]) + [
         {"@name": "tool0-gripper", "@type": "fixed",
          "origin": {"@xyz": "0 0 0", "@rpy": "0 0 0"},
@@ -304,15 +335,9 @@ def robot_model(visuals: str = "collision") -> RobotModel:
                         "link": links, "joint": joints}}
     from airo_models import urdf as airo_urdf
 
-    text = airo_urdf.dict_to_xml_str(merged)
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = _cache_dir() / f"ur5e_2f85_{visuals}_{digest}.urdf"
-    if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)  # atomic: concurrent processes never read a half file
+    path = _cached_urdf(airo_urdf.dict_to_xml_str(merged), f"ur5e_2f85_{visuals}")
     model = RobotModel(
-        urdf_path=str(path),
+        urdf_path=path,
         limits=limits,
         mimic={GRIPPER_PREFIX + k: v for k, v in mimic_raw.items()},
         finger_joint=GRIPPER_PREFIX + finger,
