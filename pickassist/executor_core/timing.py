@@ -27,6 +27,7 @@ per move.
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import numpy as np
@@ -147,6 +148,18 @@ def path_tail_joints(arm, path: TcpPath, q_end, tail_m: float, step_m: float = 0
     return path.position(np.concatenate([[1.0], ss])), np.vstack([np.asarray(q_end, float)[None], qs])
 
 
+@functools.lru_cache(maxsize=16)
+def _constraints(v_max: float, a_max: float, tcp_speed: float) -> tuple:
+    """TOPP-RA's velocity and acceleration constraints on :func:`time_path`'s coordinates
+    (the joints, the TCP's arc length, s).  They hold only the limits, and building them
+    formats the limit arrays into strings (toppra's debug messages, at any log level):
+    2 ms of each own move's 30-40 ms, built once per limits instead."""
+    v_lim = np.array([v_max] * 6 + [tcp_speed, _FREE])
+    a_lim = np.array([a_max] * 6 + [_FREE, _FREE])
+    return (toppra.constraint.JointVelocityConstraint(np.column_stack([-v_lim, v_lim])),
+            toppra.constraint.JointAccelerationConstraint(np.column_stack([-a_lim, a_lim])))
+
+
 def time_path(path: TcpPath, ss: np.ndarray, qs: np.ndarray, t0_ns: int, v_max: float,
               a_max: float, tcp_speed: float, dt_s: float = 0.02, start_speed: float = 0.0):
     """TOPP-RA's timing of the joint path ``(ss, qs)`` of ``path`` (:func:`path_joints`):
@@ -161,13 +174,9 @@ def time_path(path: TcpPath, ss: np.ndarray, qs: np.ndarray, t0_ns: int, v_max: 
             np.vstack([path.orientation(0.0), path.orientation(1.0)])
     # path coordinates: the joints, the TCP's arc length along the path, s itself
     coords = np.column_stack([qs, length * ss, ss])
-    v_lim = np.array([v_max] * 6 + [tcp_speed, _FREE])
-    a_lim = np.array([a_max] * 6 + [_FREE, _FREE])
     spline = toppra.SplineInterpolator(ss, coords)
-    problem = toppra.algorithm.TOPPRA(
-        [toppra.constraint.JointVelocityConstraint(np.column_stack([-v_lim, v_lim])),
-         toppra.constraint.JointAccelerationConstraint(np.column_stack([-a_lim, a_lim]))],
-        spline, parametrizer="ParametrizeConstAccel")
+    problem = toppra.algorithm.TOPPRA(list(_constraints(float(v_max), float(a_max), float(tcp_speed))),
+                                      spline, parametrizer="ParametrizeConstAccel")
     toppra_log = logging.getLogger("toppra")
     level = toppra_log.level
     if start_speed > 0.0:  # a start too fast for the path is an answer the caller handles
