@@ -93,13 +93,34 @@ def test_regress_check_command(capsys):
     assert "ok" in capsys.readouterr().out
 
 
-def _rewrite(src, dst, key, change):
+def test_regress_check_fails_on_a_cut_off_an_empty_or_an_outputless_recording(tmp_path, capsys):
+    # each of these replayed "ok" before: nothing recorded, nothing replayed, equal
+    import shutil
+
+    shutil.copy(RECORDINGS / "model.msgpack", tmp_path / "model.msgpack")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    whole = (RECORDINGS / "OCWC.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(whole[:len(whole) // 2])
+    _rewrite(RECORDINGS / "OCWC.mcap", tmp_path / "inputs_only.mcap", "camera/*/rgbd", lambda msg: None,
+             keep=lambda key: key.startswith("hands/") or key == "env/obstacle")
+    assert main(["regress", "check", "--dir", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "empty.mcap: DAMAGED recording" in out and "cut.mcap: DAMAGED recording" in out
+    # the predictor's inputs without its outputs: it makes plans the recording lacks; the
+    # tracker had no frames kept, so it has nothing to compare
+    assert "inputs_only.mcap predictor: DIFFERS" in out and "inputs_only.mcap tracker: NOTHING RECORDED" in out
+    assert " ok " not in out
+
+
+def _rewrite(src, dst, key, change, keep=lambda key: True):
     from pickassist.bus.codec import decode, encode
     from pickassist.recording.reader import iter_messages
     from pickassist.recording.writer import RecordingWriter
 
     w = RecordingWriter(dst)
     for m in iter_messages(src, decode=False):
+        if not keep(m.key):
+            continue
         payload = m.payload
         if m.key == key:
             msg = decode(m.msg_type, payload)

@@ -64,6 +64,7 @@ def check(args) -> int:
     import threadpoolctl
 
     from pickassist.cstdout import c_stdout_to_stderr
+    from pickassist.recording.reader import scan
     from pickassist.regression import replay_obstacle, replay_predictor, replay_tracker
 
     # Replays are exact only on the kernels the recording was made with (pickassist/__init__).
@@ -72,12 +73,21 @@ def check(args) -> int:
     print(f"OpenBLAS kernels: {', '.join(kernels) or 'none loaded'}")
     bad = 0
     for f in _recordings(args.dir):
+        # a cut-off or damaged file replays only its readable part, or nothing: that
+        # part agreeing with itself says nothing about the rest
+        readable = scan(f)
+        if readable.problem is not None:
+            bad += 1
+            print(f"{f.name}: DAMAGED recording ({readable.problem}; {len(readable.messages)} messages "
+                  "readable): restore it (git checkout) or make it anew (`pickassist regress regenerate`)")
+            continue
         with c_stdout_to_stderr():  # pybullet's warnings as the self filter loads the arm
             results = (("predictor", replay_predictor(f, args.dir / "model.msgpack")),
                        ("tracker", replay_tracker(f)), ("obstacle", replay_obstacle(f)))
         for core, r in results:
-            status = "ok" if r.ok else "DIFFERS"
-            bad += not r.ok
+            # nothing recorded to compare with is no check at all
+            status = "ok" if r.ok and any(r.recorded.values()) else "DIFFERS" if not r.ok else "NOTHING RECORDED"
+            bad += status != "ok"
             print(f"{f.name} {core}: {status} recorded {r.recorded} replayed {r.produced}")
             for line in r.mismatches:
                 print(f"  {line}")
