@@ -20,8 +20,10 @@ setup: $(STAMP)
 # Main job: the cell on the embedded router, each task once with a held-out person;
 # prints the reports (out/scenarios/summary.md, one folder per run with its recording).
 run: $(STAMP)
-	$(BIN)/pickassist scenario all --out $(OUT)/scenarios
-	@cat $(OUT)/scenarios/summary.md
+	@# the summary is shown whatever the runs gave; the exit status says whether all succeeded
+	@rm -f $(OUT)/scenarios/summary.md
+	$(BIN)/pickassist scenario all --out $(OUT)/scenarios; rc=$$?; \
+		[ ! -f $(OUT)/scenarios/summary.md ] || cat $(OUT)/scenarios/summary.md; exit $$rc
 
 # The paper's evaluation on the synthetic covering set (Figs. 8-16, Table 2).
 eval: $(STAMP)
@@ -36,8 +38,10 @@ test: $(STAMP)
 
 # The cell, 10 seeded runs per task (the issue's success series; ~25 min on 2 cores).
 scenarios: $(STAMP)
-	$(BIN)/pickassist scenario all --runs 10 --out $(OUT)/scenarios-10
-	@cat $(OUT)/scenarios-10/summary.md
+	@# the summary is shown whatever the runs gave; the exit status says whether all succeeded
+	@rm -f $(OUT)/scenarios-10/summary.md
+	$(BIN)/pickassist scenario all --runs 10 --out $(OUT)/scenarios-10; rc=$$?; \
+		[ ! -f $(OUT)/scenarios-10/summary.md ] || cat $(OUT)/scenarios-10/summary.md; exit $$rc
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

@@ -82,3 +82,23 @@ def test_a_bad_obstacle_is_a_usage_error_naming_the_option(capsys, value, says):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "argument --obstacle" in err and says in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("successes,status", [((True, True), 0), ((True, False), 1)])
+def test_the_exit_status_says_whether_every_run_succeeded(tmp_path, monkeypatch, capsys, successes, status):
+    """The runs themselves are replaced here (each brings a whole cell up); what is tested
+    is that a failed run is not reported as success by the exit status, which `make run`
+    passes on, and that the summary still names it."""
+    from pickassist.cli import cell_cmds, main, scenario_cmd
+
+    outcomes = iter(successes)
+
+    def fake_run(name, seed, args, out):
+        return {"task": name, "seed": seed, "success": next(outcomes), "checks": {"completed": True},
+                "recording": str(out / f"{name}-s{seed}" / "run.mcap")}
+
+    monkeypatch.setattr(scenario_cmd, "run_once", fake_run)
+    monkeypatch.setattr(cell_cmds, "ensure_model", lambda path: path)
+    assert main(["scenario", "OCWC", "--runs", "2", "--out", str(tmp_path / "o")]) == status
+    assert f"{sum(successes)}/2 runs succeeded" in capsys.readouterr().out
+    assert (tmp_path / "o" / "summary.md").read_text().count("| OCWC |") == 2

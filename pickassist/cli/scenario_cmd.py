@@ -4,7 +4,8 @@ Each run writes ``OUT/<task>-s<seed>/``: the scenario file it played, the record
 (``run.mcap``) and ``report.json`` / ``report.md``; ``OUT/summary.json`` and
 ``OUT/summary.md`` aggregate the runs.  The person's motion is a demonstration the
 predictor never saw: the model is trained on the synthetic sets of seed 0, the scenario
-plays one generated with seed ``1000 + seed``.
+plays one generated with seed ``1000 + seed``.  The exit status is 0 only if every run
+succeeded (1 otherwise; 2 for bad arguments).
 """
 
 from __future__ import annotations
@@ -244,4 +245,4 @@ def run(args) -> int:
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (args.out / "summary.md").write_text("# Scenario runs\n\n" + _markdown(reports))
     print(f"{summary['successes']}/{summary['runs']} runs succeeded; reports in {args.out}")
-    return 0
+    return 0 if summary["successes"] == summary["runs"] else 1
