@@ -18,6 +18,7 @@ the robot can execute it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Sequence
 
@@ -75,6 +76,41 @@ class ForecastConfig:
 
     def basis(self) -> GaussianBasis:
         return GaussianBasis(self.n_basis, self.basis_width)
+
+    def problems(self) -> list[tuple[str, str]]:
+        """(field, what is wrong with its value) for each field a forecaster cannot use.
+
+        Checked by ``pickassist train`` and ``eval`` before any work (naming the option)
+        and by the model loader (naming the file's field): a model trained with
+        ``obs_noise`` inf loaded, and the predictor then refused every hand sample.
+        ``n_basis`` is at most ``n_points``: more basis functions than interval points
+        fit nothing more, and 10^5 of them asked for a 75 GB array.
+        """
+        def number(v) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        out = []
+        points_ok = isinstance(self.n_points, int) and MIN_POINTS <= self.n_points <= MAX_POINTS
+        if not points_ok:
+            out.append(("n_points", f"must be a whole number in {MIN_POINTS}..{MAX_POINTS}, got {self.n_points!r}"))
+        top = self.n_points if points_ok else MAX_POINTS
+        if not (isinstance(self.n_basis, int) and 2 <= self.n_basis <= top):
+            out.append(("n_basis", f"must be a whole number in 2..{top} (n_points), got {self.n_basis!r}"))
+        if self.basis_width is not None and not (number(self.basis_width) and self.basis_width > 0):
+            out.append(("basis_width", f"must be over 0 and finite (or none), got {self.basis_width!r}"))
+        for name in ("ridge", "env_ridge"):
+            v = getattr(self, name)
+            if not (number(v) and v >= 0):
+                out.append((name, f"must be 0 or more and finite, got {v!r}"))
+        if not (number(self.obs_noise) and self.obs_noise > 0):
+            out.append(("obs_noise", f"must be over 0 and finite (a variance, m^2), got {self.obs_noise!r}"))
+        if not (isinstance(self.n_candidates, int) and 1 <= self.n_candidates <= 1000):
+            out.append(("n_candidates", f"must be a whole number in 1..1000, got {self.n_candidates!r}"))
+        return out
+
+
+MIN_POINTS, MAX_POINTS = 10, 2000
+"""Range of ``ForecastConfig.n_points``, the SUII interval points (paper: 100)."""
 
 
 @dataclass(frozen=True)

@@ -171,6 +171,20 @@ class _Reader:
         return a
 
 
+    def psd(self, obj: Any, key: str, where: str, n: int) -> np.ndarray:
+        """An (n, n) covariance: symmetric and positive semi-definite (the predictor's
+        conditioning factors it; a file with a negated one was taken and every hand sample
+        then failed in the predictor with a LinAlgError)."""
+        a = self.array(obj, key, where, (n, n))
+        scale = float(np.abs(a).max(initial=0.0))
+        if float(np.abs(a - a.T).max(initial=0.0)) > 1e-9 * max(scale, 1e-300):
+            raise self.fail(f"{where}.{key}", "a covariance must be symmetric")
+        lowest = float(np.linalg.eigvalsh(a).min(initial=0.0)) if n else 0.0
+        if lowest < -1e-9 * scale:
+            raise self.fail(f"{where}.{key}", f"not positive semi-definite (smallest eigenvalue {lowest:.3g})")
+        return a
+
+
 def _names(r: _Reader, obj, key, where) -> tuple[str, ...]:
     v = r.get(obj, key, where, list)
     if not all(isinstance(x, str) for x in v):
@@ -211,7 +225,7 @@ def _task_from_dict(r: _Reader, name: str, d: Any, config: ForecastConfig) -> Ta
     nw = n_basis * n_dims
     try:
         basis = GaussianBasis(n_basis, r.get(p, "width", wp, float))
-        promp = ProMP(basis, n_dims, r.array(p, "mean", wp, (nw,)), r.array(p, "cov", wp, (nw, nw)))
+        promp = ProMP(basis, n_dims, r.array(p, "mean", wp, (nw,)), r.psd(p, "cov", wp, nw))
         env = d.get("env") if isinstance(d, dict) else None
         if kind == "eipromp":
             if not isinstance(env, dict):
@@ -219,7 +233,7 @@ def _task_from_dict(r: _Reader, name: str, d: Any, config: ForecastConfig) -> Ta
             ne = len(env_names)
             we = f"{w}.env"
             model = EIProMP(promp, n_human, n_dims - n_human, r.array(env, "beta", we, (nw, ne)),
-                            r.array(env, "env_mean", we, (ne,)), r.array(env, "env_noise", we, (ne, ne)),
+                            r.array(env, "env_mean", we, (ne,)), r.psd(env, "env_noise", we, ne),
                             r.array(env, "weight_ref", we, (nw,)))
         else:
             model = IProMP(promp, n_human, n_dims - n_human)
@@ -260,6 +274,8 @@ def load_model(path: str | Path, expect_hash: str | None = None) -> tuple[dict[s
         config = ForecastConfig(**cfg_raw)
     except TypeError as exc:
         raise r.fail("config", str(exc)) from None
+    for name, why in config.problems():
+        raise r.fail(f"config.{name}", why)
     created = r.get(doc, "created_from", "model", dict)
     hashes = r.get(created, "hashes", "created_from", list)
     if expect_hash is not None and expect_hash not in hashes:

@@ -66,6 +66,11 @@ def _rewrite(src, dst, mutate):
     return dst
 
 
+def _negate_cov(doc):
+    cov = doc["tasks"]["OCWC"]["promp"]["cov"]
+    cov["data"] = (-np.frombuffer(cov["data"], "<f8")).tobytes()
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d.update(format="pickassist-model/99"), "is not 'pickassist-model/1'"),
     (lambda d: d["tasks"]["OCWC"].pop("suii"), "tasks.OCWC: missing field 'suii'"),
@@ -77,6 +82,10 @@ def _rewrite(src, dst, mutate):
     (lambda d: d["tasks"]["OCWC"].update(env=None), "needs its environment regression"),
     (lambda d: d["config"].update(extra=1), "config: fields"),
     (lambda d: d.update(tasks={}), "no task in the model"),
+    # each of these loaded, and the predictor then failed on every hand sample
+    (lambda d: d["config"].update(obs_noise=float("inf")), "config.obs_noise: must be over 0 and finite"),
+    (lambda d: d["config"].update(n_basis=100000), "config.n_basis: must be a whole number in 2..100"),
+    (_negate_cov, "tasks.OCWC.promp.cov: not positive semi-definite"),
 ])
 def test_bad_model_files_name_the_field(model_file, tmp_path, mutate, message):
     bad = _rewrite(model_file, tmp_path / "bad.msgpack", mutate)
@@ -110,6 +119,32 @@ def test_train_cli_bad_input_is_one_line(tmp_path, capsys):
     assert main(["train", str(tmp_path / "nope"), "-o", str(tmp_path / "m.msgpack")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0]
+
+
+@pytest.mark.parametrize("options, says", [
+    (["--n-basis", "100000"], "--n-basis: must be a whole number in 2..100 (n_points), got 100000"),
+    (["--obs-noise", "inf"], "--obs-noise: must be over 0 and finite (a variance, m^2), got inf"),
+    (["--n-points", "5", "--obs-noise", "-1"], "--n-points: must be a whole number in 10..2000, got 5; "
+                                               "--obs-noise: must be over 0"),
+])
+def test_train_and_eval_name_the_option_they_cannot_use(tmp_path, capsys, options, says):
+    """The message named every option ("--n-basis must be >= 2, --n-points >= 10, ...")
+    but not the wrong one; 100000 basis functions ran out of memory (75 GB), and an
+    infinite noise wrote a model the predictor could not use."""
+    for cmd in (["train", str(tmp_path / "nope"), "-o", str(tmp_path / "m.msgpack")],
+                ["eval", str(tmp_path / "nope"), "-o", str(tmp_path / "e")]):
+        assert main(cmd + options) == 2
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err
+    assert not (tmp_path / "m.msgpack").exists()
+
+
+def test_train_replaces_a_model_file_only_with_force(model_file, tmp_path, capsys):
+    kept = tmp_path / "kept.msgpack"
+    kept.write_bytes(model_file.read_bytes())
+    assert main(["train", str(tmp_path / "nope"), "-o", str(kept)]) == 2
+    assert "exists; give --force to replace it" in capsys.readouterr().err
+    assert kept.read_bytes() == model_file.read_bytes()
 
 
 def test_save_is_atomic(sets, tmp_path):

@@ -68,3 +68,15 @@ def namespace(text: str) -> str:
     except UserError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def forecast_config(args: argparse.Namespace):
+    """The :class:`~pickassist.forecast.ForecastConfig` of ``--n-basis``, ``--n-points``
+    and ``--obs-noise``; UserError naming each option whose value it cannot use."""
+    from pickassist.forecast import ForecastConfig
+
+    config = ForecastConfig(n_basis=args.n_basis, n_points=args.n_points, obs_noise=args.obs_noise)
+    problems = config.problems()
+    if problems:
+        raise UserError("; ".join(f"--{name.replace('_', '-')}: {why}" for name, why in problems))
+    return config

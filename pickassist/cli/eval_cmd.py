@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from pickassist.cli.arg_types import forecast_config, non_negative_int, positive
 from pickassist.errors import UserError
 from pickassist.paths import output_folder
 
@@ -42,8 +43,8 @@ def register(sub) -> None:
                    help="1-based held-out demos (default: the paper's 10,40,70,90)")
     p.add_argument("--all", action="store_true", help="leave-one-out over every demo")
     p.add_argument("--ratios", type=_float_list, default=None, help="observation ratios (default 0.1..0.9)")
-    p.add_argument("--trials", type=int, default=10, help="random held-out demos for env_trials (Fig. 15)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trial draw")
+    p.add_argument("--trials", type=positive(int), default=10, help="random held-out demos for env_trials (Fig. 15)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the trial draw")
     p.add_argument("--unseen", type=Path, default=None,
                    help="a set recorded under environments absent from DEMOS (Table 2)")
     p.add_argument("--only", type=lambda s: s.split(","), default=None,
@@ -75,15 +76,11 @@ def run(args) -> int:
                                               write_markdown)
     from pickassist.evaluation.suite import plan_for, run_plan
     from pickassist.evaluation.unseen import yz_cases
-    from pickassist.forecast import ForecastConfig
-
-    if args.n_basis < 2 or args.n_points < 10 or not args.obs_noise > 0 or args.trials < 1:
-        raise UserError("--n-basis must be >= 2, --n-points >= 10, --obs-noise > 0, --trials >= 1")
+    config = forecast_config(args)
     demo_set = load_demo_set(args.demos)
     unseen = load_demo_set(args.unseen) if args.unseen else None
     out = args.out or args.demos.with_name(args.demos.name + "-eval")
     output_folder(out, "-o")
-    config = ForecastConfig(n_basis=args.n_basis, n_points=args.n_points, obs_noise=args.obs_noise)
     ratios = tuple(args.ratios) if args.ratios else DEFAULT_RATIOS
     plan = plan_for(demo_set, test_demos=args.test_demos, all_demos=args.all, trials=args.trials,
                     seed=args.seed, ratios=ratios, unseen=unseen, only=args.only)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pickassist.errors import UserError
+
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="fit EIProMP models per task and write a model file",
@@ -16,21 +18,21 @@ def register(sub) -> None:
     p.add_argument("--n-basis", type=int, default=20)
     p.add_argument("--n-points", type=int, default=100)
     p.add_argument("--obs-noise", type=float, default=1e-4, help="observation noise variance (m^2)")
+    p.add_argument("--force", action="store_true", help="replace an existing model file")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from pickassist.cli.arg_types import forecast_config
     from pickassist.demos.format import demo_set_hash, load_demo_set
-    from pickassist.errors import UserError
-    from pickassist.forecast import ForecastConfig
     from pickassist.models import save_model, train
     from pickassist.paths import output_file
 
-    if args.n_basis < 2 or args.n_points < 10 or not args.obs_noise > 0:
-        raise UserError("--n-basis must be >= 2, --n-points >= 10, --obs-noise > 0")
+    config = forecast_config(args)
     output_file(args.out, "-o")  # before the training, not after it
+    if args.out.exists() and not args.force:
+        raise UserError(f"-o {args.out}: exists; give --force to replace it")
     sets = {str(p): load_demo_set(p) for p in args.demos}
-    config = ForecastConfig(n_basis=args.n_basis, n_points=args.n_points, obs_noise=args.obs_noise)
     models = train(sets, config, kind=args.kind)
     path = save_model(args.out, models, config, {k: demo_set_hash(v) for k, v in sets.items()})
     for name, m in sorted(models.items()):
