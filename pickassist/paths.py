@@ -10,6 +10,7 @@ is read or written.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 from pickassist.errors import UserError
@@ -65,3 +66,12 @@ def _make_folder(folder: Path, what: str | None, named: Path) -> None:
         raise UserError(f"{_named(named, what)}: a part of {folder} is a file, not a folder") from None
     except PermissionError:
         raise UserError(f"{_named(named, what)}: cannot make folder {folder} (permission denied)") from None
+    except OSError as exc:  # a read-only file system, /proc, ...
+        raise UserError(f"{_named(named, what)}: cannot make folder {folder} ({exc.strerror})") from None
+    # an existing folder may still refuse files (permissions, an immutable or read-only
+    # mount, /sys): found by writing one, as the access bits do not tell root the answer
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        raise UserError(f"{_named(named, what)}: cannot write in {folder} ({exc.strerror})") from None

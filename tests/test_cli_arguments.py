@@ -49,3 +49,17 @@ def test_scenario_refuses_a_bad_model_or_port_before_its_first_run(tmp_path, cap
     assert "is a folder, not a model file" in err and "seed 0" not in out
     assert main(["scenario", "OCWC", "--port", "99999", "--out", str(tmp_path / "o")]) == 2
     assert "--port 99999 outside 0..65535" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["train", "nope", "-o", "/proc/m.msgpack"], "-o /proc/m.msgpack: cannot write in /proc"),
+    (["demos", "synth", "handover_screw", "/proc/ds"], "OUT /proc/ds: cannot make folder /proc/ds"),
+    (["up", "--services", "recorder", "--runs", "/proc/runs"], "--runs /proc/runs: cannot make folder"),
+    (["up", "--services", "world,recorder", "--runs", __file__], "is a file, not a folder"),
+])
+def test_an_output_that_cannot_be_written_is_refused_before_anything_starts(capsys, argv, expected):
+    """A traceback from the writer before (train, demos synth), or a recorder restarted
+    over and over by the launcher (up --runs); /proc takes no new file, even from root."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert expected in err and "Traceback" not in err

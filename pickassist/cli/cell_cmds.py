@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pickassist.cli.arg_types import check_port, namespace, positive
 from pickassist.errors import UserError
-from pickassist.paths import input_file
+from pickassist.paths import input_file, output_folder
 
 DEFAULT_MODEL = "out/model.msgpack"
 
@@ -118,7 +118,9 @@ def up(args) -> int:
     # absolute paths: the services run in the repository, not in the user's directory
     scenario = scenario_file(args.scenario) if "world" in names else args.scenario
     model = str(Path(ensure_model(args.model)).resolve()) if "predictor" in names else args.model
-    opts = CellOptions(scenario=scenario, model=model, runs_dir=str(Path(args.runs).resolve()))
+    # checked here, not by a recorder restarted over and over
+    runs_dir = output_folder(args.runs, "--runs") if "recorder" in names else Path(args.runs)
+    opts = CellOptions(scenario=scenario, model=model, runs_dir=str(runs_dir.resolve()))
     launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
                         realtime={} if args.no_realtime else None).start()
     ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)

@@ -59,7 +59,9 @@ def _make(kind: str, seed: int):
 
 def _synth(args: argparse.Namespace) -> int:
     from pickassist.demos.format import demo_set_hash, save_demo_set
+    from pickassist.paths import output_folder
 
+    output_folder(args.out, "OUT")  # made, and written in, before the set is generated
     ds = _make(args.kind, args.seed)
     out = save_demo_set(ds, args.out, force=args.force)
     print(f"wrote {len(ds.demos)} demos ({', '.join(ds.tasks)}) to {out} "
