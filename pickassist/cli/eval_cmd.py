@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 from pickassist.cli.arg_types import forecast_config, non_negative_int, positive
-from pickassist.errors import UserError
 from pickassist.paths import output_folder
 
 HELP = """Reproduce the paper's experiments (§5.1-5.2) on a demonstration set and write
