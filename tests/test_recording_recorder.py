@@ -262,3 +262,20 @@ def test_next_free_goes_on_beside_an_existing_out_file_and_the_parts_are_found_i
         ap.parse_args(["--out", str(run), "--next-free", "--force"])
     with pytest.raises(UserError, match="run.mcap exists"):
         from_args(ap.parse_args(["--out", str(run), "--connect", "tcp/127.0.0.1:9"]))
+
+
+def test_a_recorder_that_never_connects_leaves_no_file_to_block_the_retry(tmp_path, zenoh_port):
+    """``record -o X`` with a bad configuration, or stopped while no router answered, left
+    an empty X behind; the retry was then refused ("X exists")."""
+    from pickassist.bus.session import client_config
+    from pickassist.errors import UserError
+
+    out = tmp_path / "run.mcap"
+    with pytest.raises(UserError, match="bad Zenoh configuration"):
+        Recorder(out, dict(client_config(zenoh_port), mode="bogus")).run(install_signals=False)
+    assert not out.exists()
+    rec = Recorder(out, client_config(zenoh_port)).start(wait_ready_s=None)  # no router on that port
+    time.sleep(0.3)
+    assert out.exists()  # opened before connecting: a bad path is refused at once
+    rec.stop()
+    assert not out.exists()

@@ -87,6 +87,12 @@ class Recorder:
             return
         self.service.dispatch_pending(self._sub)
         self.writer.close({"dropped": self.service.counters.total("dropped")})
+        if not self.service.wait_ready(0):
+            # Never connected (no router, a bad configuration): nothing was recorded, and the
+            # empty file left at --out would refuse the retry ("exists").
+            self.path.unlink(missing_ok=True)
+            self.service.log.info("never connected: removed %s (nothing recorded)", self.path)
+            return
         self.service.log.info("wrote %d messages to %s", self.writer.message_count, self.path)
 
     def run(self, install_signals: bool = True) -> int:
