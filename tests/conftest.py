@@ -13,6 +13,10 @@
     A free port with no router on it yet (tests that start clients before the router
     take this and call ``RouterProcess(port).start()`` themselves).
 
+``lock_folder``
+    ``lock_folder(path)`` makes a folder nobody may write into (``chattr +i`` as root, whom
+    mode bits do not stop), undone when the test ends; skips the test where that is impossible.
+
 ``arm``
     One :class:`pickassist.robot.UR5eArm` (a pybullet DIRECT client) per test module,
     closed when the module's tests are done.
@@ -33,6 +37,33 @@ from pickassist.bus.testing import RouterProcess, wait_until  # noqa: F401 - re-
 
 
 ROUTER_TEST_TIMEOUT_S = float(os.environ.get("ROUTER_TEST_TIMEOUT_S", "60"))
+
+
+@pytest.fixture
+def lock_folder():
+    import subprocess
+
+    locked: list = []
+
+    def lock(path):
+        path.chmod(0o555)
+        immutable = os.geteuid() == 0 and subprocess.run(["chattr", "+i", str(path)],
+                                                         capture_output=True).returncode == 0
+        locked.append((path, immutable))
+        try:
+            (path / ".probe").write_bytes(b"")
+        except OSError:
+            return path
+        (path / ".probe").unlink()
+        pytest.skip("cannot make a folder unwritable here")
+
+    try:
+        yield lock
+    finally:
+        for path, immutable in locked:
+            if immutable:
+                subprocess.run(["chattr", "-i", str(path)], check=True)
+            path.chmod(0o755)
 
 
 @pytest.fixture(scope="module")

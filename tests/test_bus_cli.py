@@ -39,7 +39,9 @@ def test_info_export_and_recover(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "hands/right" in out and "pickassist.hand_observation" in out and "seeds" in out
     assert main(["info", str(tmp_path / "cut.mcap")]) == 0
-    assert "record recover" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "damaged:   cut off at byte 1557, before its footer" in out
+    assert f"warning: {tmp_path / 'cut.mcap'} is damaged" in err and "record recover" in err
     assert main(["record", "recover", str(tmp_path / "cut.mcap")]) == 0
     rec = json.loads(capsys.readouterr().out)
     assert rec["messages"] == 6 and summary(tmp_path / "cut.mcap")["complete"]
@@ -171,3 +173,110 @@ def test_a_rate_of_one_message_so_far_has_no_interval():
     assert _rate_stats([])["window"] == 0 and _rate_stats([1.0])["window"] == 0
     st = _rate_stats([1.0, 1.5, 2.5])
     assert st["window"] == 2 and st["rate_hz"] == pytest.approx(1 / 0.75, abs=1e-3) and st["min_s"] == 0.5
+
+
+def _damage_chunk(path, k):
+    """Overwrite 20 bytes in the middle of chunk ``k`` of ``path`` (its CRC then fails);
+    returns the chunk's byte offset."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        ci = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)[k]
+    with open(path, "r+b") as f:
+        f.seek(ci.chunk_start_offset + ci.chunk_length // 2)
+        f.write(b"\xa5" * 20)
+    return ci.chunk_start_offset
+
+
+def _damaged(tmp_path):
+    """``multi.mcap`` (6 chunks) and ``bad.mcap``: the same with its third chunk failing its CRC."""
+    w = RecordingWriter(tmp_path / "multi.mcap")
+    for i in range(30):
+        w.write("hands/right", encode("hand_observation", example("hand_observation", seq=i)), 1_000 + i * 10_000_000)
+        if i % 5 == 4:
+            w.flush()
+    w.close()
+    shutil.copy(tmp_path / "multi.mcap", tmp_path / "bad.mcap")
+    return tmp_path / "bad.mcap", _damage_chunk(tmp_path / "bad.mcap", 2)
+
+
+def test_info_and_export_of_a_damaged_recording_warn_and_say_where(tmp_path, capsys):
+    """info said nothing of a chunk failing its CRC in a closed file, export wrote the
+    damaged chunk's messages and said nothing; both now warn, naming the file, the chunk's
+    byte offset and record recover, and go on with the readable messages."""
+    bad, offset = _damaged(tmp_path)
+    assert main(["info", str(bad), "--json"]) == 0
+    out, err = capsys.readouterr()
+    info = json.loads(out)
+    assert info["messages"] == 25 and info["bad_chunks"] == [{"offset": offset, "reason": "fails its CRC check",
+                                                              "messages": 5}]
+    warning = (f"warning: {bad} is damaged: the chunk at byte {offset} fails its CRC check (5 messages lost); "
+               f"25 messages are readable (pickassist record recover {bad} rewrites it with those)")
+    assert warning in err
+    assert main(["export", str(bad), str(tmp_path / "x.mcap")]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["messages"] == 25 and "pickassist export: " + warning in err
+    assert main(["export", str(bad), str(tmp_path / "x.mcap")]) == 2
+    assert "x.mcap exists: give another file, or --force to overwrite it" in capsys.readouterr().err
+    assert main(["export", str(bad), str(tmp_path / "x.mcap"), "--force"]) == 0
+
+
+@pytest.mark.parametrize("content, reason", [
+    (b"", "the file is empty (0 bytes): there is no recording in it"),
+    ("head20", "no readable message: cut off at byte 20, inside the record that starts at byte 8: "
+               "not a complete recording"),
+    ("one_bad", "no readable message: the chunk at byte"),
+])
+def test_a_recording_with_no_readable_message_is_an_error_for_info_replay_export_and_recover(
+        tmp_path, capsys, content, reason):
+    """info said "unpack requires a buffer of 4 bytes" of a 20-byte file, and exit 0 for an
+    empty one; replay published nothing and exit 0, export wrote an empty export, recover
+    replaced the file with an empty recording.  Now: exit 2, the file named, nothing written,
+    replay before connecting."""
+    src = tmp_path / "src.mcap"
+    _file(src, n=1).close()  # one chunk
+    if content == "head20":
+        content = src.read_bytes()[:20]
+    elif content == "one_bad":
+        shutil.copy(src, tmp_path / "one_bad.mcap")
+        _damage_chunk(tmp_path / "one_bad.mcap", 0)
+        content = (tmp_path / "one_bad.mcap").read_bytes()
+        (tmp_path / "one_bad.mcap").unlink()
+    rec = tmp_path / "rec.mcap"
+    rec.write_bytes(content)
+    for argv in (["info", str(rec)], ["info", str(rec), "--json"], ["export", str(rec), str(tmp_path / "x.mcap")],
+                 ["replay", str(rec), "--wait", "0.1", "--connect", "tcp/127.0.0.1:9"]):
+        assert main(argv) == 2, argv
+        out, err = capsys.readouterr()
+        assert f"pickassist {argv[0]}: error: {rec}: {reason}" in err and out == "", argv
+    assert main(["record", "recover", str(rec)]) == 2
+    assert f"{rec}: nothing to recover: " in capsys.readouterr().err
+    assert rec.read_bytes() == content and sorted(p.name for p in tmp_path.iterdir()) == ["rec.mcap", "src.mcap"]
+
+
+def test_record_recover_onto_an_existing_file_needs_force(tmp_path, capsys):
+    """``record recover -o OLD`` replaced OLD (a good recording) silently."""
+    bad, offset = _damaged(tmp_path)
+    old = tmp_path / "multi.mcap"
+    before = old.read_bytes()
+    assert main(["record", "recover", str(bad), "-o", str(old)]) == 2
+    assert f"-o {old} exists: give another file, or --force to overwrite it" in capsys.readouterr().err
+    assert old.read_bytes() == before
+    assert main(["record", "recover", str(bad), "-o", str(old), "--force"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["messages"] == 25
+    assert f"{bad}: left out the chunk at byte {offset}: it fails its CRC check (5 messages lost)" in err
+    assert main(["record", "recover", str(bad)]) == 0  # in place: the original kept beside it
+    assert f"the damaged original is kept as {bad}.damaged" in capsys.readouterr().err
+    assert summary(bad)["messages"] == 25 and summary(bad)["problem"] is None
+
+
+def test_a_whole_recording_of_no_messages_is_shown_by_info_but_not_replayed_or_exported(tmp_path, capsys):
+    RecordingWriter(tmp_path / "none.mcap").close()  # a recorder that heard nothing
+    assert main(["info", str(tmp_path / "none.mcap")]) == 0
+    out, err = capsys.readouterr()
+    assert "messages:  0" in out and "complete:  yes" in out and err == ""
+    for argv in (["export", str(tmp_path / "none.mcap"), str(tmp_path / "x.mcap")],
+                 ["replay", str(tmp_path / "none.mcap"), "--wait", "0.1", "--connect", "tcp/127.0.0.1:9"]):
+        assert main(argv) == 2
+        assert "none.mcap: the recording holds no messages (nothing was recorded)" in capsys.readouterr().err

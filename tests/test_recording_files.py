@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import msgpack
@@ -17,6 +18,7 @@ from mcap.stream_reader import StreamReader
 from pickassist.bus.codec import encode
 from pickassist.bus.examples import example
 from pickassist.bus.schemas import schema_bytes
+from pickassist.errors import UserError
 from pickassist.recording import iter_messages, summary
 from pickassist.recording.export import export_json
 from pickassist.recording.reader import metadata, run_config, scan
@@ -123,6 +125,11 @@ def test_truncated_anywhere_never_crashes_and_keeps_whole_chunks(tmp_path_factor
     seqs = [msgpack.unpackb(m.data)["seq"] for m in res.messages if res.channels[m.channel_id].topic == "cell1/hands/right"]
     assert seqs == list(range(len(seqs))), "messages from whole chunks, in order, none invented"
     out = d / "rec.mcap"
+    if not res.messages:  # nothing to recover: refused, the file left as it is, nothing written
+        with pytest.raises(UserError, match="cut.mcap: nothing to recover: .*; the file is left as it is"):
+            recover(cut, out)
+        assert cut.read_bytes() == data[: int(len(data) * frac)] and not out.exists()
+        return
     recover(cut, out)
     assert summary(out)["complete"]
 
@@ -131,7 +138,6 @@ def test_a_file_that_is_no_recording_is_refused_and_left_as_it_is(tmp_path):
     """Recover rewrites a recording in place: handed another file (a log, a rosbag), it
     must refuse it rather than replace it with an empty recording; export must not leave
     a file behind, nor overwrite the recording it reads."""
-    from pickassist.errors import UserError
 
     notes = tmp_path / "notes.mcap"
     notes.write_bytes(b"garbage, not a recording\n")
@@ -211,3 +217,113 @@ def test_export_json_copy_for_foxglove(tmp_path):
         (_, _, m), = list(make_reader(f).iter_messages())
         doc = json.loads(m.data)
         assert np.allclose(doc["positions"], np.frombuffer(msg["positions"]["data"]).reshape(5, 3))
+
+
+def _damage_chunk(path, k):
+    """Overwrite 40 bytes in the middle of chunk ``k`` (its CRC then fails); returns the
+    chunk's byte offset."""
+    with open(path, "rb") as f:
+        summ = make_reader(f).get_summary()
+    ci = sorted(summ.chunk_indexes, key=lambda c: c.chunk_start_offset)[k]
+    with open(path, "r+b") as f:
+        f.seek(ci.chunk_start_offset + ci.chunk_length // 2)
+        f.write(b"\xa5" * 40)
+    return ci.chunk_start_offset
+
+
+def test_a_chunk_that_fails_its_crc_is_left_out_and_the_chunks_after_it_are_read(tmp_path):
+    """The scan stopped at the first chunk failing its CRC (recover then rewrote a 22-chunk
+    recording with the 7 chunks before it), and the indexed read used the damaged chunk's
+    bytes unchecked; both now leave out that chunk alone and say where it is."""
+    path = tmp_path / "run.mcap"
+    _write(path, n=40, flush_every=5)
+    whole = scan(path)
+    assert whole.chunks >= 8 and not whole.damaged
+    offset = _damage_chunk(path, 3)
+    res = scan(path)
+    (bad,) = res.bad_chunks
+    assert bad.offset == offset and bad.reason == "fails its CRC check" and bad.messages > 0
+    assert res.chunks == whole.chunks - 1 and len(res.messages) == len(whole.messages) - bad.messages
+    assert res.problem == f"the chunk at byte {offset} fails its CRC check ({bad.messages} messages lost)"
+    assert f"{path} is damaged: the chunk at byte {offset}" in res.warning() and "record recover" in res.warning()
+    seqs = [m.message["seq"] for m in iter_messages(path) if m.key == "cell1/hands/right"]
+    assert len(seqs) == 40 - 5 and seqs == sorted(seqs) and 39 in seqs, "the chunks after the bad one are read"
+    assert replay(path, lambda k, p: None, rate=None)["messages"] == len(res.messages)
+    s = summary(path)
+    assert s["messages"] == len(res.messages) and s["bad_chunks"] == [{"offset": offset, "reason": bad.reason,
+                                                                      "messages": bad.messages}]
+
+
+def test_recover_keeps_every_readable_message_and_the_damaged_original(tmp_path):
+    path = tmp_path / "run.mcap"
+    _write(path, n=40, flush_every=5)
+    offset = _damage_chunk(path, 3)
+    damaged = path.read_bytes()
+    readable = len(scan(path).messages)
+    info = recover(path)
+    assert info["messages"] == readable and info["bad_chunks"][0]["offset"] == offset
+    assert info["kept_original"] == str(tmp_path / "run.mcap.damaged")
+    assert (tmp_path / "run.mcap.damaged").read_bytes() == damaged, "the original's bytes are kept"
+    assert not scan(path).damaged and len(scan(path).messages) == readable
+    path.write_bytes(damaged)  # a second recovery would have to overwrite the kept original
+    with pytest.raises(UserError, match=r"run.mcap.damaged exists .*give -o OUT"):
+        recover(path)
+    assert path.read_bytes() == damaged
+    assert recover(path, tmp_path / "again.mcap")["kept_original"] is None and path.read_bytes() == damaged
+
+
+def test_nothing_readable_is_an_error_naming_the_file_and_nothing_is_written(tmp_path):
+    """An empty file, one cut off in its header or first chunk, one whose only chunk fails
+    its CRC: recover replaced such a file with an empty recording and said exit 0, export
+    wrote an empty export; both now refuse, naming the file and what is wrong with it."""
+    full = tmp_path / "full.mcap"
+    _write(full, n=10)
+    data = full.read_bytes()
+    one_bad = tmp_path / "one_bad.mcap"
+    one_bad.write_bytes(data)
+    offset = _damage_chunk(one_bad, 0)
+    cases = {"empty.mcap": (b"", "the file is empty (0 bytes)"),
+             "head.mcap": (data[:20], "cut off at byte 20, inside the record that starts at byte 8"),
+             "one_bad.mcap": (one_bad.read_bytes(), f"the chunk at byte {offset} fails its CRC check")}
+    for name, (content, reason) in cases.items():
+        p = tmp_path / name
+        p.write_bytes(content)
+        with pytest.raises(UserError, match=f"{name}: nothing to recover: {re.escape(reason)}"):
+            recover(p)
+        with pytest.raises(UserError, match=f"{name}: .*{re.escape(reason)}"):
+            export_json(p, tmp_path / "out.mcap")
+        assert p.read_bytes() == content and not (tmp_path / "out.mcap").exists()
+        assert not (tmp_path / f"{name}.recovering").exists()
+
+
+def test_export_refuses_an_existing_file_unless_forced(tmp_path):
+    src = tmp_path / "r.mcap"
+    _write(src, n=3)
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"an export made before")
+    with pytest.raises(UserError, match="old.mcap exists: give another file, or --force to overwrite it"):
+        export_json(src, old)
+    assert old.read_bytes() == b"an export made before"
+    assert export_json(src, old, force=True)["messages"] == 4
+
+
+def test_an_unwritable_output_is_an_error_naming_it(tmp_path, lock_folder):
+    """PermissionError tracebacks before: export (on ``x.mcap.exporting``), recover -o and in
+    place, the recording writer."""
+    unwritable_dir = tmp_path / "ro"
+    unwritable_dir.mkdir()
+    _write(unwritable_dir / "cut.mcap", n=3, flush_every=1, close=False)[0]._file.flush()  # to recover in place
+    lock_folder(unwritable_dir)
+    src = tmp_path / "r.mcap"
+    _write(src, n=3)
+    with pytest.raises(UserError, match=rf"ro/x.mcap: cannot write \((permission denied|operation not permitted)\)$"):
+        export_json(src, unwritable_dir / "x.mcap")
+    with pytest.raises(UserError, match=r"ro/x.mcap: cannot write \("):
+        recover(src, unwritable_dir / "x.mcap")
+    cut = unwritable_dir / "cut.mcap"
+    before = cut.read_bytes()
+    with pytest.raises(UserError, match=r"ro/cut.mcap: cannot write \(.*\); give -o OUT in a folder you can write"):
+        recover(cut)
+    with pytest.raises(UserError, match=r"ro/w.mcap: cannot write \("):
+        RecordingWriter(unwritable_dir / "w.mcap")
+    assert [p.name for p in unwritable_dir.iterdir()] == ["cut.mcap"] and cut.read_bytes() == before

@@ -264,6 +264,28 @@ def test_next_free_goes_on_beside_an_existing_out_file_and_the_parts_are_found_i
         from_args(ap.parse_args(["--out", str(run), "--connect", "tcp/127.0.0.1:9"]))
 
 
+def test_an_unwritable_out_or_dir_is_an_error_naming_the_file(tmp_path, lock_folder, capsys):
+    """A PermissionError traceback before, from the recorder and from ``pickassist record``."""
+    import argparse
+
+    from pickassist.cli import main as cli_main
+    from pickassist.errors import UserError
+    from services.recorder.recorder import add_arguments, from_args
+    from services.recorder.recorder import main as recorder_main
+
+    ro = lock_folder(tmp_path)
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    for argv in (["--out", str(ro / "x.mcap")], ["--dir", str(ro)]):
+        with pytest.raises(UserError, match=rf"{ro}/\S+\.mcap: cannot write \("):
+            from_args(ap.parse_args(argv + ["--connect", "tcp/127.0.0.1:9"]))
+        assert recorder_main(argv + ["--connect", "tcp/127.0.0.1:9"]) == 2
+        assert "recorder: error: " in capsys.readouterr().err
+    assert cli_main(["record", "-o", str(ro / "x.mcap"), "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert f"pickassist record: error: {ro / 'x.mcap'}: cannot write (" in capsys.readouterr().err
+    assert list(ro.iterdir()) == []
+
+
 def test_a_recorder_that_never_connects_leaves_no_file_to_block_the_retry(tmp_path, zenoh_port):
     """``record -o X`` with a bad configuration, or stopped while no router answered, left
     an empty X behind; the retry was then refused ("X exists")."""

@@ -2,7 +2,7 @@
 
 * ``pickassist record [-o FILE] [--namespace NS] [--seed NAME=INT] ...`` records the bus
   into one MCAP file (the recorder service in the foreground); ``pickassist record recover
-  FILE [-o OUT]`` rewrites a cut-off recording whole.
+  FILE [-o OUT]`` rewrites a cut-off or damaged recording with what is readable.
 * ``pickassist replay FILE [--keys K ...] [--rate 1|max|X] [--namespace NS]`` republishes
   a recording with its original spacing.
 * ``pickassist topics`` lists live keys with rates and publishers (from liveliness).
@@ -10,6 +10,11 @@
 * ``pickassist hz KEY`` prints the receive rate of a key every second.
 * ``pickassist info FILE.mcap`` prints channels, counts, time span, schemas, metadata.
 * ``pickassist export FILE.mcap OUT.mcap`` writes a json-encoded copy Foxglove can open.
+
+A damaged recording (cut off, or a chunk that fails its CRC check) is replayed, shown and
+exported with the messages of its whole chunks, and a warning on stderr says what is
+missing and where; one with no readable message (an empty file, one cut off in its first
+chunk) is an error.
 
 Live commands connect as Zenoh clients (``config/client.json5``, ``--connect`` to
 override) and give up with an error if no router answers within ``--wait`` seconds.
@@ -25,6 +30,7 @@ import statistics
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 from pickassist.bus import keys as bus_keys
 from pickassist.bus.codec import DecodeError, decode
@@ -52,12 +58,21 @@ def register(subparsers) -> None:
     recorder_arguments(p)
     p.set_defaults(func=_record)
     sub = p.add_subparsers(dest="record_command", metavar="ACTION")
-    r = sub.add_parser("recover", help="rewrite a cut-off recording (recorder killed) whole")
+    r = sub.add_parser("recover", help="rewrite a cut-off or damaged recording with what is readable",
+                       description="Rewrite a recording whose recorder was killed (cut off) or that has "
+                                   "chunks failing their CRC check as a complete file: every readable message "
+                                   "is kept, damaged chunks are left out and reported (byte offset, messages "
+                                   "lost).  In place, the damaged original is kept as FILE.damaged; a file "
+                                   "with no readable message is refused and left as it is.")
     r.add_argument("file")
     r.add_argument("-o", "--out", dest="recover_out", default=None, help="write here instead of in place")
+    r.add_argument("--force", dest="recover_force", action="store_true", help="overwrite -o if it exists (else refused)")
     r.set_defaults(func=_recover)
 
-    p = subparsers.add_parser("replay", help="republish a recording with its original spacing")
+    p = subparsers.add_parser("replay", help="republish a recording with its original spacing",
+                              description="Republish a recording with its original spacing.  A damaged "
+                                          "recording is replayed without its unreadable chunks, with a warning; "
+                                          "one with no readable message is refused.")
     p.add_argument("file")
     p.add_argument("--keys", nargs="+", type=key_expr, default=None, metavar="KEY",
                    help="key expressions to replay (default all)")
@@ -91,14 +106,21 @@ def register(subparsers) -> None:
     _bus_args(p)
     p.set_defaults(func=_hz)
 
-    p = subparsers.add_parser("info", help="channels, counts, time span and schemas of a recording")
+    p = subparsers.add_parser("info", help="channels, counts, time span and schemas of a recording",
+                              description="Channels, counts, time span and schemas of a recording, and what "
+                                          "is damaged in it (a warning); a recording with no readable message "
+                                          "is an error.")
     p.add_argument("file")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_info)
 
-    p = subparsers.add_parser("export", help="json-encoded copy of a recording that Foxglove can open")
+    p = subparsers.add_parser("export", help="json-encoded copy of a recording that Foxglove can open",
+                              description="Write a json-encoded copy of a recording that Foxglove can open.  A "
+                                          "damaged recording is exported without its unreadable chunks, with a "
+                                          "warning; one with no readable message is refused.")
     p.add_argument("file")
     p.add_argument("out")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists (else refused)")
     p.add_argument("--no-images", action="store_true", help="no foxglove.CompressedImage channels")
     p.set_defaults(func=_export)
 
@@ -117,9 +139,35 @@ def _recover(args) -> int:
     from pickassist.recording.recover import recover
 
     if args.recover_out:
-        output_file(args.recover_out, "-o")  # the option named in the message
-    print(json.dumps(recover(args.file, args.recover_out)))
+        out = output_file(args.recover_out, "-o")  # the option named in the message
+        if out.exists() and not args.recover_force and out.resolve() != Path(args.file).resolve():
+            raise UserError(f"-o {out} exists: give another file, or --force to overwrite it")
+    res = recover(args.file, args.recover_out)
+    for b in res["bad_chunks"]:
+        _warn(args, f"{args.file}: left out the chunk at byte {b['offset']}: it {b['reason']} "
+                    f"({b['messages']} messages lost)")
+    if res["kept_original"]:
+        _warn(args, f"the damaged original is kept as {res['kept_original']}")
+    print(json.dumps(res))
     return 0
+
+
+def _warn(args, text: str) -> None:
+    print(f"pickassist {args.command}: warning: {text}", file=sys.stderr, flush=True)
+
+
+def _readable(args, nothing_recorded_ok: bool = False):
+    """The scan of ``args.file``: UserError if no message in it can be read, a warning on
+    stderr if some cannot (the one notion of a damaged recording replay, info and export
+    share).  ``nothing_recorded_ok``: a whole recording of no messages is no error (info)."""
+    from pickassist.recording.reader import scan
+
+    res = scan(args.file, keep_messages=False)
+    if res.damaged or not nothing_recorded_ok:
+        res.require_messages()
+    if res.damaged:
+        _warn(args, res.warning())
+    return res
 
 
 # --- replay -------------------------------------------------------------------------
@@ -136,11 +184,10 @@ def _rate(text: str) -> float | None:
 
 
 def _replay(args) -> int:
-    from pickassist.recording.reader import check_recording
     from pickassist.recording.replay import replay
 
     rate = _rate(args.rate)
-    check_recording(args.file)  # before connecting: the error names the file
+    _readable(args)  # before connecting: the error names the file
     session = _session(args)
     pubs: dict = {}
 
@@ -333,12 +380,15 @@ def _iso(ns: int | None) -> str:
 def _info(args) -> int:
     from pickassist.recording.reader import summary
 
+    _readable(args, nothing_recorded_ok=True)
     s = summary(args.file)
     if args.json:
         print(json.dumps(s))
         return 0
     print(f"file:      {s['file']} ({s['size_bytes']} bytes, {s['chunks']} chunks)")
-    print(f"complete:  {'yes' if s['complete'] else 'NO (' + str(s['problem']) + '; run: pickassist record recover FILE)'}")
+    print(f"complete:  {'yes' if s['complete'] else 'no'}")
+    if s["problem"]:
+        print(f"damaged:   {s['problem']}")
     print(f"messages:  {s['messages']}")
     print(f"start:     {_iso(s['start_ns'])}\nend:       {_iso(s['end_ns'])}\nduration:  {s['duration_s']:.3f} s")
     w = max([len(c["key"]) for c in s["channels"]] + [3])
@@ -359,5 +409,6 @@ def _info(args) -> int:
 def _export(args) -> int:
     from pickassist.recording.export import export_json
 
-    print(json.dumps(export_json(args.file, args.out, images=not args.no_images)))
+    _readable(args)
+    print(json.dumps(export_json(args.file, args.out, images=not args.no_images, force=args.force)))
     return 0

@@ -6,7 +6,8 @@ JSON: bytes fields become base64 strings (the schemas mark them
 lists so they can be plotted.  The channels keep their key as topic and their jsonschema
 schema.  Camera frames also get ``<key>/color`` and ``<key>/depth`` channels with the
 ``foxglove.CompressedImage`` schema so the Image panel shows them.  Messages that do not
-decode are left out and counted.
+decode are left out and counted, and so are the chunks of a damaged recording that fail
+their CRC check (:func:`~pickassist.recording.reader.scan`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import base64
 import json
 import os
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -23,8 +25,8 @@ from pickassist.bus.arrays import as_array
 from pickassist.bus.schemas import bundled_schema
 from pickassist.errors import UserError
 from pickassist.paths import output_file
-from pickassist.recording.reader import check_recording, iter_messages, metadata
-from pickassist.recording.writer import LIBRARY, schema_name
+from pickassist.recording.reader import iter_messages, metadata, scan
+from pickassist.recording.writer import LIBRARY, create_file, schema_name
 
 COMPRESSED_IMAGE_SCHEMA = {
     "title": "foxglove.CompressedImage",
@@ -70,28 +72,34 @@ def _json_schema(msg_type: str) -> bytes:
     return json.dumps(strip(bundled_schema(msg_type))).encode()
 
 
-def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = True) -> dict:
+def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = True, force: bool = False) -> dict:
     """Write ``dst``: a json-encoded copy of ``src``; returns counts.
 
-    The copy is written beside ``dst`` and renamed onto it once complete, so a failed
-    export leaves no half-written file (nor a truncated one where ``dst`` existed)."""
-    check_recording(src)
+    A damaged ``src`` is exported with the messages of its whole chunks (``problem`` in the
+    result says what was left out); one with no readable message is a UserError, and so is
+    an existing ``dst`` unless ``force``.  The copy is written beside ``dst`` and renamed
+    onto it once complete, so a failed export leaves no half-written file (nor a truncated
+    one where ``dst`` existed)."""
+    scanned = scan(src, keep_messages=False)
+    scanned.require_messages()
     dst = Path(dst)
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise UserError(f"{dst}: that is the recording being exported; give another output file")
+    if dst.exists() and not force:  # an export (or a recording) made before is not lost to a typo
+        raise UserError(f"{dst} exists: give another file, or --force to overwrite it")
     output_file(dst)
     tmp = dst.with_name(dst.name + ".exporting")
     try:
-        out = _export_to(src, tmp, images)
+        out = _export_to(src, create_file(tmp, named=str(dst)), images)
         os.replace(tmp, dst)
     finally:
         tmp.unlink(missing_ok=True)
-    return dict(out, out=str(dst))
+    return dict(out, out=str(dst), problem=scanned.problem)
 
 
-def _export_to(src, dst: Path, images: bool) -> dict:
+def _export_to(src, f: BinaryIO, images: bool) -> dict:
     written, skipped = 0, 0
-    with open(dst, "wb") as f:
+    with f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library=LIBRARY + " (json export)")
         for name, md in metadata(src).items():
@@ -126,4 +134,4 @@ def _export_to(src, dst: Path, images: bool) -> dict:
                     w.add_message(icid, log_time=rm.log_time_ns, data=json.dumps(img).encode(),
                                   publish_time=rm.publish_time_ns, sequence=rm.sequence)
         w.finish()
-    return {"out": str(dst), "messages": written, "skipped": skipped}
+    return {"messages": written, "skipped": skipped}

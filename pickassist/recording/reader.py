@@ -2,21 +2,24 @@
 
 :func:`iter_messages` is the Python replay API: tests feed a service's core the messages
 of a recording, in recorded order (DESIGN.md section 3).  A file whose writer was killed
-(no summary, a cut-off last chunk) is read too: every complete chunk is used and the rest
-ignored (``pickassist record recover FILE`` rewrites such a file whole).
+(no summary, a cut-off last chunk) or damaged (a chunk that fails its CRC check) is read
+too: every whole chunk is used, the others are left out, and :func:`scan` says which and
+where (``pickassist record recover FILE`` rewrites such a file with what is readable).
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+import struct
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 from pickassist.bus.codec import DecodeError, decode
 from pickassist.bus.keys import key_matches
@@ -57,8 +60,32 @@ class RecordedMessage:
 
 
 @dataclass
+class BadChunk:
+    """A chunk a scan had to skip.
+
+    Attributes
+    ----------
+    offset : int
+        Byte offset of the chunk record in the file.
+    reason : str
+        What is wrong with it (``fails its CRC check``, ``cannot be decompressed (...)``).
+    messages : int
+        Messages it held, from the message indexes written after it (0 if there were none).
+    """
+
+    offset: int
+    reason: str
+    messages: int = 0
+
+
+@dataclass
 class ScanResult:
-    """What a tolerant sequential scan of a (possibly cut-off) file found."""
+    """What a tolerant sequential scan of a (possibly cut-off or damaged) file found.
+
+    ``messages`` holds the messages of every chunk that passed its CRC check; ``bad_chunks``
+    the chunks left out; ``stopped_at`` the byte where reading ended without a footer (the
+    file is cut off there, or the record there cannot be read), None when the footer was read.
+    """
 
     schemas: dict[int, Schema]
     channels: dict[int, Channel]
@@ -67,6 +94,34 @@ class ScanResult:
     complete: bool
     problem: str | None
     chunks: int
+    path: Path
+    size_bytes: int = 0
+    bad_chunks: list[BadChunk] = field(default_factory=list)
+    stopped_at: int | None = None
+    message_count: int = 0
+
+    @property
+    def damaged(self) -> bool:
+        """True if the file is empty, cut off or has a chunk that could not be read."""
+        return self.problem is not None
+
+    def require_messages(self) -> None:
+        """UserError naming the file and why, if it holds no readable message."""
+        if self.message_count:
+            return
+        if self.size_bytes == 0:
+            raise UserError(f"{self.path}: the file is empty (0 bytes): there is no recording in it")
+        if self.damaged:
+            raise UserError(f"{self.path}: no readable message: {self.problem}")
+        raise UserError(f"{self.path}: the recording holds no messages (nothing was recorded)")
+
+    def warning(self) -> str | None:
+        """What is wrong with the file and what to do, for a command that goes on with the
+        readable messages; None if nothing is wrong."""
+        if not self.damaged:
+            return None
+        return (f"{self.path} is damaged: {self.problem}; {self.message_count} messages are readable "
+                f"(pickassist record recover {self.path} rewrites it with those)")
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -93,37 +148,84 @@ def check_recording(path: str | os.PathLike) -> None:
     _open(path).close()
 
 
-def scan(path: str | os.PathLike) -> ScanResult:
-    """Read every record that is complete, in file order, stopping at the first damage."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: list[Message] = []
-    metadata: list[Metadata] = []
-    complete, problem, chunks = False, None, 0
+def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
+    """The records of ``chunk``, or none and why it cannot be used."""
+    try:
+        return breakup_chunk(chunk, validate_crc=True), None
+    except CRCValidationError:
+        return [], "fails its CRC check"
+    except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors of a damaged chunk, each library its own
+        return [], f"cannot be decompressed ({exc or type(exc).__name__})"
+
+
+def _problem(res: ScanResult, error: Exception | None) -> str | None:
+    """One line on everything wrong with the scanned file, None if nothing is."""
+    parts = []
+    for b in res.bad_chunks:
+        parts.append(f"the chunk at byte {b.offset} {b.reason} ({b.messages} messages lost)")
+    if res.size_bytes == 0:
+        parts.append("the file is empty (0 bytes)")
+    elif res.stopped_at is not None and (error is None or isinstance(error, (EndOfFile, struct.error))):
+        where = ("before its footer" if res.stopped_at >= res.size_bytes
+                 else f"inside the record that starts at byte {res.stopped_at}")
+        parts.append(f"cut off at byte {res.size_bytes}, {where}: not a complete recording")
+    elif res.stopped_at is not None:
+        parts.append(f"the record at byte {res.stopped_at} cannot be read ({type(error).__name__}: {error}); "
+                     f"nothing after it was read")
+    return "; ".join(parts) or None
+
+
+def scan(path: str | os.PathLike, keep_messages: bool = True) -> ScanResult:
+    """Read every record that is whole, in file order.
+
+    A chunk that fails its CRC check or does not decompress is left out (and listed in
+    ``bad_chunks``, with the byte it starts at) and the scan goes on with the next; it stops
+    where the file is cut off or a record cannot be read at all.  ``keep_messages=False``
+    counts messages without keeping them (``messages`` stays empty).
+    """
+    res = ScanResult({}, {}, [], [], False, None, 0, Path(path))
+    n_messages, error = 0, None
     with _open(path) as f:
+        res.size_bytes = os.fstat(f.fileno()).st_size
         reader = StreamReader(f, emit_chunks=True, record_size_limit=1 << 31)
+        start = len(MCAP_MAGIC)  # where the record being read begins
+        bad = None  # the bad chunk just read: the message indexes after it count its messages
         try:
             for rec in reader.records:
                 inner = [rec]
                 if isinstance(rec, Chunk):
-                    inner = breakup_chunk(rec, validate_crc=True)
-                    chunks += 1
+                    inner, reason = _chunk_records(rec)
+                    bad = BadChunk(start, reason) if reason else None
+                    if bad:
+                        res.bad_chunks.append(bad)
+                    else:
+                        res.chunks += 1
+                elif isinstance(rec, MessageIndex):
+                    if bad:
+                        bad.messages += len(rec.records)
+                else:
+                    bad = None
                 for r in inner:
                     if isinstance(r, Schema):
-                        schemas[r.id] = r
+                        res.schemas[r.id] = r
                     elif isinstance(r, Channel):
-                        channels[r.id] = r
+                        res.channels[r.id] = r
                     elif isinstance(r, Message):
-                        messages.append(r)
+                        n_messages += 1
+                        if keep_messages:
+                            res.messages.append(r)
                     elif isinstance(r, Metadata):
-                        metadata.append(r)
+                        res.metadata.append(r)
                 if isinstance(rec, Footer):
-                    complete = True
-        except Exception as exc:  # noqa: BLE001 - truncated or damaged tail: keep what was whole
-            problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    if not complete and problem is None:
-        problem = "file ends before its footer"
-    return ScanResult(schemas, channels, messages, metadata, complete, problem, chunks)
+                    res.complete = True
+                start = f.tell()
+        except Exception as exc:  # noqa: BLE001 - truncated or damaged: keep what was whole
+            error = exc
+    if not res.complete:
+        res.stopped_at = start
+    res.problem = _problem(res, error)
+    res.message_count = n_messages
+    return res
 
 
 def _wanted(keys: Iterable[str] | None):
@@ -147,18 +249,12 @@ def _make(channel: Channel, m: Message, do_decode: bool) -> RecordedMessage:
     return rm
 
 
-def _has_summary(path: str | os.PathLike) -> bool:
-    """True if the file ends with a valid footer and summary (a cleanly closed recording)."""
-    with _open(path) as f:
-        try:
-            return make_reader(f).get_summary() is not None
-        except Exception:  # noqa: BLE001 - any failure means: read it the tolerant way
-            return False
-
-
 def iter_messages(path: str | os.PathLike, keys: Iterable[str] | None = None, decode: bool = True,
                   skip_invalid: bool = False) -> Iterator[RecordedMessage]:
     """Yield a recording's messages in log-time order (ties: file order).
+
+    A damaged file (cut off, or a chunk that fails its CRC check) yields the messages of
+    its whole chunks, as :func:`scan` finds them; ``scan(path).warning()`` says what is left out.
 
     Parameters
     ----------
@@ -172,27 +268,29 @@ def iter_messages(path: str | os.PathLike, keys: Iterable[str] | None = None, de
         Leave out messages that do not decode (with ``decode=True``).
     """
     wanted = _wanted(keys)
-    if _has_summary(path):
-        with _open(path) as f:
-            for _schema, channel, m in make_reader(f).iter_messages(log_time_order=True):
-                if not wanted(channel.topic):
-                    continue
-                rm = _make(channel, m, decode)
-                if skip_invalid and rm.error:
-                    continue
-                yield rm
-        return
-    # Cut-off or damaged file: tolerant scan, then sort (stable, so ties keep file order).
-    res = scan(path)
-    msgs = sorted(res.messages, key=lambda m: m.log_time)
-    for m in msgs:
-        ch = res.channels.get(m.channel_id)
-        if ch is None or not wanted(ch.topic):
+    for channel, m in _channel_messages(path):
+        if not wanted(channel.topic):
             continue
-        rm = _make(ch, m, decode)
+        rm = _make(channel, m, decode)
         if skip_invalid and rm.error:
             continue
         yield rm
+
+
+def _channel_messages(path: str | os.PathLike) -> Iterator[tuple[Channel, Message]]:
+    """(channel, message) in log-time order (ties: file order), of every whole chunk."""
+    if not scan(path, keep_messages=False).damaged:
+        # Whole and closed: streamed chunk by chunk through its index (CRCs checked again,
+        # in case the file changed since the scan).
+        with _open(path) as f:
+            for _schema, channel, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+                yield channel, m
+        return
+    # Cut-off or damaged: what the tolerant scan kept, sorted (stable, so ties keep file order).
+    res = scan(path)
+    for m in sorted(res.messages, key=lambda m: m.log_time):
+        if m.channel_id in res.channels:
+            yield res.channels[m.channel_id], m
 
 
 def part_path(path: str | os.PathLike, k: int) -> Path:
@@ -236,8 +334,9 @@ def summary(path: str | os.PathLike) -> dict:
     times = [m.log_time for m in res.messages]
     meta = {m.name: dict(m.metadata) for m in res.metadata}
     return {
-        "file": str(path), "size_bytes": Path(path).stat().st_size, "complete": res.complete,
-        "problem": None if res.complete else res.problem, "chunks": res.chunks,
+        "file": str(path), "size_bytes": res.size_bytes, "complete": res.complete,
+        "problem": res.problem, "chunks": res.chunks,
+        "bad_chunks": [asdict(b) for b in res.bad_chunks],
         "messages": len(res.messages),
         "start_ns": min(times) if times else None, "end_ns": max(times) if times else None,
         "duration_s": round((max(times) - min(times)) / 1e9, 6) if times else 0.0,

@@ -1,41 +1,89 @@
-"""Rewrite a cut-off recording whole (``pickassist record recover FILE``).
+"""Rewrite a cut-off or damaged recording whole (``pickassist record recover FILE``).
 
 A recorder killed with SIGKILL leaves a file without summary and footer, possibly with a
-half-written last chunk.  :func:`recover` reads every complete record
-(:func:`pickassist.recording.reader.scan`: chunks are checked against their CRC) and writes
-a new, complete MCAP file with the same schemas, channels, metadata and messages, then
-replaces the original (or writes ``out``).
+half-written last chunk; a disk error can leave a chunk that fails its CRC check.
+:func:`recover` reads every whole record (:func:`pickassist.recording.reader.scan`: a chunk
+that fails its CRC check is left out and the scan goes on with the next) and writes a new,
+complete MCAP file with the same schemas, channels, metadata and the readable messages,
+then replaces the original (or writes ``out``).
+
+It never leaves less than there was: a file with no readable message is refused and left
+as it is, and when chunks had to be left out the original is kept beside the recovered
+file as ``<name>.damaged`` (the bytes of those chunks may still be worth something).
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from pickassist.errors import UserError
 from pickassist.paths import output_file
-from pickassist.recording.reader import scan
-from pickassist.recording.writer import LIBRARY, PROFILE
+from pickassist.recording.reader import ScanResult, scan
+from pickassist.recording.writer import LIBRARY, PROFILE, create_file
 
 
 def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> dict:
-    """Rewrite ``path`` as a complete file; returns what was kept.
+    """Rewrite ``path`` as a complete file (or write it to ``out``); returns what was kept.
+
+    UserError, with ``path`` left as it is, if nothing in it is readable, or if the
+    recovered file cannot be written.
 
     Returns
     -------
     dict
-        ``messages``, ``channels``, ``was_complete``, ``problem`` (why the scan stopped), ``out``.
+        ``messages`` kept, ``channels``, ``was_complete``, ``problem`` (what was wrong, None
+        if nothing), ``chunks`` read, ``bad_chunks`` left out (offset, reason, messages),
+        ``kept_original`` (where the damaged original went, or None) and ``out``.
     """
     src = Path(path)
     res = scan(src)
-    dst = output_file(out) if out else src.with_name(src.name + ".recovering")
-    with open(dst, "wb") as f:
+    if not res.messages:
+        raise UserError(f"{src}: nothing to recover: {res.problem or 'the recording holds no messages'}; "
+                        f"the file is left as it is")
+    if out is not None and Path(out).exists() and Path(out).resolve() == src.resolve():
+        raise UserError(f"{out}: that is the recording being recovered; leave out -o to recover it in place")
+    dst = output_file(out) if out is not None else src
+    backup = src.with_name(src.name + ".damaged") if out is None and res.bad_chunks else None
+    if backup is not None and backup.exists():
+        raise UserError(f"{src}: {backup} exists (kept by an earlier recovery); "
+                        f"give -o OUT to recover into another file")
+    tmp = dst.with_name(dst.name + ".recovering")
+    hint = "; give -o OUT in a folder you can write" if out is None else ""
+    try:
+        kept = _write(res, create_file(tmp, named=str(dst), hint=hint))
+        if backup is not None:
+            _keep(src, backup)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return {"out": str(dst), "messages": kept, "channels": len(res.channels), "was_complete": res.complete,
+            "problem": res.problem, "chunks": res.chunks,
+            "bad_chunks": [asdict(b) for b in res.bad_chunks],
+            "kept_original": str(backup) if backup else None}
+
+
+def _keep(src: Path, backup: Path) -> None:
+    """``src`` also as ``backup`` (a hard link: instant, and the original's bytes stay)."""
+    try:
+        os.link(src, backup)
+    except OSError as exc:
+        reason = (exc.strerror or type(exc).__name__).lower()
+        raise UserError(f"{src}: cannot keep the damaged original as {backup} ({reason}); "
+                        f"give -o OUT to recover into another file") from None
+
+
+def _write(res: ScanResult, f) -> int:
+    """The scanned records as a complete MCAP file in ``f``; returns the messages written."""
+    with f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=LIBRARY + " (recovered)")
         for md in res.metadata:
             w.add_metadata(md.name, dict(md.metadata))
-        w.add_metadata("pickassist.recovered", {"source": src.name, "was_complete": str(res.complete),
+        w.add_metadata("pickassist.recovered", {"source": res.path.name, "was_complete": str(res.complete),
                                                 "problem": res.problem or "", "messages": str(len(res.messages))})
         sid_map = {0: 0}
         for sid, s in sorted(res.schemas.items()):
@@ -51,8 +99,4 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
                               publish_time=m.publish_time, sequence=m.sequence)
                 kept += 1
         w.finish()
-    if out is None:
-        os.replace(dst, src)
-        dst = src
-    return {"out": str(dst), "messages": kept, "channels": len(res.channels), "was_complete": res.complete,
-            "problem": res.problem, "chunks": res.chunks}
+    return kept

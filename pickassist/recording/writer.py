@@ -22,7 +22,7 @@ import os
 import subprocess
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import msgpack
 from mcap.writer import CompressionType, Writer
@@ -30,6 +30,8 @@ from mcap.writer import CompressionType, Writer
 from pickassist import __version__
 from pickassist.bus.keys import parse_key
 from pickassist.bus.schemas import SCHEMA_VERSION, schema_bytes
+from pickassist.errors import UserError
+from pickassist.paths import output_file
 
 PROFILE = ""  # no ROS profile: msgpack + jsonschema
 LIBRARY = f"pickassist {__version__}"
@@ -40,6 +42,20 @@ SCHEMA_ENCODING = "jsonschema"
 def schema_name(msg_type: str) -> str:
     """Schema record name of a message type (``pickassist.hand_observation``)."""
     return f"pickassist.{msg_type}"
+
+
+def create_file(path: str | os.PathLike, named: str | None = None, hint: str = "") -> BinaryIO:
+    """``path`` opened for writing (made, or emptied); UserError if it cannot be.
+
+    The message starts with ``named`` (the file the user gave, when ``path`` is a
+    temporary one beside it), then says why, then ``hint`` (what to do instead).
+    A read-only folder or disk otherwise ended in a PermissionError traceback.
+    """
+    try:
+        return open(path, "wb")
+    except OSError as exc:
+        reason = (exc.strerror or type(exc).__name__).lower()
+        raise UserError(f"{named or path}: cannot write ({reason}){hint}") from None
 
 
 def git_revision(repo: str | os.PathLike | None = None) -> str:
@@ -75,7 +91,7 @@ class RecordingWriter:
     Parameters
     ----------
     path : path
-        Output file (parent directories are created).
+        Output file (parent directories are created); UserError if it cannot be written.
     metadata : dict, optional
         Run description stored as the ``pickassist.run`` metadata record; values that are
         not strings are stored as JSON.  ``git_revision``, ``schema_version``,
@@ -88,9 +104,8 @@ class RecordingWriter:
 
     def __init__(self, path: str | os.PathLike, metadata: dict | None = None, *,
                  flush_interval_s: float = 0.5, chunk_size: int = 4 * 1024 * 1024):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        self.path = output_file(path)
+        self._file = create_file(self.path)
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._mcap.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
