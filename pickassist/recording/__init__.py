@@ -5,7 +5,8 @@
   zstd chunks flushed at least once a second, run metadata.  Pure: no Zenoh.
 - :func:`~pickassist.recording.reader.iter_messages` - a recording's decoded messages in
   log-time order (the Python replay API used by tests); :func:`~pickassist.recording.reader.summary`.
-- :func:`~pickassist.recording.recover.recover` - rewrite a cut-off file (recorder killed) whole.
+- :func:`~pickassist.recording.recover.recover` - rewrite a cut-off (recorder killed) or damaged
+  file with every readable message.
 - :func:`~pickassist.recording.replay.replay` - republish a recording with its original spacing.
 - :func:`~pickassist.recording.export.export_json` - a json-encoded copy Foxglove can open.
 """
