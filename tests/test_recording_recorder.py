@@ -262,3 +262,42 @@ def test_next_free_goes_on_beside_an_existing_out_file_and_the_parts_are_found_i
         ap.parse_args(["--out", str(run), "--next-free", "--force"])
     with pytest.raises(UserError, match="run.mcap exists"):
         from_args(ap.parse_args(["--out", str(run), "--connect", "tcp/127.0.0.1:9"]))
+
+
+def test_an_unwritable_out_or_dir_is_an_error_naming_the_file(tmp_path, lock_folder, capsys):
+    """A PermissionError traceback before, from the recorder and from ``pickassist record``."""
+    import argparse
+
+    from pickassist.cli import main as cli_main
+    from pickassist.errors import UserError
+    from services.recorder.recorder import add_arguments, from_args
+    from services.recorder.recorder import main as recorder_main
+
+    ro = lock_folder(tmp_path)
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    for argv in (["--out", str(ro / "x.mcap")], ["--dir", str(ro)]):
+        with pytest.raises(UserError, match=rf"{ro}/\S+\.mcap: cannot write \("):
+            from_args(ap.parse_args(argv + ["--connect", "tcp/127.0.0.1:9"]))
+        assert recorder_main(argv + ["--connect", "tcp/127.0.0.1:9"]) == 2
+        assert "recorder: error: " in capsys.readouterr().err
+    assert cli_main(["record", "-o", str(ro / "x.mcap"), "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert f"pickassist record: error: {ro / 'x.mcap'}: cannot write (" in capsys.readouterr().err
+    assert list(ro.iterdir()) == []
+
+
+def test_a_recorder_that_never_connects_leaves_no_file_to_block_the_retry(tmp_path, zenoh_port):
+    """``record -o X`` with a bad configuration, or stopped while no router answered, left
+    an empty X behind; the retry was then refused ("X exists")."""
+    from pickassist.bus.session import client_config
+    from pickassist.errors import UserError
+
+    out = tmp_path / "run.mcap"
+    with pytest.raises(UserError, match="bad Zenoh configuration"):
+        Recorder(out, dict(client_config(zenoh_port), mode="bogus")).run(install_signals=False)
+    assert not out.exists()
+    rec = Recorder(out, client_config(zenoh_port)).start(wait_ready_s=None)  # no router on that port
+    time.sleep(0.3)
+    assert out.exists()  # opened before connecting: a bad path is refused at once
+    rec.stop()
+    assert not out.exists()
