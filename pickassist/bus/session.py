@@ -42,6 +42,49 @@ def config_path(name: str | os.PathLike) -> Path:
     return CONFIG_DIR / f"{name}.json5"
 
 
+#: The objects this module reads or sets fields in, with what belongs there.
+_OBJECTS = {
+    "connect": '{endpoints: ["tcp/127.0.0.1:7447"]}',
+    "listen": '{endpoints: ["tcp/127.0.0.1:7447"]}',
+    "scouting": "{multicast: {enabled: false}}",
+    "scouting/multicast": "{enabled: false}",
+}
+
+
+def _kind(value: Any) -> str:
+    """What a JSON value is, for a message."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    names = {dict: "an object", list: "a list", str: "a string", int: "a number", float: "a number"}
+    return names.get(type(value), "null" if value is None else type(value).__name__)
+
+
+def _check_shape(cfg: dict, where: str) -> None:
+    """UserError naming ``where`` and the field if one this module reads or sets (the
+    endpoints, where the overrides go, multicast scouting) has the wrong type: Zenoh would
+    say so too, but :func:`_set` and :func:`endpoints` fail on it first (``connect: [...]``
+    ended in a TypeError, ``scouting: 5`` in an AttributeError)."""
+    for path, example in _OBJECTS.items():
+        parent, _, field = path.rpartition("/")
+        node = cfg.get(parent, {}) if parent else cfg
+        if field in node and not isinstance(node[field], dict):
+            raise UserError(f"{where}: {path.replace('/', '.')} must be an object {example}, "
+                            f"got {_kind(node[field])}")
+    for which in ("connect", "listen"):
+        eps = cfg.get(which, {}).get("endpoints", [])
+        # a list, or the per-mode form {router: [...], peer: [...], client: [...]}
+        for mode, listed in (eps.items() if isinstance(eps, dict) else [(None, eps)]):
+            field = f"{which}.endpoints" + (f".{mode}" if mode else "")
+            if isinstance(listed, list):
+                others = [e for e in listed if not isinstance(e, str)]
+                if not others:
+                    continue
+                got = f"a list holding {json.dumps(others[0])}"
+            else:
+                got = _kind(listed)
+            raise UserError(f'{where}: {field} must be a list of strings like ["tcp/127.0.0.1:7447"], got {got}')
+
+
 def _set(cfg: dict, path: str, value: Any) -> None:
     parts = path.split("/")
     node = cfg
@@ -68,24 +111,30 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     Raises
     ------
     UserError
-        The file is missing or not valid JSON5 (the message names file, line and column).
+        The file is missing, not valid JSON5 (the message names file, line and column), or
+        has a field this module reads or sets of the wrong type.
     """
     if isinstance(name, dict):
         cfg = copy.deepcopy(name)
+        where = "Zenoh configuration"
     else:
         path = config_path(name or os.environ.get(ENV_CONFIG) or "client")
+        where = f"Zenoh configuration {path}"
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
-            raise UserError(f"Zenoh configuration {path} not found (configurations live in {CONFIG_DIR})") from None
+            raise UserError(f"{where} not found (configurations live in {CONFIG_DIR})") from None
+        except UnicodeDecodeError as exc:  # a recording or a binary given by mistake
+            raise UserError(f"{where}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
         except OSError as exc:  # a folder, or not readable
-            raise UserError(f"Zenoh configuration {path}: {exc.strerror}") from None
+            raise UserError(f"{where}: {exc.strerror}") from None
         try:
             cfg = json5.loads(text)
         except ValueError as exc:
-            raise UserError(f"Zenoh configuration {path}: {exc}") from None
+            raise UserError(f"{where}: {exc}") from None
         if not isinstance(cfg, dict):
-            raise UserError(f"Zenoh configuration {path}: top level must be an object")
+            raise UserError(f"{where}: top level must be an object")
+    _check_shape(cfg, where)
     if mode:
         cfg["mode"] = mode
     if connect is None and cfg.get("mode", "peer") != "router" and os.environ.get(ENV_CONNECT):

@@ -1,0 +1,42 @@
+"""Zenoh configurations from files and options: a bad one is one line naming the file
+(or option) and the field, before any session opens; no router runs here."""
+
+from __future__ import annotations
+
+import pytest
+
+from pickassist.bus.session import load_config
+from pickassist.cli import main
+from pickassist.errors import UserError
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('{mode: "client", connect: ["tcp/127.0.0.1:7447"]}',
+     'connect must be an object {endpoints: ["tcp/127.0.0.1:7447"]}, got a list'),
+    ('{mode: "client", connect: {endpoints: "tcp/127.0.0.1:7447"}}',
+     'connect.endpoints must be a list of strings like ["tcp/127.0.0.1:7447"], got a string'),
+    ('{connect: {endpoints: {client: ["tcp/127.0.0.1:7447", 5]}}}',
+     "connect.endpoints.client must be a list of strings like [\"tcp/127.0.0.1:7447\"], got a list holding 5"),
+    ('{mode: "router", listen: null}', "listen must be an object"),
+    ('{mode: "client", scouting: 5}', "scouting must be an object {multicast: {enabled: false}}, got a number"),
+    ('{scouting: {multicast: true}}', "scouting.multicast must be an object {enabled: false}, got true"),
+])
+def test_a_field_of_the_wrong_type_is_named_with_the_file(tmp_path, text, expected):
+    """The fields overrides and the scouting switch go into: a list or a number there ended
+    in a TypeError or an AttributeError before Zenoh saw the file."""
+    path = tmp_path / "bad.json5"
+    path.write_text(text)
+    with pytest.raises(UserError) as e:
+        load_config(path, connect="tcp/127.0.0.1:7447")
+    assert str(e.value).startswith(f"Zenoh configuration {path}: ") and expected in str(e.value)
+
+
+def test_a_binary_file_is_not_a_configuration(tmp_path, capsys):
+    """A recording given as --config ended in a UnicodeDecodeError traceback."""
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n\x00\xff")
+    for argv in (["topics", "--wait", "0.1"], ["record", "-o", str(tmp_path / "out.mcap")]):
+        assert main(argv + ["--config", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert f"error: Zenoh configuration {path}: not UTF-8 text" in err and "Traceback" not in err
+    assert not (tmp_path / "out.mcap").exists()
