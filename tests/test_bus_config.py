@@ -40,3 +40,21 @@ def test_a_binary_file_is_not_a_configuration(tmp_path, capsys):
         err = capsys.readouterr().err
         assert f"error: Zenoh configuration {path}: not UTF-8 text" in err and "Traceback" not in err
     assert not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('{\n  mode: "client",\n  connect: {\n    endpoints:', "line 4, column 15: not valid JSON5 (Unexpected end of input)"),
+    ('{\n  mode: "bogus",\n}', "line 2, column 9: unknown variant `bogus`, expected one of `router`, `peer`, `client`"),
+    ('{\n  mode: "client", frobnicate: 3,\n}', "line 2, column 19: unknown field `frobnicate`, expected one of"),
+    ('{\n  mode: "client",\n  connect: { timeout_ms: "soon" },\n}',
+     'line 3, column 26: invalid type: string "soon", expected i64'),
+])
+def test_zenohs_and_json5s_errors_name_the_file_and_line(tmp_path, text, expected):
+    """JSON5 said ``<string>:4``, and Zenoh's refusals (when the session opened, inside a
+    service's run) named no file at all."""
+    path = tmp_path / "bad.json5"
+    path.write_text(text)
+    with pytest.raises(UserError) as e:
+        load_config(path)
+    assert str(e.value).startswith(f"Zenoh configuration {path}: {expected}")
+    assert " at /" not in str(e.value)  # no Rust source line

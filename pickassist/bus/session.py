@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 import socket
 import threading
 import time
@@ -41,6 +42,9 @@ def config_path(name: str | os.PathLike) -> Path:
         return p
     return CONFIG_DIR / f"{name}.json5"
 
+
+_JSON5_AT = re.compile(r"<string>:(\d+) (.*) at column (\d+)$")
+_ZENOH_AT = re.compile(r"location: Some\(Location \{ line: (\d+), column: (\d+) \}\)")
 
 #: The objects this module reads or sets fields in, with what belongs there.
 _OBJECTS = {
@@ -111,8 +115,9 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     Raises
     ------
     UserError
-        The file is missing, not valid JSON5 (the message names file, line and column), or
-        has a field this module reads or sets of the wrong type.
+        The file is missing, not valid JSON5, has a field this module reads or sets of the
+        wrong type, or is refused by Zenoh; the message names the file, and the line and
+        column where known.
     """
     if isinstance(name, dict):
         cfg = copy.deepcopy(name)
@@ -131,7 +136,9 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         try:
             cfg = json5.loads(text)
         except ValueError as exc:
-            raise UserError(f"{where}: {exc}") from None
+            at = _JSON5_AT.match(str(exc))  # json5 names the text "<string>"
+            raise UserError(f"{where}: line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at
+                            else f"{where}: {exc}") from None
         if not isinstance(cfg, dict):
             raise UserError(f"{where}: top level must be an object")
     _check_shape(cfg, where)
@@ -149,7 +156,29 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         _set(cfg, "listen/endpoints", list(listen))
     # Never scout the LAN, whatever a file says.
     _set(cfg, "scouting/multicast/enabled", False)
+    _check_with_zenoh(cfg, where, None if isinstance(name, dict) else path)
     return cfg
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    return str(exc).split(" at /")[0]  # (the rest is the Rust source line)
+
+
+def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
+    """Zenoh's own check of the whole configuration where it is loaded: an unknown field or
+    a bad value is refused naming ``where`` (and the line and column Zenoh finds it at in
+    ``path``), not when a service opens its session, with the file long forgotten."""
+    try:
+        zenoh.Config.from_json5(json.dumps(cfg))
+    except zenoh.ZError as exc:
+        at = ""
+        if path is not None:
+            try:  # only Zenoh's reading of the file itself tells where in it
+                zenoh.Config.from_file(str(path))
+            except zenoh.ZError as in_file:
+                found = _ZENOH_AT.search(str(in_file))
+                at = f": line {found[1]}, column {found[2]}" if found else ""
+        raise UserError(f"{where}{at}: {_zenoh_reason(exc)}") from None
 
 
 def to_zenoh(cfg: dict) -> zenoh.Config:
@@ -157,7 +186,7 @@ def to_zenoh(cfg: dict) -> zenoh.Config:
     try:
         return zenoh.Config.from_json5(json.dumps(cfg))
     except Exception as exc:  # zenoh.ZError on an unknown or badly typed field
-        raise UserError(f"bad Zenoh configuration: {exc}") from None
+        raise UserError(f"bad Zenoh configuration: {_zenoh_reason(exc)}") from None
 
 
 def endpoints(cfg: dict, which: str = "connect") -> list[str]:
