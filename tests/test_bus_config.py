@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import socket
+
 import pytest
 
 from pickassist.bus.session import load_config
@@ -58,3 +60,20 @@ def test_zenohs_and_json5s_errors_name_the_file_and_line(tmp_path, text, expecte
         load_config(path)
     assert str(e.value).startswith(f"Zenoh configuration {path}: {expected}")
     assert " at /" not in str(e.value)  # no Rust source line
+
+
+def test_a_session_zenoh_refuses_ends_a_service_with_one_line(capfd):
+    """Zenoh refuses some things only when the session opens, inside the service's run(),
+    which was outside service_main.start's handling: a UserError traceback, exit 1."""
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.service_main import start
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        cfg = load_config("router", listen=[endpoint])
+        assert start("probe", lambda: Service("probe", cfg)) == 2
+    err = capfd.readouterr().err
+    assert err.startswith(f"probe: error: cannot open Zenoh session (listen {endpoint}): ")
+    assert "Address already in use" in err and "Traceback" not in err and ".rs:" not in err

@@ -25,12 +25,23 @@ def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def start(name: str, build: Callable[[], object], info: dict | Callable[[], dict] | None = None) -> int:
-    """Build the service (``build()`` returns an object with ``run()``) and run it."""
+    """Build the service (``build()`` returns an object with ``run()``) and run it.
+
+    A :class:`UserError` from either (``run()`` opens the session: Zenoh refuses an endpoint
+    or a listening port in use only then) is one line on stderr and exit status 2.
+    """
     try:
         svc = build()
         details = info() if callable(info) else (info or {})
     except UserError as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
-        return 2
+        return _refused(name, exc)
     print(json.dumps({"service": name, **details}), flush=True)
-    return svc.run()
+    try:
+        return svc.run()
+    except UserError as exc:
+        return _refused(name, exc)
+
+
+def _refused(name: str, exc: UserError) -> int:
+    print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
+    return 2

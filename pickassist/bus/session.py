@@ -44,6 +44,7 @@ def config_path(name: str | os.PathLike) -> Path:
 
 
 _JSON5_AT = re.compile(r"<string>:(\d+) (.*) at column (\d+)$")
+_RUST_SOURCE = re.compile(r" at /[^\s\]]+\.rs:\d+\.?")
 _ZENOH_AT = re.compile(r"location: Some\(Location \{ line: (\d+), column: (\d+) \}\)")
 
 #: The objects this module reads or sets fields in, with what belongs there.
@@ -160,8 +161,8 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     return cfg
 
 
-def _zenoh_reason(exc: Exception) -> str:
-    return str(exc).split(" at /")[0]  # (the rest is the Rust source line)
+def _zenoh_reason(exc: BaseException) -> str:
+    return _RUST_SOURCE.sub("", str(exc))  # where in Zenoh's source: nothing for a user
 
 
 def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
@@ -222,7 +223,7 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             return zenoh.open(to_zenoh(cfg))
         except zenoh.ZError as exc:
             raise UserError(f"no Zenoh router reachable at {', '.join(endpoints(cfg)) or '(none)'} "
-                            f"within {wait_s:g} s ({exc})") from None
+                            f"within {wait_s:g} s ({_zenoh_reason(exc)})") from None
     zcfg = to_zenoh(cfg)
     result: dict[str, Any] = {}
     done = threading.Event()
@@ -240,7 +241,9 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
         if stop is not None and stop.is_set():
             return None  # the helper thread is abandoned; it dies with the process
     if "error" in result:
-        raise UserError(f"cannot open Zenoh session ({', '.join(endpoints(cfg))}): {result['error']}")
+        links = "; ".join(f"{which} {', '.join(endpoints(cfg, which))}" for which in ("connect", "listen")
+                          if endpoints(cfg, which))
+        raise UserError(f"cannot open Zenoh session ({links}): {_zenoh_reason(result['error'])}")
     return result["session"]
 
 
