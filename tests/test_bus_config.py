@@ -77,3 +77,35 @@ def test_a_session_zenoh_refuses_ends_a_service_with_one_line(capfd):
     err = capfd.readouterr().err
     assert err.startswith(f"probe: error: cannot open Zenoh session (listen {endpoint}): ")
     assert "Address already in use" in err and "Traceback" not in err and ".rs:" not in err
+
+
+@pytest.mark.parametrize("endpoint, problem", [
+    ("tcp/127.0.0.1:99999", "port 99999 outside 1..65535"),
+    ("tcp/127.0.0.1:0", "port 0 outside 1..65535"),
+    ("tcp/127.0.0.1:http", "port 'http' is not a number"),
+    ("tcp/127.0.0.1", "tcp needs <host>:<port>"),
+    ("tcp/:7447", "tcp needs <host>:<port>"),
+    ("garbage", "not <protocol>/<address>"),
+    ("tpc/127.0.0.1:7447", "no Zenoh link 'tpc'; the links are tcp, udp"),
+])
+def test_a_bad_connect_endpoint_is_refused_naming_the_option(capsys, endpoint, problem):
+    """Zenoh takes these and never connects: the tools said no router was reachable, and
+    ``pickassist run SERVICE --connect tcp/127.0.0.1:99999`` waited forever."""
+    for argv in (["topics", "--wait", "0.1"], ["echo", "hands/right", "--wait", "0.1"]):
+        assert main(argv + ["--connect", f"tcp/127.0.0.1:9,{endpoint}"]) == 2
+        err = capsys.readouterr().err
+        assert f"error: --connect {endpoint}: {problem}" in err and "router" not in err
+
+
+def test_good_endpoints_and_where_a_bad_one_came_from(tmp_path, monkeypatch):
+    for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/localhost:7447#iface=lo",
+                     "tcp/127.0.0.1:7447?prio=1-7", "unixsock-stream//tmp/zenoh.sock"):
+        assert load_config("client", connect=endpoint)["connect"]["endpoints"] == [endpoint]
+    assert load_config("router", listen="tcp/127.0.0.1:0")["listen"]["endpoints"] == ["tcp/127.0.0.1:0"]
+    monkeypatch.setenv("PICKASSIST_ZENOH_CONNECT", "tcp/127.0.0.1:77777")
+    with pytest.raises(UserError, match=r"^PICKASSIST_ZENOH_CONNECT tcp/127.0.0.1:77777: port 77777 outside"):
+        load_config("client")
+    path = tmp_path / "c.json5"
+    path.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:65536"]}}')
+    with pytest.raises(UserError, match=rf"^Zenoh configuration {path}: connect.endpoints tcp/127.0.0.1:65536: port"):
+        load_config(path)

@@ -88,6 +88,61 @@ def _check_shape(cfg: dict, where: str) -> None:
             else:
                 got = _kind(listed)
             raise UserError(f'{where}: {field} must be a list of strings like ["tcp/127.0.0.1:7447"], got {got}')
+    for which in ("connect", "listen"):
+        eps = cfg.get(which, {}).get("endpoints", [])
+        for listed in (eps.values() if isinstance(eps, dict) else [eps]):
+            for endpoint in listed:
+                check_endpoint(endpoint, f"{where}: {which}.endpoints", listen=which == "listen")
+
+
+#: Zenoh's link protocols (zenoh-link's ALL_SUPPORTED_LINKS): Zenoh takes an endpoint on
+#: any other one too, and then never connects.
+LINK_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_IP_LINKS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(endpoint: str, where: str, *, listen: bool = False) -> str:
+    """``endpoint`` if it is ``<protocol>/<address>`` on a link Zenoh has, with a host and a
+    port in range on the IP links; else UserError naming ``where`` and the endpoint.
+
+    Zenoh takes ``tcp/127.0.0.1:99999`` or ``tcp/127.0.0.1`` and then never connects: the
+    tools said no router was reachable, a service waited forever.
+
+    Parameters
+    ----------
+    endpoint : str
+        E.g. ``tcp/127.0.0.1:7447`` (``?metadata`` and ``#config`` after it are Zenoh's).
+    where : str
+        What gave it, for the message: ``--connect``, or a file and its field.
+    listen : bool
+        An endpoint to listen on, where port 0 (any free port) is allowed.
+    """
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    protocol, _, address = locator.partition("/")
+    lowest = 0 if listen else 1
+    host, colon, port = address.rpartition(":")
+    if not protocol or not address:
+        problem = "not <protocol>/<address>"
+    elif protocol not in LINK_PROTOCOLS:
+        problem = f"no Zenoh link {protocol!r}; the links are {', '.join(LINK_PROTOCOLS)}"
+    elif protocol not in _IP_LINKS:
+        return endpoint
+    elif not colon or not host.strip("[]"):
+        problem = f"{protocol} needs <host>:<port>"
+    elif not port.isdigit():
+        problem = f"port {port!r} is not a number"
+    elif not lowest <= int(port) <= 65535:
+        problem = f"port {port} outside {lowest}..65535"
+    else:
+        return endpoint
+    raise UserError(f"{where} {endpoint}: {problem} (e.g. tcp/127.0.0.1:{DEFAULT_PORT})")
+
+
+def _endpoint_list(endpoints: list[str] | str, where: str, *, listen: bool = False) -> list[str]:
+    """Override endpoints (a list or comma-separated), each checked."""
+    if isinstance(endpoints, str):
+        endpoints = [e.strip() for e in endpoints.split(",") if e.strip()]
+    return [check_endpoint(e, where, listen=listen) for e in endpoints]
 
 
 def _set(cfg: dict, path: str, value: Any) -> None:
@@ -109,7 +164,8 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         a dict is taken as the configuration itself (copied).
     connect, listen : list of str or comma-separated str, optional
         Replace the connect / listen endpoints (default connect: ``$PICKASSIST_ZENOH_CONNECT``
-        when set, for clients and peers).
+        when set, for clients and peers); each is checked (:func:`check_endpoint`), a bad
+        connect endpoint named as ``--connect``'s.
     mode : str, optional
         Replace the mode (``client``, ``peer``, ``router``).
 
@@ -145,16 +201,13 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     _check_shape(cfg, where)
     if mode:
         cfg["mode"] = mode
+    connect_from = "--connect"
     if connect is None and cfg.get("mode", "peer") != "router" and os.environ.get(ENV_CONNECT):
-        connect = os.environ[ENV_CONNECT]
-    if isinstance(connect, str):
-        connect = [e.strip() for e in connect.split(",") if e.strip()]
-    if isinstance(listen, str):
-        listen = [e.strip() for e in listen.split(",") if e.strip()]
+        connect, connect_from = os.environ[ENV_CONNECT], ENV_CONNECT
     if connect is not None:
-        _set(cfg, "connect/endpoints", list(connect))
+        _set(cfg, "connect/endpoints", _endpoint_list(connect, connect_from))
     if listen is not None:
-        _set(cfg, "listen/endpoints", list(listen))
+        _set(cfg, "listen/endpoints", _endpoint_list(listen, "listen endpoint", listen=True))
     # Never scout the LAN, whatever a file says.
     _set(cfg, "scouting/multicast/enabled", False)
     _check_with_zenoh(cfg, where, None if isinstance(name, dict) else path)
