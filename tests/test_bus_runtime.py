@@ -346,6 +346,23 @@ def test_client_waiting_for_absent_router_stops_on_signal(zenoh_port):
             proc.wait(5)
 
 
+def test_client_waiting_for_absent_router_says_so_and_keeps_waiting(zenoh_port, monkeypatch, caplog):
+    """Its log said only "opening Zenoh session", the same as a hang; it still waits (a
+    cell's services may start before its router), but says for which router."""
+    from pickassist.bus import session
+
+    monkeypatch.setattr(session, "WAIT_NOTICE_S", 0.3)
+    monkeypatch.setattr(session, "WAIT_REPEAT_S", 0.5)
+    svc = Service("waiter", session.client_config(zenoh_port)).start(wait_ready_s=None)
+    try:
+        notices = lambda: [r.getMessage() for r in caplog.records if "still waiting" in r.getMessage()]  # noqa: E731
+        assert wait_until(lambda: len(notices()) >= 2, timeout_s=10.0), caplog.text
+        assert notices()[0].startswith(f"no Zenoh router at tcp/127.0.0.1:{zenoh_port} after 0 s")
+        assert not svc.wait_ready(0.0), "a client must go on waiting for its router"
+    finally:
+        svc.stop()
+
+
 def test_configs_are_local_and_never_scout():
     for name in ("client", "router", "compose", "compose-router"):
         cfg = load_config(name)

@@ -50,7 +50,7 @@ import zenoh
 from pickassist.bus import keys
 from pickassist.bus.codec import DecodeError, EncodeError, decode, encode
 from pickassist.bus.schemas import SCHEMA_VERSION, compile_all
-from pickassist.bus.session import load_config, open_session
+from pickassist.bus.session import endpoints, load_config, open_session
 from pickassist.signal_flag import SignalFlag
 
 #: FIFO depth of streams that are not latest-value streams.
@@ -483,7 +483,7 @@ class Service:
     def _open(self) -> bool:
         self.log.info("opening Zenoh session (%s, connect %s)", self.config.get("mode"),
                       self.config.get("connect", {}).get("endpoints"))
-        session = open_session(self.config, stop=self._stop)
+        session = open_session(self.config, stop=self._stop, on_wait=self._waiting_for_router)
         if session is None:
             return False
         self.session = session
@@ -498,6 +498,11 @@ class Service:
         self._declared.append(session.liveliness().declare_token(keys.alive_key(self.name, self.namespace)))
         self.log.info("running (namespace %r)", self.namespace)
         return True
+
+    def _waiting_for_router(self, waited_s: float) -> None:
+        # a cell's services may start before its router: keep waiting, but say so
+        self.log.warning("no Zenoh router at %s after %.0f s; still waiting for it",
+                         ", ".join(endpoints(self.config)) or "(no connect endpoint)", waited_s)
 
     def _on_query(self, query: zenoh.Query) -> None:
         self._queries.append(query)  # answered on the service thread

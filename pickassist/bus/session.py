@@ -22,7 +22,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import json5
 import zenoh
@@ -251,7 +251,15 @@ def endpoints(cfg: dict, which: str = "connect") -> list[str]:
     return list(ep)
 
 
-def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: float | None = None) -> zenoh.Session | None:
+WAIT_NOTICE_S = 5.0
+"""A client waiting this long for its router says so (``on_wait`` of :func:`open_session`):
+a service's log said only "opening Zenoh session", the same as a hang."""
+WAIT_REPEAT_S = 20.0
+"""And again this often while it waits."""
+
+
+def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: float | None = None,
+                 on_wait: Callable[[float], Any] | None = None) -> zenoh.Session | None:
     """Open a Zenoh session.
 
     Parameters
@@ -266,6 +274,10 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
     wait_s : float, optional
         For command-line tools: wait at most this long for the router, then raise
         UserError naming the endpoints (instead of waiting forever as services do).
+    on_wait : callable, optional
+        Without ``wait_s``: called with the seconds waited so far once the session has not
+        opened after :data:`WAIT_NOTICE_S`, then every :data:`WAIT_REPEAT_S` (to say that
+        it waits for its router).
     """
     if wait_s is not None:
         cfg = copy.deepcopy(cfg)
@@ -290,9 +302,14 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             done.set()
 
     threading.Thread(target=_open, name="zenoh-open", daemon=True).start()
+    started, next_notice = time.monotonic(), WAIT_NOTICE_S
     while not done.wait(0.05):
         if stop is not None and stop.is_set():
             return None  # the helper thread is abandoned; it dies with the process
+        waited = time.monotonic() - started
+        if on_wait is not None and waited >= next_notice:
+            on_wait(waited)
+            next_notice += WAIT_REPEAT_S
     if "error" in result:
         links = "; ".join(f"{which} {', '.join(endpoints(cfg, which))}" for which in ("connect", "listen")
                           if endpoints(cfg, which))
