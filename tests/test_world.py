@@ -236,6 +236,31 @@ def test_scenario_files_load_and_errors_name_the_field(tmp_path):
         load_scenario(bad)
 
 
+def test_a_binary_scenario_or_a_missing_demo_folder_names_the_scenario_and_field(tmp_path, capsys):
+    """A binary file ended in a UnicodeDecodeError traceback; a missing ``demo.source``
+    folder was named alone, without the scenario file or the field."""
+    from pickassist.cli import main as cli
+    from services.world.service import main
+
+    bad = tmp_path / "bin.json"
+    bad.write_bytes(b"\x83\x17\xa8\xf8b+")
+    assert cli(["up", "--services", "world", "--scenario", str(bad)]) == 2
+    assert main(["--scenario", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"pickassist up: error: {bad}: not a scenario: not UTF-8 text" in err
+    assert f"world: error: {bad}: not a scenario: not UTF-8 text" in err and "Traceback" not in err
+    bad.write_text(json.dumps({"task": "OCWC", "demo": {"source": "no_demos"}}))
+    with pytest.raises(UserError, match=rf"^{bad}: demo.source: {tmp_path / 'no_demos'}: no such folder"):
+        load_scenario(bad)
+    for source in (5, None):
+        bad.write_text(json.dumps({"task": "OCWC", "demo": {"source": source}}))
+        with pytest.raises(UserError, match=rf"^{bad}: demo.source must be \"synth\" or the path"):
+            load_scenario(bad)
+    bad.write_text(json.dumps({"task": ["OCWC"]}))
+    with pytest.raises(UserError, match=rf"^{bad}: task \['OCWC'\] is not one of"):
+        load_scenario(bad)
+
+
 def test_world_cli_reports_a_bad_scenario(tmp_path, capsys):
     from services.world.service import main
 

@@ -103,16 +103,21 @@ def _demo(task: str, obstacle: tuple[float, float], spec: dict, where: str, base
         else:
             ds = synth_assembly(SYNTH_TASK[task], seed=seed, n_demos=index + 1)
         d = ds.demos[index]
+    elif not isinstance(src, str) or not src:
+        raise _err(where, f'demo.source must be "synth" or the path of a demonstration folder, got {src!r}')
     else:
         from pickassist.demos import load_demo_set
 
         folder = Path(src)
         if not folder.is_absolute() and base is not None:
             folder = base / folder
-        ds = load_demo_set(folder)
+        try:
+            ds = load_demo_set(folder)
+        except UserError as exc:  # it names the folder or its file, not the scenario
+            raise _err(where, f"demo.source: {exc}") from None
         name = spec.get("name")
         by_name = {d.name: d for d in ds.demos}
-        if name not in by_name:
+        if not isinstance(name, str) or name not in by_name:
             raise _err(where, f"demo.name {name!r} is not in {folder} (has {', '.join(list(by_name)[:5])}...)")
         d = by_name[name]
     cols = list(ds.human_columns)
@@ -132,7 +137,7 @@ def scenario_from_dict(obj: dict, where: str = "scenario", base: Path | None = N
     if extra:
         raise _err(where, f"unknown field(s) {sorted(extra)}; known: {sorted(known)}")
     task = obj.get("task")
-    if task not in TASKS:
+    if not isinstance(task, str) or task not in TASKS:
         raise _err(where, f"task {task!r} is not one of {', '.join(TASKS)}")
     ob = obj.get("obstacle", {"env": 5})
     if not isinstance(ob, dict):
@@ -181,7 +186,9 @@ def load_scenario(path) -> Scenario:
     """Read a scenario JSON file; UserError naming the file (and line) on any mistake."""
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:  # a binary file given by mistake
+        raise UserError(f"{p}: not a scenario: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
     except OSError as exc:
         raise UserError(f"{p}: cannot read scenario: {exc.strerror}") from None
     try:
