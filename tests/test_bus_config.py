@@ -3,11 +3,15 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 
 import pytest
 
 from pickassist.bus.session import load_config
+from pickassist.bus.testing import REPO
 from pickassist.cli import main
 from pickassist.errors import UserError
 
@@ -109,3 +113,18 @@ def test_good_endpoints_and_where_a_bad_one_came_from(tmp_path, monkeypatch):
     path.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:65536"]}}')
     with pytest.raises(UserError, match=rf"^Zenoh configuration {path}: connect.endpoints tcp/127.0.0.1:65536: port"):
         load_config(path)
+
+
+def test_the_router_process_refuses_a_bad_or_taken_port_in_one_line():
+    """``python -m pickassist.bus.router`` ended in a traceback for both."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for arg, expected in (("99999", "router: error: --port 99999 outside 0..65535"),
+                              (str(port), f"router: error: cannot listen on 127.0.0.1:{port}: ")):
+            proc = subprocess.run([sys.executable, "-m", "pickassist.bus.router", "--port", arg], cwd=REPO,
+                                  env=dict(os.environ, PYTHONPATH=str(REPO)), capture_output=True, text=True,
+                                  timeout=60)
+            assert proc.returncode == 2 and proc.stderr.startswith(expected), proc.stderr
+            assert "Traceback" not in proc.stderr and ".rs:" not in proc.stderr

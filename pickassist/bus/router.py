@@ -12,7 +12,11 @@ import argparse
 import signal
 import sys
 
-from pickassist.bus.session import DEFAULT_PORT, open_router
+import zenoh
+
+from pickassist.bus.session import DEFAULT_PORT, open_router, zenoh_reason
+from pickassist.cli.arg_types import check_port
+from pickassist.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,7 +24,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port on 127.0.0.1 (default %(default)s)")
     args = ap.parse_args(argv)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    session = open_router(args.port)
+    try:
+        session = open_router(check_port(args.port))
+    except UserError as exc:  # a --port outside 0..65535
+        print(f"router: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    except zenoh.ZError as exc:  # the port is taken
+        print(f"router: error: cannot listen on 127.0.0.1:{args.port}: {zenoh_reason(exc)}", file=sys.stderr, flush=True)
+        return 2
     print(f"ready {args.port}", flush=True)
     try:
         signal.sigwait({signal.SIGINT, signal.SIGTERM})

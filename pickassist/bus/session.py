@@ -214,8 +214,9 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     return cfg
 
 
-def _zenoh_reason(exc: BaseException) -> str:
-    return _RUST_SOURCE.sub("", str(exc))  # where in Zenoh's source: nothing for a user
+def zenoh_reason(exc: BaseException) -> str:
+    """What a Zenoh error says, without where in Zenoh's Rust source it was raised."""
+    return _RUST_SOURCE.sub("", str(exc))
 
 
 def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
@@ -232,7 +233,7 @@ def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
             except zenoh.ZError as in_file:
                 found = _ZENOH_AT.search(str(in_file))
                 at = f": line {found[1]}, column {found[2]}" if found else ""
-        raise UserError(f"{where}{at}: {_zenoh_reason(exc)}") from None
+        raise UserError(f"{where}{at}: {zenoh_reason(exc)}") from None
 
 
 def to_zenoh(cfg: dict) -> zenoh.Config:
@@ -240,7 +241,7 @@ def to_zenoh(cfg: dict) -> zenoh.Config:
     try:
         return zenoh.Config.from_json5(json.dumps(cfg))
     except Exception as exc:  # zenoh.ZError on an unknown or badly typed field
-        raise UserError(f"bad Zenoh configuration: {_zenoh_reason(exc)}") from None
+        raise UserError(f"bad Zenoh configuration: {zenoh_reason(exc)}") from None
 
 
 def endpoints(cfg: dict, which: str = "connect") -> list[str]:
@@ -288,7 +289,7 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             return zenoh.open(to_zenoh(cfg))
         except zenoh.ZError as exc:
             raise UserError(f"no Zenoh router reachable at {', '.join(endpoints(cfg)) or '(none)'} "
-                            f"within {wait_s:g} s ({_zenoh_reason(exc)})") from None
+                            f"within {wait_s:g} s ({zenoh_reason(exc)})") from None
     zcfg = to_zenoh(cfg)
     result: dict[str, Any] = {}
     done = threading.Event()
@@ -313,7 +314,7 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
     if "error" in result:
         links = "; ".join(f"{which} {', '.join(endpoints(cfg, which))}" for which in ("connect", "listen")
                           if endpoints(cfg, which))
-        raise UserError(f"cannot open Zenoh session ({links}): {_zenoh_reason(result['error'])}")
+        raise UserError(f"cannot open Zenoh session ({links}): {zenoh_reason(result['error'])}")
     return result["session"]
 
 
