@@ -49,7 +49,8 @@ def test_a_binary_file_is_not_a_configuration(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("text, expected", [
-    ('{\n  mode: "client",\n  connect: {\n    endpoints:', "line 4, column 15: not valid JSON5 (Unexpected end of input)"),
+    ('{\n  mode: "client",\n  connect: {\n    endpoints:',
+     "line 4, column 15: not valid JSON5 (Unexpected end of input)"),
     ('{\n  mode: "bogus",\n}', "line 2, column 9: unknown variant `bogus`, expected one of `router`, `peer`, `client`"),
     ('{\n  mode: "client", frobnicate: 3,\n}', "line 2, column 19: unknown field `frobnicate`, expected one of"),
     ('{\n  mode: "client",\n  connect: { timeout_ms: "soon" },\n}',

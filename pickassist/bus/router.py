@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"router: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except zenoh.ZError as exc:  # the port is taken
-        print(f"router: error: cannot listen on 127.0.0.1:{args.port}: {zenoh_reason(exc)}", file=sys.stderr, flush=True)
+        print(f"router: error: cannot listen on 127.0.0.1:{args.port}: {zenoh_reason(exc)}",
+              file=sys.stderr, flush=True)
         return 2
     print(f"ready {args.port}", flush=True)
     try:

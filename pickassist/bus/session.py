@@ -9,6 +9,10 @@ Overrides, so a test or launcher can point a service at its router without a new
 - ``PICKASSIST_ZENOH_CONFIG``: configuration name (``client``, ``router``, ``compose``) or path;
 - ``PICKASSIST_ZENOH_CONNECT``: comma-separated connect endpoints (e.g. ``tcp/127.0.0.1:7448``).
 
+A configuration is checked where it is loaded (:func:`load_config`), by this module and by
+Zenoh's own parser: a mistake is one :class:`~pickassist.errors.UserError` naming the file
+(line and column where known) or the option, before any session opens.
+
 Sessions are opened lazily, by the process that uses them, after any fork.
 """
 
@@ -68,7 +72,8 @@ def _check_shape(cfg: dict, where: str) -> None:
     """UserError naming ``where`` and the field if one this module reads or sets (the
     endpoints, where the overrides go, multicast scouting) has the wrong type: Zenoh would
     say so too, but :func:`_set` and :func:`endpoints` fail on it first (``connect: [...]``
-    ended in a TypeError, ``scouting: 5`` in an AttributeError)."""
+    ended in a TypeError, ``scouting: 5`` in an AttributeError); or if an endpoint is bad
+    (:func:`check_endpoint`)."""
     for path, example in _OBJECTS.items():
         parent, _, field = path.rpartition("/")
         node = cfg.get(parent, {}) if parent else cfg
@@ -80,19 +85,13 @@ def _check_shape(cfg: dict, where: str) -> None:
         # a list, or the per-mode form {router: [...], peer: [...], client: [...]}
         for mode, listed in (eps.items() if isinstance(eps, dict) else [(None, eps)]):
             field = f"{which}.endpoints" + (f".{mode}" if mode else "")
-            if isinstance(listed, list):
-                others = [e for e in listed if not isinstance(e, str)]
-                if not others:
-                    continue
-                got = f"a list holding {json.dumps(others[0])}"
-            else:
-                got = _kind(listed)
-            raise UserError(f'{where}: {field} must be a list of strings like ["tcp/127.0.0.1:7447"], got {got}')
-    for which in ("connect", "listen"):
-        eps = cfg.get(which, {}).get("endpoints", [])
-        for listed in (eps.values() if isinstance(eps, dict) else [eps]):
+            others = [e for e in listed if not isinstance(e, str)] if isinstance(listed, list) else None
+            if others is None or others:
+                got = _kind(listed) if others is None else f"a list holding {json.dumps(others[0])}"
+                raise UserError(f'{where}: {field} must be a list of strings like ["tcp/127.0.0.1:7447"], '
+                                f"got {got}")
             for endpoint in listed:
-                check_endpoint(endpoint, f"{where}: {which}.endpoints", listen=which == "listen")
+                check_endpoint(endpoint, f"{where}: {field}", listen=which == "listen")
 
 
 #: Zenoh's link protocols (zenoh-link's ALL_SUPPORTED_LINKS): Zenoh takes an endpoint on
