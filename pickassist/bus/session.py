@@ -9,6 +9,10 @@ Overrides, so a test or launcher can point a service at its router without a new
 - ``PICKASSIST_ZENOH_CONFIG``: configuration name (``client``, ``router``, ``compose``) or path;
 - ``PICKASSIST_ZENOH_CONNECT``: comma-separated connect endpoints (e.g. ``tcp/127.0.0.1:7448``).
 
+A configuration is checked where it is loaded (:func:`load_config`), by this module and by
+Zenoh's own parser: a mistake is one :class:`~pickassist.errors.UserError` naming the file
+(line and column where known) or the option, before any session opens.
+
 Sessions are opened lazily, by the process that uses them, after any fork.
 """
 
@@ -17,11 +21,12 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import json5
 import zenoh
@@ -40,6 +45,103 @@ def config_path(name: str | os.PathLike) -> Path:
     if p.suffix in (".json5", ".json") or p.exists():
         return p
     return CONFIG_DIR / f"{name}.json5"
+
+
+_JSON5_AT = re.compile(r"<string>:(\d+) (.*) at column (\d+)$")
+_RUST_SOURCE = re.compile(r" at /[^\s\]]+\.rs:\d+\.?")
+_ZENOH_AT = re.compile(r"location: Some\(Location \{ line: (\d+), column: (\d+) \}\)")
+
+#: The objects this module reads or sets fields in, with what belongs there.
+_OBJECTS = {
+    "connect": '{endpoints: ["tcp/127.0.0.1:7447"]}',
+    "listen": '{endpoints: ["tcp/127.0.0.1:7447"]}',
+    "scouting": "{multicast: {enabled: false}}",
+    "scouting/multicast": "{enabled: false}",
+}
+
+
+def _kind(value: Any) -> str:
+    """What a JSON value is, for a message."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    names = {dict: "an object", list: "a list", str: "a string", int: "a number", float: "a number"}
+    return names.get(type(value), "null" if value is None else type(value).__name__)
+
+
+def _check_shape(cfg: dict, where: str) -> None:
+    """UserError naming ``where`` and the field if one this module reads or sets (the
+    endpoints, where the overrides go, multicast scouting) has the wrong type: Zenoh would
+    say so too, but :func:`_set` and :func:`endpoints` fail on it first (``connect: [...]``
+    ended in a TypeError, ``scouting: 5`` in an AttributeError); or if an endpoint is bad
+    (:func:`check_endpoint`)."""
+    for path, example in _OBJECTS.items():
+        parent, _, field = path.rpartition("/")
+        node = cfg.get(parent, {}) if parent else cfg
+        if field in node and not isinstance(node[field], dict):
+            raise UserError(f"{where}: {path.replace('/', '.')} must be an object {example}, "
+                            f"got {_kind(node[field])}")
+    for which in ("connect", "listen"):
+        eps = cfg.get(which, {}).get("endpoints", [])
+        # a list, or the per-mode form {router: [...], peer: [...], client: [...]}
+        for mode, listed in (eps.items() if isinstance(eps, dict) else [(None, eps)]):
+            field = f"{which}.endpoints" + (f".{mode}" if mode else "")
+            others = [e for e in listed if not isinstance(e, str)] if isinstance(listed, list) else None
+            if others is None or others:
+                got = _kind(listed) if others is None else f"a list holding {json.dumps(others[0])}"
+                raise UserError(f'{where}: {field} must be a list of strings like ["tcp/127.0.0.1:7447"], '
+                                f"got {got}")
+            for endpoint in listed:
+                check_endpoint(endpoint, f"{where}: {field}", listen=which == "listen")
+
+
+#: Zenoh's link protocols (zenoh-link's ALL_SUPPORTED_LINKS): Zenoh takes an endpoint on
+#: any other one too, and then never connects.
+LINK_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_IP_LINKS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(endpoint: str, where: str, *, listen: bool = False) -> str:
+    """``endpoint`` if it is ``<protocol>/<address>`` on a link Zenoh has, with a host and a
+    port in range on the IP links; else UserError naming ``where`` and the endpoint.
+
+    Zenoh takes ``tcp/127.0.0.1:99999`` or ``tcp/127.0.0.1`` and then never connects: the
+    tools said no router was reachable, a service waited forever.
+
+    Parameters
+    ----------
+    endpoint : str
+        E.g. ``tcp/127.0.0.1:7447`` (``?metadata`` and ``#config`` after it are Zenoh's).
+    where : str
+        What gave it, for the message: ``--connect``, or a file and its field.
+    listen : bool
+        An endpoint to listen on, where port 0 (any free port) is allowed.
+    """
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    protocol, _, address = locator.partition("/")
+    lowest = 0 if listen else 1
+    host, colon, port = address.rpartition(":")
+    if not protocol or not address:
+        problem = "not <protocol>/<address>"
+    elif protocol not in LINK_PROTOCOLS:
+        problem = f"no Zenoh link {protocol!r}; the links are {', '.join(LINK_PROTOCOLS)}"
+    elif protocol not in _IP_LINKS:
+        return endpoint
+    elif not colon or not host.strip("[]"):
+        problem = f"{protocol} needs <host>:<port>"
+    elif not port.isdigit():
+        problem = f"port {port!r} is not a number"
+    elif not lowest <= int(port) <= 65535:
+        problem = f"port {port} outside {lowest}..65535"
+    else:
+        return endpoint
+    raise UserError(f"{where} {endpoint}: {problem} (e.g. tcp/127.0.0.1:{DEFAULT_PORT})")
+
+
+def _endpoint_list(endpoints: list[str] | str, where: str, *, listen: bool = False) -> list[str]:
+    """Override endpoints (a list or comma-separated), each checked."""
+    if isinstance(endpoints, str):
+        endpoints = [e.strip() for e in endpoints.split(",") if e.strip()]
+    return [check_endpoint(e, where, listen=listen) for e in endpoints]
 
 
 def _set(cfg: dict, path: str, value: Any) -> None:
@@ -61,46 +163,76 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         a dict is taken as the configuration itself (copied).
     connect, listen : list of str or comma-separated str, optional
         Replace the connect / listen endpoints (default connect: ``$PICKASSIST_ZENOH_CONNECT``
-        when set, for clients and peers).
+        when set, for clients and peers); each is checked (:func:`check_endpoint`), a bad
+        connect endpoint named as ``--connect``'s.
     mode : str, optional
         Replace the mode (``client``, ``peer``, ``router``).
 
     Raises
     ------
     UserError
-        The file is missing or not valid JSON5 (the message names file, line and column).
+        The file is missing, not valid JSON5, has a field this module reads or sets of the
+        wrong type, or is refused by Zenoh; the message names the file, and the line and
+        column where known.
     """
     if isinstance(name, dict):
         cfg = copy.deepcopy(name)
+        where = "Zenoh configuration"
     else:
         path = config_path(name or os.environ.get(ENV_CONFIG) or "client")
+        where = f"Zenoh configuration {path}"
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
-            raise UserError(f"Zenoh configuration {path} not found (configurations live in {CONFIG_DIR})") from None
+            raise UserError(f"{where} not found (configurations live in {CONFIG_DIR})") from None
+        except UnicodeDecodeError as exc:  # a recording or a binary given by mistake
+            raise UserError(f"{where}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
         except OSError as exc:  # a folder, or not readable
-            raise UserError(f"Zenoh configuration {path}: {exc.strerror}") from None
+            raise UserError(f"{where}: {exc.strerror}") from None
         try:
             cfg = json5.loads(text)
         except ValueError as exc:
-            raise UserError(f"Zenoh configuration {path}: {exc}") from None
+            at = _JSON5_AT.match(str(exc))  # json5 names the text "<string>"
+            raise UserError(f"{where}: line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at
+                            else f"{where}: {exc}") from None
         if not isinstance(cfg, dict):
-            raise UserError(f"Zenoh configuration {path}: top level must be an object")
+            raise UserError(f"{where}: top level must be an object")
+    _check_shape(cfg, where)
     if mode:
         cfg["mode"] = mode
+    connect_from = "--connect"
     if connect is None and cfg.get("mode", "peer") != "router" and os.environ.get(ENV_CONNECT):
-        connect = os.environ[ENV_CONNECT]
-    if isinstance(connect, str):
-        connect = [e.strip() for e in connect.split(",") if e.strip()]
-    if isinstance(listen, str):
-        listen = [e.strip() for e in listen.split(",") if e.strip()]
+        connect, connect_from = os.environ[ENV_CONNECT], ENV_CONNECT
     if connect is not None:
-        _set(cfg, "connect/endpoints", list(connect))
+        _set(cfg, "connect/endpoints", _endpoint_list(connect, connect_from))
     if listen is not None:
-        _set(cfg, "listen/endpoints", list(listen))
+        _set(cfg, "listen/endpoints", _endpoint_list(listen, "listen endpoint", listen=True))
     # Never scout the LAN, whatever a file says.
     _set(cfg, "scouting/multicast/enabled", False)
+    _check_with_zenoh(cfg, where, None if isinstance(name, dict) else path)
     return cfg
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """What a Zenoh error says, without where in Zenoh's Rust source it was raised."""
+    return _RUST_SOURCE.sub("", str(exc))
+
+
+def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
+    """Zenoh's own check of the whole configuration where it is loaded: an unknown field or
+    a bad value is refused naming ``where`` (and the line and column Zenoh finds it at in
+    ``path``), not when a service opens its session, with the file long forgotten."""
+    try:
+        zenoh.Config.from_json5(json.dumps(cfg))
+    except zenoh.ZError as exc:
+        at = ""
+        if path is not None:
+            try:  # only Zenoh's reading of the file itself tells where in it
+                zenoh.Config.from_file(str(path))
+            except zenoh.ZError as in_file:
+                found = _ZENOH_AT.search(str(in_file))
+                at = f": line {found[1]}, column {found[2]}" if found else ""
+        raise UserError(f"{where}{at}: {zenoh_reason(exc)}") from None
 
 
 def to_zenoh(cfg: dict) -> zenoh.Config:
@@ -108,7 +240,7 @@ def to_zenoh(cfg: dict) -> zenoh.Config:
     try:
         return zenoh.Config.from_json5(json.dumps(cfg))
     except Exception as exc:  # zenoh.ZError on an unknown or badly typed field
-        raise UserError(f"bad Zenoh configuration: {exc}") from None
+        raise UserError(f"bad Zenoh configuration: {zenoh_reason(exc)}") from None
 
 
 def endpoints(cfg: dict, which: str = "connect") -> list[str]:
@@ -119,7 +251,15 @@ def endpoints(cfg: dict, which: str = "connect") -> list[str]:
     return list(ep)
 
 
-def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: float | None = None) -> zenoh.Session | None:
+WAIT_NOTICE_S = 5.0
+"""A client waiting this long for its router says so (``on_wait`` of :func:`open_session`):
+a service's log said only "opening Zenoh session", the same as a hang."""
+WAIT_REPEAT_S = 20.0
+"""And again this often while it waits."""
+
+
+def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: float | None = None,
+                 on_wait: Callable[[float], Any] | None = None) -> zenoh.Session | None:
     """Open a Zenoh session.
 
     Parameters
@@ -134,6 +274,10 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
     wait_s : float, optional
         For command-line tools: wait at most this long for the router, then raise
         UserError naming the endpoints (instead of waiting forever as services do).
+    on_wait : callable, optional
+        Without ``wait_s``: called with the seconds waited so far once the session has not
+        opened after :data:`WAIT_NOTICE_S`, then every :data:`WAIT_REPEAT_S` (to say that
+        it waits for its router).
     """
     if wait_s is not None:
         cfg = copy.deepcopy(cfg)
@@ -144,7 +288,7 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             return zenoh.open(to_zenoh(cfg))
         except zenoh.ZError as exc:
             raise UserError(f"no Zenoh router reachable at {', '.join(endpoints(cfg)) or '(none)'} "
-                            f"within {wait_s:g} s ({exc})") from None
+                            f"within {wait_s:g} s ({zenoh_reason(exc)})") from None
     zcfg = to_zenoh(cfg)
     result: dict[str, Any] = {}
     done = threading.Event()
@@ -158,11 +302,18 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             done.set()
 
     threading.Thread(target=_open, name="zenoh-open", daemon=True).start()
+    started, next_notice = time.monotonic(), WAIT_NOTICE_S
     while not done.wait(0.05):
         if stop is not None and stop.is_set():
             return None  # the helper thread is abandoned; it dies with the process
+        waited = time.monotonic() - started
+        if on_wait is not None and waited >= next_notice:
+            on_wait(waited)
+            next_notice += WAIT_REPEAT_S
     if "error" in result:
-        raise UserError(f"cannot open Zenoh session ({', '.join(endpoints(cfg))}): {result['error']}")
+        links = "; ".join(f"{which} {', '.join(endpoints(cfg, which))}" for which in ("connect", "listen")
+                          if endpoints(cfg, which))
+        raise UserError(f"cannot open Zenoh session ({links}): {zenoh_reason(result['error'])}")
     return result["session"]
 
 
