@@ -67,11 +67,15 @@ def _make_folder(folder: Path, what: str | None, named: Path) -> None:
     except PermissionError:
         raise UserError(f"{_named(named, what)}: cannot make folder {folder} (permission denied)") from None
     except OSError as exc:  # a read-only file system, /proc, ...
-        raise UserError(f"{_named(named, what)}: cannot make folder {folder} ({exc.strerror})") from None
+        raise UserError(f"{_named(named, what)}: cannot make folder {folder} ({_reason(exc)})") from None
     # an existing folder may still refuse files (permissions, an immutable or read-only
     # mount, /sys): found by writing one, as the access bits do not tell root the answer
     try:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
             pass
     except OSError as exc:
-        raise UserError(f"{_named(named, what)}: cannot write in {folder} ({exc.strerror})") from None
+        raise UserError(f"{_named(named, what)}: cannot write in {folder} ({_reason(exc)})") from None
+
+
+def _reason(exc: OSError) -> str:
+    return (exc.strerror or type(exc).__name__).lower()

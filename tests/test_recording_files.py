@@ -316,14 +316,14 @@ def test_an_unwritable_output_is_an_error_naming_it(tmp_path, lock_folder):
     lock_folder(unwritable_dir)
     src = tmp_path / "r.mcap"
     _write(src, n=3)
-    with pytest.raises(UserError, match=rf"ro/x.mcap: cannot write \((permission denied|operation not permitted)\)$"):
+    with pytest.raises(UserError, match=r"ro/x.mcap: cannot write in \S+/ro \((permission denied|operation not permitted)\)$"):
         export_json(src, unwritable_dir / "x.mcap")
-    with pytest.raises(UserError, match=r"ro/x.mcap: cannot write \("):
+    with pytest.raises(UserError, match=r"ro/x.mcap: cannot write (in \S+ )?\("):
         recover(src, unwritable_dir / "x.mcap")
     cut = unwritable_dir / "cut.mcap"
     before = cut.read_bytes()
-    with pytest.raises(UserError, match=r"ro/cut.mcap: cannot write \(.*\); give -o OUT in a folder you can write"):
+    with pytest.raises(UserError, match=r"ro/cut.mcap: cannot write (in \S+ )?\(.*\); give -o OUT in a folder you can write"):
         recover(cut)
-    with pytest.raises(UserError, match=r"ro/w.mcap: cannot write \("):
+    with pytest.raises(UserError, match=r"ro/w.mcap: cannot write (in \S+ )?\("):
         RecordingWriter(unwritable_dir / "w.mcap")
     assert [p.name for p in unwritable_dir.iterdir()] == ["cut.mcap"] and cut.read_bytes() == before

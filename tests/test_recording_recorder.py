@@ -277,12 +277,12 @@ def test_an_unwritable_out_or_dir_is_an_error_naming_the_file(tmp_path, lock_fol
     ap = argparse.ArgumentParser()
     add_arguments(ap)
     for argv in (["--out", str(ro / "x.mcap")], ["--dir", str(ro)]):
-        with pytest.raises(UserError, match=rf"{ro}/\S+\.mcap: cannot write \("):
+        with pytest.raises(UserError, match=rf"{ro}(/\S+\.mcap)?: cannot write in {ro} \("):
             from_args(ap.parse_args(argv + ["--connect", "tcp/127.0.0.1:9"]))
         assert recorder_main(argv + ["--connect", "tcp/127.0.0.1:9"]) == 2
         assert "recorder: error: " in capsys.readouterr().err
     assert cli_main(["record", "-o", str(ro / "x.mcap"), "--connect", "tcp/127.0.0.1:9"]) == 2
-    assert f"pickassist record: error: {ro / 'x.mcap'}: cannot write (" in capsys.readouterr().err
+    assert f"pickassist record: error: --out {ro / 'x.mcap'}: cannot write in {ro} (" in capsys.readouterr().err
     assert list(ro.iterdir()) == []
 
 
@@ -293,7 +293,7 @@ def test_a_recorder_that_never_connects_leaves_no_file_to_block_the_retry(tmp_pa
     from pickassist.errors import UserError
 
     out = tmp_path / "run.mcap"
-    with pytest.raises(UserError, match="bad Zenoh configuration"):
+    with pytest.raises(UserError, match="unknown variant `bogus`"):
         Recorder(out, dict(client_config(zenoh_port), mode="bogus")).run(install_signals=False)
     assert not out.exists()
     rec = Recorder(out, client_config(zenoh_port)).start(wait_ready_s=None)  # no router on that port
@@ -301,3 +301,27 @@ def test_a_recorder_that_never_connects_leaves_no_file_to_block_the_retry(tmp_pa
     assert out.exists()  # opened before connecting: a bad path is refused at once
     rec.stop()
     assert not out.exists()
+
+
+def test_the_recorder_refuses_a_binary_run_config_and_a_session_zenoh_refuses_in_one_line(tmp_path, capfd):
+    """A UnicodeDecodeError traceback for the first; for the second a UserError traceback
+    from run(), outside the recorder main's handling (a listening port in use)."""
+    import socket
+
+    from services.recorder.recorder import main as recorder_main
+
+    binary = tmp_path / "run.json5"
+    binary.write_bytes(b"\x89MCAP0\r\n\x00\xff")
+    assert recorder_main(["--out", str(tmp_path / "a.mcap"), "--run-config", str(binary),
+                          "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert f"recorder: error: --run-config {binary}: not UTF-8 text" in capfd.readouterr().err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        cfg = tmp_path / "peer.json5"
+        cfg.write_text('{mode: "peer", listen: {endpoints: ["tcp/127.0.0.1:%d"]}, '
+                       'scouting: {multicast: {enabled: false}}}' % taken.getsockname()[1])
+        assert recorder_main(["--out", str(tmp_path / "b.mcap"), "--config", str(cfg)]) == 2
+    err = capfd.readouterr().err
+    assert "recorder: error: cannot open Zenoh session" in err and "Traceback" not in err
+    assert not (tmp_path / "b.mcap").exists()

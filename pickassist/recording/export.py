@@ -85,9 +85,9 @@ def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = T
     dst = Path(dst)
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise UserError(f"{dst}: that is the recording being exported; give another output file")
+    output_file(dst)  # (a folder given for ``dst`` is named as such, not as "exists")
     if dst.exists() and not force:  # an export (or a recording) made before is not lost to a typo
         raise UserError(f"{dst} exists: give another file, or --force to overwrite it")
-    output_file(dst)
     tmp = dst.with_name(dst.name + ".exporting")
     try:
         out = _export_to(src, create_file(tmp, named=str(dst)), images)

@@ -155,7 +155,9 @@ def from_args(args: argparse.Namespace) -> Recorder:
     if args.run_config:
         p = input_file(args.run_config, "--run-config")
         try:
-            meta["run_config"] = json5.loads(p.read_text())
+            meta["run_config"] = json5.loads(p.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as exc:
+            raise UserError(f"--run-config {p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
         except ValueError as exc:
             raise UserError(f"--run-config {p}: {exc}") from None
     if not 0 < args.flush_interval <= 1.0:
@@ -179,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         rec = from_args(args)
+        print(json.dumps({"recording": str(rec.path)}), flush=True)
+        return rec.run()  # (Zenoh refuses a listening port in use only when the session opens)
     except UserError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
         return 2
-    print(json.dumps({"recording": str(rec.path)}), flush=True)
-    return rec.run()
