@@ -164,3 +164,20 @@ def test_regenerate_keeps_no_recording_of_a_run_in_which_a_service_died(tmp_path
                "--model", str(RECORDINGS / "model.msgpack")])
     assert rc == 1 and kept.read_bytes() == before
     assert "OCWC: a service died during the run (recorder x1)" in capsys.readouterr().out
+
+
+def test_regress_names_a_folder_or_a_missing_dir_and_warns_of_a_task_the_model_lacks(tmp_path, capsys):
+    """A folder was "no such recording", a missing --dir "no recordings"; repredicting with a
+    model without the run's task exited 0 without a word."""
+    import msgpack
+
+    assert main(["regress", "executor", str(tmp_path)]) == 2
+    assert f"{tmp_path}: is a folder, not a recording" in capsys.readouterr().err
+    assert main(["regress", "check", "--dir", str(tmp_path / "nope")]) == 2
+    assert f"--dir {tmp_path / 'nope'}: no such folder" in capsys.readouterr().err
+    doc = msgpack.unpackb((RECORDINGS / "model.msgpack").read_bytes(), raw=False)
+    doc["tasks"] = {k: v for k, v in doc["tasks"].items() if k != "OCWC"}
+    lacking = tmp_path / "no_ocwc.msgpack"
+    lacking.write_bytes(msgpack.packb(doc, use_bin_type=True))
+    assert main(["regress", "executor", str(RECORDINGS / "OCWC.mcap"), "--repredict", str(lacking)]) == 0
+    assert f"decided OCWC, which {lacking} has no model of" in capsys.readouterr().err

@@ -102,3 +102,17 @@ def test_the_exit_status_says_whether_every_run_succeeded(tmp_path, monkeypatch,
     assert main(["scenario", "OCWC", "--runs", "2", "--out", str(tmp_path / "o")]) == status
     assert f"{sum(successes)}/2 runs succeeded" in capsys.readouterr().out
     assert (tmp_path / "o" / "summary.md").read_text().count("| OCWC |") == 2
+
+
+def test_env_takes_the_table_name_and_excludes_obstacle(capsys):
+    """The help said env1..env9 and the option wanted 5 ("invalid int value: 'env5'");
+    --env with --obstacle ran the obstacle under the env's name."""
+    from pickassist.cli import build_parser, main
+
+    for given in ("env5", "5", "ENV5"):
+        assert build_parser().parse_args(["scenario", "OCWC", "--env", given]).env == 5
+    for argv, says in ((["--env", "env10"], "argument --env: Table 1 has env1..env9 (or 1..9); got 'env10'"),
+                       (["--env", "5", "--obstacle", "0.1,0.2"], "argument --obstacle: not allowed with argument --env")):
+        with pytest.raises(SystemExit) as exc:
+            main(["scenario", "OCWC", *argv])
+        assert exc.value.code == 2 and says in capsys.readouterr().err

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 from pickassist.errors import UserError
-from pickassist.paths import output_folder
+from pickassist.paths import input_file, output_folder
 
 RECORDINGS = Path(__file__).resolve().parents[2] / "tests" / "recordings"
 
@@ -52,6 +53,8 @@ def register(sub) -> None:
 
 
 def _recordings(folder: Path) -> list[Path]:
+    if not folder.is_dir():  # (was "no recordings" for a missing folder, or for a file)
+        raise UserError(f"--dir {folder}: {'is a file, not a folder' if folder.exists() else 'no such folder'}")
     files = sorted(folder.glob("*.mcap"))
     if not files:
         raise UserError(f"{folder}: no recordings (make them with `pickassist regress regenerate`)")
@@ -98,8 +101,7 @@ def executor(args) -> int:
     from pickassist.cstdout import c_stdout_to_stderr
     from pickassist.recording.reader import scan
 
-    if not args.recording.is_file():
-        raise UserError(f"{args.recording}: no such recording")
+    input_file(args.recording, kind="recording")  # (a folder was "no such recording")
     res = scan(args.recording)
     if not res.messages:
         raise UserError(f"{args.recording}: no messages to replay ({res.problem or 'empty recording'})")
@@ -114,6 +116,7 @@ def executor(args) -> int:
             from pickassist.predictor_core import PredictorCore
 
             models, _ = load_model(args.repredict)  # a bad or mismatched file: UserError naming it
+            _warn_of_tasks_not_in(models, args.recording, args.repredict)
             predictor = PredictorCore(models)
         r = replay_executor(args.recording, acceleration_scale=scale, predictor=predictor)
     t0 = min([s["stamp_ns"] for s in r.statuses + r.diagnostics], default=0)
@@ -130,6 +133,21 @@ def executor(args) -> int:
         print(f"least TCP distance to the true box: {r.min_box_distance * 1000:.1f} mm "
               f"at {(r.min_box_distance_at_ns - t0) * 1e-9:.2f} s")
     return 0
+
+
+def _warn_of_tasks_not_in(models: dict, recording: Path, model: Path) -> None:
+    """Say so if the run decided a task the model does not hold: repredicted, that run
+    cannot come out as it did (it exited 0 without a word)."""
+    from pickassist.bus.keys import key_for
+    from pickassist.recording.reader import iter_messages
+
+    decided = {m.message.get("decided") for m in iter_messages(recording, keys=[key_for("task_intent")],
+                                                               skip_invalid=True)} - {None}
+    missing = sorted(decided - set(models))
+    if missing:
+        print(f"warning: {recording} decided {', '.join(missing)}, which {model} has no model of "
+              f"(it has {', '.join(sorted(models))}): the repredicted run cannot decide it",
+              file=sys.stderr, flush=True)
 
 
 def _counts(path: Path) -> dict:

@@ -54,15 +54,24 @@ def _obstacle(text: str) -> dict:
     return {"width": w, "height": h}
 
 
+def _env(text: str) -> int:
+    """``--env``: a Table 1 obstacle, ``env5`` or ``5``."""
+    digits = text[3:] if text.lower().startswith("env") else text
+    if not digits.isdigit() or not 1 <= int(digits) <= 9:
+        raise argparse.ArgumentTypeError(f"Table 1 has env1..env9 (or 1..9); got {text!r}")
+    return int(digits)
+
+
 def register(sub) -> None:
     p = sub.add_parser("scenario", help="run a task end to end in the simulated cell and report",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("name", choices=[*SCENARIO_FILES, "all"])
     p.add_argument("--seed", type=non_negative_int, default=0, help="first seed (held-out person = 1000 + seed)")
     p.add_argument("--runs", type=int, default=1, help="seeded runs per scenario")
-    p.add_argument("--env", type=int, default=None, help="OCWC: Table 1 obstacle env1..env9")
-    p.add_argument("--obstacle", type=_obstacle, default=None,
-                   help="OCWC: WIDTH,HEIGHT (m), e.g. an unseen 0.175,0.222")
+    box = p.add_mutually_exclusive_group()  # (both were taken: the run used the obstacle, named env)
+    box.add_argument("--env", type=_env, default=None, help="OCWC: Table 1 obstacle env1..env9 (or 1..9)")
+    box.add_argument("--obstacle", type=_obstacle, default=None,
+                     help="OCWC: WIDTH,HEIGHT (m), e.g. an unseen 0.175,0.222")
     p.add_argument("--model", default="out/model.msgpack")
     p.add_argument("--out", type=Path, default=Path("out/scenarios"))
     p.add_argument("--timeout", type=positive(float), default=40.0,
@@ -211,8 +220,6 @@ def run(args) -> int:
         raise UserError("--runs must be at least 1")
     if (args.env is not None or args.obstacle is not None) and args.name not in ("OCWC", "all"):
         raise UserError("--env and --obstacle choose the covering task's box (OCWC)")
-    if args.env is not None and not 1 <= args.env <= 9:
-        raise UserError(f"--env {args.env}: Table 1 has env1..env9")
     check_port(args.port)
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
     output_folder(args.out, "--out")
