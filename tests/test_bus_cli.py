@@ -40,7 +40,8 @@ def test_info_export_and_recover(tmp_path, capsys):
     assert "hands/right" in out and "pickassist.hand_observation" in out and "seeds" in out
     assert main(["info", str(tmp_path / "cut.mcap")]) == 0
     out, err = capsys.readouterr()
-    assert "damaged:   cut off at byte 1557, before its footer" in out
+    # (the size varies with the git revision stored in the file: "+dirty" or not)
+    assert f"damaged:   cut off at byte {(tmp_path / 'cut.mcap').stat().st_size}, before its footer" in out
     assert f"warning: {tmp_path / 'cut.mcap'} is damaged" in err and "record recover" in err
     assert main(["record", "recover", str(tmp_path / "cut.mcap")]) == 0
     rec = json.loads(capsys.readouterr().out)
