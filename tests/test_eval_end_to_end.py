@@ -48,7 +48,7 @@ def test_eval_writes_every_experiment(small_ocwc, tmp_path):
     assert "Targets" in md and "SUII" in md
 
 
-def test_eval_on_a_set_without_environment_skips_what_needs_one(tmp_path):
+def test_eval_on_a_set_without_environment_skips_what_needs_one(tmp_path, capsys):
     save_demo_set(synth_assembly_all(seed=1, n_demos=4), tmp_path / "asm")
     out = tmp_path / "eval"
     rc = main(["eval", str(tmp_path / "asm"), "-o", str(out), "--ratios", "0.3",
@@ -57,6 +57,13 @@ def test_eval_on_a_set_without_environment_skips_what_needs_one(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert set(report["summary"]) == {"phase"}
     assert set(report["skipped"]) == {"env_loo", "env_trials", "unseen"}
+    assert "skipped env_loo: the set has no environment parameters" in capsys.readouterr().out
+    # asking for it alone wrote an empty report, exit 0, the reason inside report.json only
+    rc = main(["eval", str(tmp_path / "asm"), "-o", str(tmp_path / "only"), "--only", "env_loo", "--no-progress"])
+    assert rc == 2
+    assert ("--only: nothing to run: env_loo skipped, the set has no environment parameters"
+            in capsys.readouterr().err)
+    assert not (tmp_path / "only" / "report.json").exists()
 
 
 def test_eval_rejects_bad_arguments_with_one_line(tmp_path, capsys, small_ocwc):

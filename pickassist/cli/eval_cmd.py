@@ -134,5 +134,8 @@ def run(args) -> int:
     }
     write_json(out / "report.json", report)
     write_markdown(out / "report.md", report)
+    for name, why in plan.skipped.items():
+        if args.only is None or name in args.only:
+            print(f"skipped {name}: {why}")
     print(f"wrote {out / 'report.json'}, {out / 'report.md'} and {len(plots)} plots")
     return 0

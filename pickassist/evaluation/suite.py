@@ -113,6 +113,9 @@ def plan_for(demo_set: DemoSet, *, test_demos: Sequence[int] | None = None, all_
             raise UserError(f"--only: unknown experiment(s) {sorted(unknown)}; "
                             "choose from phase, env_loo, env_trials, unseen")
         steps = [s for s in steps if s.experiment in only]
+        if not steps:  # (it wrote an empty report and said why only inside report.json)
+            raise UserError("--only: nothing to run: " + "; ".join(
+                f"{name} skipped, {skipped[name]}" for name in only if name in skipped))
     return EvalPlan(steps, skipped, tests, trial_idx)
 
 
