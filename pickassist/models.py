@@ -263,9 +263,11 @@ def load_model(path: str | Path, expect_hash: str | None = None) -> tuple[dict[s
         doc = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=True)
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
         raise UserError(f"{path}: not a PickAssist model file (msgpack: {exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise UserError(f"{path}: format {got!r} is not {MODEL_FORMAT!r}")
+    if not isinstance(doc, dict):  # (was "format 'list' is not ...")
+        raise UserError(f"{path}: not a PickAssist model file (a msgpack {type(doc).__name__}, not a map "
+                        f"with format {MODEL_FORMAT!r})")
+    if doc.get("format") != MODEL_FORMAT:
+        raise UserError(f"{path}: format {doc.get('format')!r} is not {MODEL_FORMAT!r}")
     cfg_raw = r.get(doc, "config", "model", dict)
     known = {f.name for f in fields(ForecastConfig)}
     if set(cfg_raw) != known:

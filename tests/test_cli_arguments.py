@@ -63,3 +63,35 @@ def test_an_output_that_cannot_be_written_is_refused_before_anything_starts(caps
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert expected in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("service", ["tracker", "obstacle", "grasp"])
+def test_an_empty_camera_name_is_a_usage_error_naming_the_option(capsys, service):
+    """It was refused only as the subscription was made: "camera_frame name ''"."""
+    import importlib
+
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(f"services.{service}.service").main(["--camera", ""])
+    assert exc.value.code == 2
+    assert "argument --camera: camera name '' is not a valid key segment" in capsys.readouterr().err
+
+
+def test_small_option_values_name_what_was_given(tmp_path, capsys):
+    """--expect-size 0x0 was taken (and every frame then refused); --flush-interval 5 did not
+    say what it got; a model file holding a list said "format 'list'"."""
+    import msgpack
+
+    from pickassist.errors import UserError
+    from pickassist.models import load_model
+    from services.recorder.recorder import main as recorder_main
+    from services.tracker.service import main as tracker_main
+
+    assert tracker_main(["--expect-size", "0x0", "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert "--expect-size '0x0': width and height must lie in 1..8192 pixels" in capsys.readouterr().err
+    assert recorder_main(["--out", str(tmp_path / "r.mcap"), "--flush-interval", "5",
+                          "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert "--flush-interval must be in (0, 1] seconds, got 5" in capsys.readouterr().err
+    listed = tmp_path / "list.msgpack"
+    listed.write_bytes(msgpack.packb([1, 2, 3]))
+    with pytest.raises(UserError, match=r"not a PickAssist model file \(a msgpack list, not a map"):
+        load_model(listed)

@@ -80,3 +80,14 @@ def forecast_config(args: argparse.Namespace):
     if problems:
         raise UserError("; ".join(f"--{name.replace('_', '-')}: {why}" for name, why in problems))
     return config
+
+
+def camera_name(text: str) -> str:
+    """``--camera``: one key segment (``camera/<name>/rgbd``); was refused only when the
+    subscription was made, as "camera_frame name ''"."""
+    from pickassist.bus.keys import check_segment
+
+    try:
+        return check_segment(text, "camera name")
+    except UserError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

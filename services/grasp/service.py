@@ -30,6 +30,7 @@ import argparse
 
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
+from pickassist.cli.arg_types import camera_name
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
 from pickassist.perception.grasp import GraspConfig, GraspDetector
@@ -122,7 +123,8 @@ class GraspService:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.grasp", description=__doc__.splitlines()[0])
-    ap.add_argument("--camera", default="scene", help="camera name (camera/<name>/rgbd), default scene")
+    ap.add_argument("--camera", type=camera_name, default="scene",
+                    help="camera name (camera/<name>/rgbd), default scene")
     ap.add_argument("--period-s", type=float, default=0.2, help="look at most at one frame per period (s)")
     ap.add_argument("--min-interval-s", type=float, default=0.5,
                     help="least frame time between detections while the scene changes (s)")

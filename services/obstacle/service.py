@@ -20,6 +20,7 @@ import argparse
 
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
+from pickassist.cli.arg_types import camera_name
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
 from pickassist.perception.obstacle import ObstacleConfig, ObstacleEstimator, PublishGate
@@ -100,7 +101,8 @@ class ObstacleService:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.obstacle", description=__doc__.splitlines()[0])
-    ap.add_argument("--camera", default="scene", help="camera name (camera/<name>/rgbd), default scene")
+    ap.add_argument("--camera", type=camera_name, default="scene",
+                    help="camera name (camera/<name>/rgbd), default scene")
     ap.add_argument("--period-s", type=float, default=0.2, help="measure at most one frame per period (s)")
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     ap.add_argument("--no-self-filter", action="store_true",

@@ -161,7 +161,7 @@ def from_args(args: argparse.Namespace) -> Recorder:
         except ValueError as exc:
             raise UserError(f"--run-config {p}: {exc}") from None
     if not 0 < args.flush_interval <= 1.0:
-        raise UserError("--flush-interval must be in (0, 1] seconds")
+        raise UserError(f"--flush-interval must be in (0, 1] seconds, got {args.flush_interval:g}")
     if args.out:
         path = output_file(args.out, "--out")
     else:

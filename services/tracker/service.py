@@ -17,6 +17,7 @@ import argparse
 
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
+from pickassist.cli.arg_types import camera_name
 from pickassist.errors import UserError
 from pickassist.perception.frames import BadFrameReporter, FrameError, decode_frame
 from pickassist.perception.tracker import HandTracker, TrackerConfig
@@ -84,12 +85,15 @@ def _size(text: str | None):
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise UserError(f"--expect-size must look like 320x240, got {text!r}") from None
+    if not (1 <= w <= 8192 and 1 <= h <= 8192):  # (0x0 was taken, and refused every frame)
+        raise UserError(f"--expect-size {text!r}: width and height must lie in 1..8192 pixels")
     return w, h
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.tracker", description=__doc__.splitlines()[0])
-    ap.add_argument("--camera", default="hand", help="camera name (camera/<name>/rgbd), default hand")
+    ap.add_argument("--camera", type=camera_name, default="hand",
+                    help="camera name (camera/<name>/rgbd), default hand")
     ap.add_argument("--side", default="right", help="hand side published (hands/<side>), default right")
     ap.add_argument("--expect-size", default=None, help="reject frames of any other size, e.g. 320x240")
     add_bus_arguments(ap)
