@@ -114,11 +114,18 @@ LONG_CONTROL_GAP_NS = 45_000_000
 """A ``robot/state`` interval this long is a stall of the 100 Hz control loop (under 22 Hz)."""
 
 
-def _control_gaps(states: list[dict], task_stamps: list[int]) -> dict | None:
+def _control_gaps(states: list[dict], task_stamps: list[int], done_ns: int | None = None) -> dict | None:
     """Intervals between ``robot/state`` messages while the task ran (its first to last
     ``task/status``): median, p99 and longest (ms), and how many were
     :data:`LONG_CONTROL_GAP_NS` or longer.  The executor plans its own moves on its control
-    thread, and a step that plans one publishes late."""
+    thread, and a step that plans one publishes late.
+
+    ``stalled_before_done_ms``: what the long intervals before ``done_ns`` (the matching
+    subtask's end) lasted beyond the median one.  The step after a long one makes the
+    lost time up in sub-steps (``ExecutorCore.step``), so a move planned in it starts at
+    the planning step's stamp, as if planning took no time; an arm that waited for its
+    planner would end its subtask up to this much later.
+    """
     if not task_stamps or len(states) < 2:
         return None
     t = np.array([s["stamp_ns"] for s in states], dtype=np.int64)
@@ -126,8 +133,12 @@ def _control_gaps(states: list[dict], task_stamps: list[int]) -> dict | None:
     if len(t) < 2:
         return None
     gaps = np.diff(t)
-    return {"median_ms": float(np.median(gaps)) * 1e-6, "p99_ms": float(np.percentile(gaps, 99)) * 1e-6,
-            "max_ms": float(gaps.max()) * 1e-6, "long": int((gaps >= LONG_CONTROL_GAP_NS).sum())}
+    median = float(np.median(gaps))
+    long = gaps >= LONG_CONTROL_GAP_NS
+    before = long if done_ns is None else long & (t[1:] <= done_ns)
+    return {"median_ms": median * 1e-6, "p99_ms": float(np.percentile(gaps, 99)) * 1e-6,
+            "max_ms": float(gaps.max()) * 1e-6, "long": int(long.sum()),
+            "stalled_before_done_ms": float((gaps[before] - median).sum()) * 1e-6}
 
 
 def services_died(report: dict) -> str:
@@ -226,7 +237,6 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         if entry["start_ns"] and entry["end_ns"]:
             entry["duration_s"] = (entry["end_ns"] - entry["start_ns"]) * 1e-9
     report["subtasks"] = subtasks
-    report["control_gaps"] = _control_gaps(states, [s["stamp_ns"] for s in statuses if s.get("task") == task])
     done = [subtasks.get(n, {}).get("state") == "done" for n in expected_subtasks]
     report["completed"] = all(done)
     last_end = subtasks.get(expected_subtasks[-1], {}).get("end_ns") if expected_subtasks else None
@@ -236,6 +246,8 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
     # come after it.
     main = next((n for n in expected_subtasks if n in MATCHING_SUBTASKS), None)
     main_end = subtasks.get(main, {}).get("end_ns") if main else None
+    report["control_gaps"] = _control_gaps(states, [s["stamp_ns"] for s in statuses if s.get("task") == task],
+                                           main_end)
     report["finished_after_person_s"] = None if not (main_end and end_ns) else (main_end - end_ns) * 1e-9
     if main_end and states:
         hand = min(truths, key=lambda t: abs(t["stamp_ns"] - main_end))["hand"]

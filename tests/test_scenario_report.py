@@ -53,7 +53,8 @@ def test_measures_of_a_successful_handover():
     assert r["endpoint_error_at_done"] == pytest.approx(0.0, abs=1e-9)  # at the hand when HO ended
     assert r["completed"] and r["success"] and not r["wrong_decisions"]
     # robot/state every 10 ms from the task's first status (1.35 s) to its last (2.9 s)
-    assert r["control_gaps"] == pytest.approx({"median_ms": 10.0, "p99_ms": 10.0, "max_ms": 10.0, "long": 0})
+    assert r["control_gaps"] == pytest.approx({"median_ms": 10.0, "p99_ms": 10.0, "max_ms": 10.0, "long": 0,
+                                               "stalled_before_done_ms": 0.0})
 
 
 def test_a_stalled_control_loop_shows_in_the_control_gaps():
@@ -64,6 +65,12 @@ def test_a_stalled_control_loop_shows_in_the_control_gaps():
         T0 + S // 2 < m.message["stamp_ns"] < T0 + S // 2 + 200_000_000))]
     gaps = analyse_run(msgs, "OHTH_screwdriver", ("PUO", "HO", "CO-R"))["control_gaps"]
     assert gaps["max_ms"] == pytest.approx(60.0) and gaps["long"] == 1 and gaps["median_ms"] == pytest.approx(10.0)
+    # the stall came before HO ended (T0 + 2.5 s): 50 ms beyond the 10 ms period
+    assert gaps["stalled_before_done_ms"] == pytest.approx(50.0)
+    late = [m for m in _recording() if not (m.msg_type == "robot_state" and
+                                            T0 + 2.6 * S < m.message["stamp_ns"] < T0 + 2.6 * S + 60_000_000)]
+    after = analyse_run(late, "OHTH_screwdriver", ("PUO", "HO", "CO-R"))["control_gaps"]
+    assert after["long"] == 1 and after["stalled_before_done_ms"] == 0.0  # during CO-R, after HO's end
 
 
 def test_a_later_wrong_decision_or_a_protective_stop_is_a_failure():
