@@ -308,7 +308,11 @@ class Launcher:
             pass
 
     def run(self, until: Callable[[], bool] | None = None, period_s: float = 0.2) -> int:
-        """Supervise until SIGINT/SIGTERM (or ``until()`` is true), then stop everything."""
+        """Supervise until SIGINT/SIGTERM (or ``until()`` is true), then stop everything.
+
+        Returns 0, or 1 if a service died while the cell ran (restarted or not): ``up`` over
+        a service that only crash-looped exited 0, as if all had gone well.
+        """
         stop = SignalFlag()  # a handler that set an Event inside stop.wait() would hang
         previous = {}
         if threading.current_thread() is threading.main_thread():
@@ -322,4 +326,9 @@ class Launcher:
             self.stop()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-        return 0
+        died = {c.name: c.exits_while_running for c in self.children if c.exits_while_running}
+        if not died:
+            return 0
+        self.say("launcher", "died while the cell ran: " + ", ".join(f"{n} x{k}" for n, k in died.items())
+                 + " (exit status 1)")
+        return 1

@@ -131,6 +131,15 @@ def test_backoff_doubles_for_a_service_that_keeps_dying(tmp_path):
     assert "restarting in 0.5 s" in out.getvalue() and "restarting in 1.0 s" in out.getvalue()
 
 
+def test_a_run_in_which_a_service_died_ends_with_status_1_naming_it(tmp_path):
+    """``up`` over a predictor that could only crash-loop exited 0."""
+    out = io.StringIO()
+    launcher = Launcher(["predictor"], CellOptions(model=str(tmp_path / "none.msgpack")), port=0,
+                        out=out, max_backoff_s=0.5).start()
+    assert launcher.run(until=lambda: launcher.children[0].restarts >= 1) == 1
+    assert "died while the cell ran: predictor x" in out.getvalue()
+
+
 def test_service_commands_are_the_cell_services():
     opts = CellOptions(model="m.msgpack", scenario="s.json")
     for name in CELL_SERVICES:
