@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pickassist.errors import UserError
 
-__all__ = ["input_file", "output_file", "output_folder"]
+__all__ = ["input_file", "os_reason", "output_file", "output_folder", "refuse_existing"]
 
 
 def _named(path: Path, what: str | None) -> str:
@@ -67,15 +67,38 @@ def _make_folder(folder: Path, what: str | None, named: Path) -> None:
     except PermissionError:
         raise UserError(f"{_named(named, what)}: cannot make folder {folder} (permission denied)") from None
     except OSError as exc:  # a read-only file system, /proc, ...
-        raise UserError(f"{_named(named, what)}: cannot make folder {folder} ({_reason(exc)})") from None
+        raise UserError(f"{_named(named, what)}: cannot make folder {folder} ({os_reason(exc)})") from None
     # an existing folder may still refuse files (permissions, an immutable or read-only
     # mount, /sys): found by writing one, as the access bits do not tell root the answer
     try:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
             pass
     except OSError as exc:
-        raise UserError(f"{_named(named, what)}: cannot write in {folder} ({_reason(exc)})") from None
+        raise UserError(f"{_named(named, what)}: cannot write in {folder} ({os_reason(exc)})") from None
 
 
-def _reason(exc: OSError) -> str:
+def read_text(path: Path, where: str) -> str:
+    """``path``'s UTF-8 text; UserError starting with ``where`` (the file, and what it is
+    for) if it cannot be read or is not text (a recording or a binary given by mistake).
+    A missing file is left to the caller, as FileNotFoundError: some look elsewhere."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{where}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except FileNotFoundError:
+        raise
+    except OSError as exc:  # a folder, or not readable
+        raise UserError(f"{where}: {exc.strerror}") from None
+
+
+def os_reason(exc: OSError) -> str:
+    """Why an operating-system call failed, for a message: ``permission denied``."""
     return (exc.strerror or type(exc).__name__).lower()
+
+
+def refuse_existing(path: Path, force: bool, what: str | None = None) -> Path:
+    """``path``, unless it exists and ``force`` is not given: a recording, an export or a
+    model made before is not lost to a typo (UserError naming ``what``, the option)."""
+    if path.exists() and not force:
+        raise UserError(f"{_named(path, what)} exists: give another file, or --force to overwrite it")
+    return path

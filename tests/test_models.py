@@ -143,7 +143,7 @@ def test_train_replaces_a_model_file_only_with_force(model_file, tmp_path, capsy
     kept = tmp_path / "kept.msgpack"
     kept.write_bytes(model_file.read_bytes())
     assert main(["train", str(tmp_path / "nope"), "-o", str(kept)]) == 2
-    assert "exists; give --force to replace it" in capsys.readouterr().err
+    assert f"-o {kept} exists: give another file, or --force to overwrite it" in capsys.readouterr().err
     assert kept.read_bytes() == model_file.read_bytes()
 
 

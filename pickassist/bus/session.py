@@ -32,6 +32,7 @@ import json5
 import zenoh
 
 from pickassist.errors import UserError
+from pickassist.paths import read_text
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 ENV_CONFIG = "PICKASSIST_ZENOH_CONFIG"
@@ -182,13 +183,9 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         path = config_path(name or os.environ.get(ENV_CONFIG) or "client")
         where = f"Zenoh configuration {path}"
         try:
-            text = path.read_text(encoding="utf-8")
+            text = read_text(path, where)
         except FileNotFoundError:
             raise UserError(f"{where} not found (configurations live in {CONFIG_DIR})") from None
-        except UnicodeDecodeError as exc:  # a recording or a binary given by mistake
-            raise UserError(f"{where}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-        except OSError as exc:  # a folder, or not readable
-            raise UserError(f"{where}: {exc.strerror}") from None
         try:
             cfg = json5.loads(text)
         except ValueError as exc:

@@ -50,11 +50,12 @@ def key_expr(text: str) -> str:
     ZError, with a traceback, only when the subscriber was declared)."""
     import zenoh
 
+    from pickassist.bus.session import zenoh_reason
+
     try:
         zenoh.KeyExpr(text)
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at /")[0]  # (the rest is the Rust source line)
-        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {reason}") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {zenoh_reason(exc)}") from None
     return text
 
 

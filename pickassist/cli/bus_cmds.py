@@ -135,13 +135,13 @@ def _record(args) -> int:
 
 
 def _recover(args) -> int:
-    from pickassist.paths import output_file
+    from pickassist.paths import output_file, refuse_existing
     from pickassist.recording.recover import recover
 
     if args.recover_out:
         out = output_file(args.recover_out, "-o")  # the option named in the message
-        if out.exists() and not args.recover_force and out.resolve() != Path(args.file).resolve():
-            raise UserError(f"-o {out} exists: give another file, or --force to overwrite it")
+        if out.resolve() != Path(args.file).resolve():  # (that one recover refuses itself)
+            refuse_existing(out, args.recover_force, "-o")
     res = recover(args.file, args.recover_out)
     for b in res["bad_chunks"]:
         _warn(args, f"{args.file}: left out the chunk at byte {b['offset']}: it {b['reason']} "

@@ -78,10 +78,10 @@ def check(args) -> int:
     for f in _recordings(args.dir):
         # a cut-off or damaged file replays only its readable part, or nothing: that
         # part agreeing with itself says nothing about the rest
-        readable = scan(f)
-        if readable.problem is not None:
+        readable = scan(f, keep_messages=False)
+        if readable.damaged:
             bad += 1
-            print(f"{f.name}: DAMAGED recording ({readable.problem}; {len(readable.messages)} messages "
+            print(f"{f.name}: DAMAGED recording ({readable.problem}; {readable.message_count} messages "
                   "readable): restore it (git checkout) or make it anew (`pickassist regress regenerate`)")
             continue
         with c_stdout_to_stderr():  # pybullet's warnings as the self filter loads the arm
@@ -102,9 +102,10 @@ def executor(args) -> int:
     from pickassist.recording.reader import scan
 
     input_file(args.recording, kind="recording")  # (a folder was "no such recording")
-    res = scan(args.recording)
-    if not res.messages:
-        raise UserError(f"{args.recording}: no messages to replay ({res.problem or 'empty recording'})")
+    res = scan(args.recording, keep_messages=False)
+    res.require_messages()
+    if res.damaged:  # (replayed silently before; replay, info and export warn)
+        print(f"warning: {res.warning()}", file=sys.stderr, flush=True)
     with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
         from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE
         from pickassist.executor_replay import replay_executor

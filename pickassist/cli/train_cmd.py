@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pickassist.errors import UserError
-
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="fit EIProMP models per task and write a model file",
@@ -26,12 +24,10 @@ def run(args) -> int:
     from pickassist.cli.arg_types import forecast_config
     from pickassist.demos.format import demo_set_hash, load_demo_set
     from pickassist.models import save_model, train
-    from pickassist.paths import output_file
+    from pickassist.paths import output_file, refuse_existing
 
     config = forecast_config(args)
-    output_file(args.out, "-o")  # before the training, not after it
-    if args.out.exists() and not args.force:
-        raise UserError(f"-o {args.out}: exists; give --force to replace it")
+    refuse_existing(output_file(args.out, "-o"), args.force, "-o")  # before the training, not after it
     sets = {str(p): load_demo_set(p) for p in args.demos}
     models = train(sets, config, kind=args.kind)
     path = save_model(args.out, models, config, {k: demo_set_hash(v) for k, v in sets.items()})

@@ -24,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 from pickassist.bus.arrays import as_array
 from pickassist.bus.schemas import bundled_schema
 from pickassist.errors import UserError
-from pickassist.paths import output_file
+from pickassist.paths import output_file, refuse_existing
 from pickassist.recording.reader import iter_messages, metadata, scan
 from pickassist.recording.writer import LIBRARY, create_file, schema_name
 
@@ -85,9 +85,7 @@ def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = T
     dst = Path(dst)
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise UserError(f"{dst}: that is the recording being exported; give another output file")
-    output_file(dst)  # (a folder given for ``dst`` is named as such, not as "exists")
-    if dst.exists() and not force:  # an export (or a recording) made before is not lost to a typo
-        raise UserError(f"{dst} exists: give another file, or --force to overwrite it")
+    refuse_existing(output_file(dst), force)  # (a folder given for ``dst`` is named as such first)
     tmp = dst.with_name(dst.name + ".exporting")
     try:
         out = _export_to(src, create_file(tmp, named=str(dst)), images)

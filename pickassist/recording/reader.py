@@ -77,6 +77,9 @@ class BadChunk:
     reason: str
     messages: int = 0
 
+    def describe(self) -> str:
+        return f"the chunk at byte {self.offset} {self.reason} ({self.messages} messages lost)"
+
 
 @dataclass
 class ScanResult:
@@ -143,11 +146,6 @@ def _open(path: str | os.PathLike):
     return f
 
 
-def check_recording(path: str | os.PathLike) -> None:
-    """UserError, naming the file, if ``path`` is missing or not an MCAP recording."""
-    _open(path).close()
-
-
 def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
     """The records of ``chunk``, or none and why it cannot be used."""
     try:
@@ -160,9 +158,7 @@ def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
 
 def _problem(res: ScanResult, error: Exception | None) -> str | None:
     """One line on everything wrong with the scanned file, None if nothing is."""
-    parts = []
-    for b in res.bad_chunks:
-        parts.append(f"the chunk at byte {b.offset} {b.reason} ({b.messages} messages lost)")
+    parts = [b.describe() for b in res.bad_chunks]
     if res.size_bytes == 0:
         parts.append("the file is empty (0 bytes)")
     elif res.stopped_at is not None and (error is None or isinstance(error, (EndOfFile, struct.error))):
@@ -277,9 +273,25 @@ def iter_messages(path: str | os.PathLike, keys: Iterable[str] | None = None, de
         yield rm
 
 
+_WHOLE: dict[tuple, bool] = {}
+"""Whether a file, as (real path, size, mtime), scanned whole: callers read one recording
+several times (an executor replay 3-4, the regression's replays 3), and each read
+scanned every chunk again."""
+
+
+def _scanned_whole(path: str | os.PathLike) -> bool:
+    st = os.stat(path)
+    key = (os.path.realpath(path), st.st_size, st.st_mtime_ns)
+    if key not in _WHOLE:
+        if len(_WHOLE) > 256:
+            _WHOLE.clear()
+        _WHOLE[key] = not scan(path, keep_messages=False).damaged
+    return _WHOLE[key]
+
+
 def _channel_messages(path: str | os.PathLike) -> Iterator[tuple[Channel, Message]]:
     """(channel, message) in log-time order (ties: file order), of every whole chunk."""
-    if not scan(path, keep_messages=False).damaged:
+    if _scanned_whole(path):
         # Whole and closed: streamed chunk by chunk through its index (CRCs checked again,
         # in case the file changed since the scan).
         with _open(path) as f:
@@ -311,7 +323,7 @@ def recording_parts(path: str | os.PathLike) -> list[Path]:
 
 def metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """The file's metadata records by name (``pickassist.run``, ``pickassist.run_end``)."""
-    return {m.name: dict(m.metadata) for m in scan(path).metadata}
+    return {m.name: dict(m.metadata) for m in scan(path, keep_messages=False).metadata}
 
 
 def summary(path: str | os.PathLike) -> dict:

@@ -21,7 +21,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from pickassist.errors import UserError
-from pickassist.paths import output_file
+from pickassist.paths import os_reason, output_file
 from pickassist.recording.reader import ScanResult, scan
 from pickassist.recording.writer import LIBRARY, PROFILE, create_file
 
@@ -71,8 +71,7 @@ def _keep(src: Path, backup: Path) -> None:
     try:
         os.link(src, backup)
     except OSError as exc:
-        reason = (exc.strerror or type(exc).__name__).lower()
-        raise UserError(f"{src}: cannot keep the damaged original as {backup} ({reason}); "
+        raise UserError(f"{src}: cannot keep the damaged original as {backup} ({os_reason(exc)}); "
                         f"give -o OUT to recover into another file") from None
 
 

@@ -31,7 +31,7 @@ from pickassist import __version__
 from pickassist.bus.keys import parse_key
 from pickassist.bus.schemas import SCHEMA_VERSION, schema_bytes
 from pickassist.errors import UserError
-from pickassist.paths import output_file
+from pickassist.paths import os_reason, output_file
 
 PROFILE = ""  # no ROS profile: msgpack + jsonschema
 LIBRARY = f"pickassist {__version__}"
@@ -54,8 +54,7 @@ def create_file(path: str | os.PathLike, named: str | None = None, hint: str = "
     try:
         return open(path, "wb")
     except OSError as exc:
-        reason = (exc.strerror or type(exc).__name__).lower()
-        raise UserError(f"{named or path}: cannot write ({reason}){hint}") from None
+        raise UserError(f"{named or path}: cannot write ({os_reason(exc)}){hint}") from None
 
 
 def git_revision(repo: str | os.PathLike | None = None) -> str:

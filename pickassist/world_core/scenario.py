@@ -35,6 +35,7 @@ import numpy as np
 from pickassist.errors import UserError
 from pickassist.executor_core.tasks import TASKS
 from pickassist.geometry import OBSTACLE_GRID
+from pickassist.paths import read_text
 
 __all__ = ["HandTrajectory", "Scenario", "SYNTH_TASK", "load_scenario"]
 
@@ -186,11 +187,9 @@ def load_scenario(path) -> Scenario:
     """Read a scenario JSON file; UserError naming the file (and line) on any mistake."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:  # a binary file given by mistake
-        raise UserError(f"{p}: not a scenario: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-    except OSError as exc:
-        raise UserError(f"{p}: cannot read scenario: {exc.strerror}") from None
+        text = read_text(p, f"{p}: not a scenario")
+    except FileNotFoundError:
+        raise UserError(f"{p}: no such scenario file") from None
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as exc:

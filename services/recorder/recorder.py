@@ -21,7 +21,7 @@ import json5
 from pickassist.bus.runtime import Service
 from pickassist.bus.session import load_config
 from pickassist.errors import UserError
-from pickassist.paths import input_file, output_file, output_folder
+from pickassist.paths import input_file, output_file, output_folder, read_text, refuse_existing
 from pickassist.recording.reader import part_path
 from pickassist.recording.writer import RecordingWriter
 
@@ -155,9 +155,7 @@ def from_args(args: argparse.Namespace) -> Recorder:
     if args.run_config:
         p = input_file(args.run_config, "--run-config")
         try:
-            meta["run_config"] = json5.loads(p.read_text(encoding="utf-8"))
-        except UnicodeDecodeError as exc:
-            raise UserError(f"--run-config {p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+            meta["run_config"] = json5.loads(read_text(p, f"--run-config {p}"))
         except ValueError as exc:
             raise UserError(f"--run-config {p}: {exc}") from None
     if not 0 < args.flush_interval <= 1.0:
@@ -168,8 +166,8 @@ def from_args(args: argparse.Namespace) -> Recorder:
         path = default_path(output_folder(args.dir, "--dir"), args.namespace)
     if args.next_free:
         path = next_free(path)
-    elif path.exists() and not args.force:  # a run recorded before is not lost to a typo
-        raise UserError(f"{path} exists: give another file, or --force to overwrite it")
+    else:
+        refuse_existing(path, args.force)
     cfg = load_config(args.config, connect=args.connect)
     return Recorder(path, cfg, namespace=args.namespace, metadata=meta, flush_interval_s=args.flush_interval)
 
