@@ -276,8 +276,9 @@ def load_model(path: str | Path, expect_hash: str | None = None) -> tuple[dict[s
         config = ForecastConfig(**cfg_raw)
     except TypeError as exc:
         raise r.fail("config", str(exc)) from None
-    for name, why in config.problems():
-        raise r.fail(f"config.{name}", why)
+    problems = config.problems()
+    if problems:  # the first is enough to name the field
+        raise r.fail(f"config.{problems[0][0]}", problems[0][1])
     created = r.get(doc, "created_from", "model", dict)
     hashes = r.get(created, "hashes", "created_from", list)
     if expect_hash is not None and expect_hash not in hashes:
