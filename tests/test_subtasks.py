@@ -968,6 +968,27 @@ def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     assert rel["subtask"] == "CO-R"
 
 
+def _plans_out_of_reach_until(core, task, hand, plans_s, plan_s, t_max_s):
+    """Run ``task`` from its intent: task-level plans out of HO's reach (``plan_s`` long)
+    every 100 ms for the person's first ``plans_s``, the ``hand`` sampled every 30 ms;
+    (status events, diags) once it has completed or after ``t_max_s``."""
+    core.on_intent({"decided": task}, T0)
+    too_high = HO_POINT + [0.0, 0.0, 0.9]  # out of the workspace: HO cannot take it
+    events, diags, t, seq = [], [], T0, 0
+    while t < T0 + int(t_max_s * 1e9) and not (core.completed and core.task is None):
+        core.step(t)
+        if t < T0 + int(plans_s * 1e9) and (t // DT) % 10 == 0:  # the person's reach: plans come
+            seq += 1
+            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t, [plan_s])
+            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task=task), t)
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand(t, core)), t)
+        for kind, msg in core.drain():
+            (events if kind == "task_status" else diags).append(msg)
+        t += DT
+    return events, diags
+
+
 def test_handover_after_the_plans_stopped_meets_the_resting_hand_at_once(arm, lift_stops):
     """Cell runs: the person's reach (1.1-1.6 s) was over, and the predictor's plans with
     it, 2-3 s before the pick-up ended; HO then waited ``meet_after_ns`` (1.5 s) for a plan
@@ -977,19 +998,7 @@ def test_handover_after_the_plans_stopped_meets_the_resting_hand_at_once(arm, li
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
     hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 1.5)
-    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
-    too_high = HO_POINT + [0.0, 0.0, 0.9]  # out of the workspace: HO cannot take it
-    events, t, seq = [], T0, 0
-    while t < T0 + 20_000_000_000 and not (core.completed and core.task is None):
-        core.step(t)
-        if t < T0 + 1_500_000_000 and (t // DT) % 10 == 0:  # the person's reach: plans come
-            seq += 1
-            tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t, [2.0])
-            core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task="OHTH_screwdriver"), t)
-        if (t // DT) % 3 == 0:
-            core.on_hand(_hand_msg(t, hand(t, core)), t)
-        events += [m for kind, m in core.drain() if kind == "task_status"]
-        t += DT
+    events, _ = _plans_out_of_reach_until(core, "OHTH_screwdriver", hand, 1.5, 2.0, 20.0)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
     ho_start = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "started")
     met = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "meet_hand")
@@ -1140,6 +1149,47 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     assert len(refused) >= 3, refused
     assert any("at=the move's end" in d["message"] for d in refused)
     assert (1, True) in meetings and all(n == 1 for n, ok in meetings if ok), meetings
+
+
+def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_step(arm, monkeypatch):
+    """The person is done before the grasp, the hand rests at the box's corner, and the
+    lift's first routes to it are refused: each control step tries one, the arm holding
+    the object at rest meanwhile, until one passes (replayed screw-box hand-overs tried
+    6-8 in one step, 66-175 ms)."""
+    import pickassist.executor_core.own_moves as moves_module
+
+    per_step, tried = [], []
+    real_step, real_checked = ExecutorCore.step, moves_module.OwnMoves._checked_move
+
+    def step(self, now_ns):
+        tried.clear()
+        real_step(self, now_ns)
+        per_step.append((now_ns, list(tried), self.follower.at_rest))
+
+    def checked_move(self, points, quat, now, label, *args, **kwargs):
+        tried.append(label)
+        return real_checked(self, points, quat, now, label, *args, **kwargs)
+
+    monkeypatch.setattr(ExecutorCore, "step", step)
+    monkeypatch.setattr(moves_module.OwnMoves, "_checked_move", checked_move)
+    hand_end = np.array([0.256, -0.084, 0.918])
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
+    hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 0.5)
+    events, diags = _plans_out_of_reach_until(core, "OHTH_screw", hand, 0.5, 0.5, 25.0)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    met = next(e for e in events if (e["subtask"], e["event"]) == ("PUO", "meet_hand"))
+    assert "lifting and meeting" in met["detail"], met
+    lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
+    searching = [(t, labels, rest) for t, labels, rest in per_step
+                 if lift <= t <= met["stamp_ns"] and "meet_hand" in labels]
+    assert len(searching) >= 3, searching  # refused routes, then the one taken
+    assert all(labels == ["meet_hand"] for _, labels, _ in searching), searching
+    assert all(rest for _, _, rest in searching[:-1]), searching  # held at rest until it starts
+    refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected")
+               and lift <= d["stamp_ns"] <= met["stamp_ns"]]
+    assert len(refused) == len(searching) - 1, refused
+    assert max(len(labels) for _, labels, _ in per_step) == 1
 
 
 def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):

@@ -106,7 +106,8 @@ class ExecutorConfig:
     end's IK solution, before the whole route's joint path is solved and swept (0: not).
     The routes refused are those that end beside the box, within the margin near their end
     (:func:`~pickassist.executor_core.safety.sweep_clearance`); the lift's meeting of a
-    hand beside the screw box tried 7 routes in one control step, 6 of them refused.  A
+    hand beside the screw box tried 7 routes, 6 of them refused (then in one control
+    step; one per step now, :class:`~pickassist.executor_core.stages._Lift`).  A
     refusal there takes the route to end on the end's IK solution, as the end pose's check
     does; the 40 replays of a series gave the same subtask ends, warnings and box distances
     with it as without."""

@@ -62,27 +62,50 @@ class OwnMoves:
         return None
 
     def _meet(self, hand: np.ndarray, now: int, dry: bool = False, rise: float = 0.0,
-              course: tuple[np.ndarray, float] | None = None) -> JointTrajectory | None:
+              course: tuple[np.ndarray, float] | None = None, route: int | None = None
+              ) -> JointTrajectory | None:
         """Start a checked move that brings the tool to a resting hand (or only return it,
         ``dry``); None if none passes.
 
-        Tried in turn: ``meet_gap`` short of the hand on the line from the tool; then
-        ``meet_side`` from the hand on its side away from the obstacle box, diagonally
-        away and up, and straight above it.
-        A hand resting beside the box (hand-overs of the screw box: 5-6 cm from its corner)
-        is reached only from there: the direct approach brings the gripper's fingers within
-        the 2 cm margin (17.9 mm in a cell run).  Any point within ``release_distance`` of
-        the hand serves CO-R's release rule.  ``rise``: the move first lifts the tool this
-        far straight up (PUO's lift going on to the hand, :class:`_Lift`).  ``course``: the
-        arm is moving (:meth:`_course`), and each route goes on from its course at its speed
-        (with ``rise``: the course is the lift's, on up to its top).
+        Tried in turn (:meth:`_meet_routes`): ``meet_gap`` short of the hand on the line
+        from the tool; then ``meet_side`` from the hand on its side away from the obstacle
+        box, diagonally away and up, and straight above it; each straight there, then over
+        the top.  A hand resting beside the box (hand-overs of the screw box: 5-6 cm from
+        its corner) is reached only from there: the direct approach brings the gripper's
+        fingers within the 2 cm margin (17.9 mm in a cell run).  Any point within
+        ``release_distance`` of the hand serves CO-R's release rule.  ``rise``: the move
+        first lifts the tool this far straight up (PUO's lift going on to the hand,
+        :class:`_Lift`).  ``course``: the arm is moving (:meth:`_course`), and each route
+        goes on from its course at its speed (with ``rise``: the course is the lift's, on up
+        to its top).  ``route``: try only the route of that index (None if there is none),
+        as :class:`_Lift` does, one per control step.
         """
+        routes = self._meet_routes(hand, rise, course)
+        if route is not None:
+            routes = routes[route:route + 1]
+        speed = 0.0 if course is None else course[1]
+        for target, via, over in routes:
+            try:
+                traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry,
+                                     start_speed=speed)
+            except _Failed:
+                continue  # each rejection is on diag/executor
+            if over and not dry:
+                self._event("meet_over", f"meeting the hand over the top, "
+                                         f"{self.cfg.meet_lift * 100:.0f} cm above", now)
+            return traj
+        return None
+
+    def _meet_routes(self, hand: np.ndarray, rise: float = 0.0,
+                     course: tuple[np.ndarray, float] | None = None) -> list[tuple[np.ndarray, list, bool]]:
+        """:meth:`_meet`'s routes to ``hand`` from where the arm is, in the order tried:
+        (target, via points, whether it goes over the top)."""
         cfg = self.cfg
         up = np.array([0.0, 0.0, 1.0])
         on_course = course is not None and rise <= 0.0
         # where the move leaves the vertical, or the arm's course
         top = np.asarray(course[0], float) if on_course else self._tcp + rise * up
-        lead, speed = ((), 0.0) if course is None else ((np.asarray(course[0], float),), course[1])
+        lead = () if course is None else (np.asarray(course[0], float),)
         d = hand - top
         dist = float(np.linalg.norm(d))
         targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
@@ -101,18 +124,7 @@ class OwnMoves:
         base_z = top[2] if on_course else self._tcp[2]
         over = np.array([top[0], top[1], max(top[2], max(base_z, hand[2]) + cfg.meet_lift)])
         lifted = [((top,) if rise > 0.0 else ()), (over,)]
-        for k, via in enumerate(lifted):
-            for target in targets:
-                try:
-                    traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=[*lead, *via], dry=dry,
-                                         start_speed=speed)
-                    if k == 1 and not dry:
-                        self._event("meet_over", f"meeting the hand over the top, "
-                                                 f"{cfg.meet_lift * 100:.0f} cm above", now)
-                    return traj
-                except _Failed:
-                    continue  # each rejection is on diag/executor
-        return None
+        return [(target, [*lead, *via], k == 1) for k, via in enumerate(lifted) for target in targets]
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.

@@ -149,8 +149,10 @@ class _Lift(_Stage):
     the hand rests, and the newest plan has ended or the plans have stopped) the lift goes
     on to the hand in one move, its corner at the lift height
     rounded (:meth:`ExecutorCore._meet` with ``rise``); PUO ends once the object is lifted
-    into that corner and HO ends when the move does.  Otherwise, or if no such move
-    passes the checks, a straight lift of ``height``; HO then follows the plans.  A person
+    into that corner and HO ends when the move does.  Its routes are tried one per
+    control step, the arm holding the object where it grasped it.  Otherwise, or if no
+    such move passes the checks, a straight lift of ``height``; HO then follows the
+    plans.  A person
     found done while the straight lift is under way is met on from the lift's course at
     its speed, up to the lift's top and on to the hand in one move (tried once): in a
     replayed screwdriver hand-over (seed 0 of a 40-run series) the hand had rested 20 ms
@@ -172,22 +174,24 @@ class _Lift(_Stage):
         self.started = False
         self.lifted_z: float | None = None  # the meeting move: PUO is done above this height
         self.met_on_course = False  # the lift's course was tried for a meeting move
+        self.route: int | None = None  # the next of the meeting's routes to try, from rest
+        self.lifting = False  # the straight lift started
 
     def update(self, core, now):
         if not self.started:
             self.started = True
             self.top = core._tcp + self.height * np.array([0.0, 0.0, 1.0])
-            cfg = core.cfg
             if self.on_to_hand and core.person_done(now):
-                hand = core.fresh_hand(now)
-                z0 = float(core._tcp[2])
-                if core._meet(hand, now, rise=self.height) is not None:
-                    core._meeting_from_lift = core.follower.traj
-                    self.lifted_z = z0 + self.height - cfg.corner_radius
-                    core._event("meet_hand", f"the person is done: lifting and meeting the resting "
-                                             f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
-                                             f"away in one move", now)
-                    return False
+                self.route = 0
+        if self.route is not None:
+            # One route per control step, the arm holding the object where it grasped it:
+            # a hand beside the screw box was met on the 6th-8th route, and trying them all
+            # in one step held the control loop for 66-175 ms in replay (225 ms live), the
+            # move then timed from that step's stamp as if planning took no time.
+            if self._meet_from_rest(core, now) or self.route is not None:
+                return False
+        if self.lifted_z is None and not self.lifting:
+            self.lifting = True
             core._move_to(self.top, core._tcp_o, now, "lift")
             return False
         if self.lifted_z is not None:
@@ -210,9 +214,29 @@ class _Lift(_Stage):
                 return False
         return core.follower.reached(now)
 
+    def _meet_from_rest(self, core, now) -> bool:
+        """Try the next of the routes that lift and meet the resting hand in one move; True
+        if it started.  ``route`` becomes None once none is left, or once the person is no
+        longer done: the straight lift then."""
+        k, self.route = self.route, None
+        hand = core.fresh_hand(now) if core.person_done(now) else None
+        n = 0 if hand is None else len(core._meet_routes(hand, rise=self.height))
+        if k >= n:
+            return False
+        z0 = float(core._tcp[2])
+        if core._meet(hand, now, rise=self.height, route=k) is None:
+            self.route = k + 1 if k + 1 < n else None
+            return False
+        core._meeting_from_lift = core.follower.traj
+        self.lifted_z = z0 + self.height - core.cfg.corner_radius
+        core._event("meet_hand", f"the person is done: lifting and meeting the resting "
+                                 f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
+                                 f"away in one move", now)
+        return True
+
     def resume(self, core, now):
         # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
-        self.lifted_z, core._meeting_from_lift = None, None
+        self.lifted_z, core._meeting_from_lift, self.route, self.lifting = None, None, None, True
         core._move_to(self.top, core._tcp_o, now, "lift")
 
 
