@@ -20,6 +20,12 @@ SEGMENT_RULE = "is not a valid key segment (letters, digits, '_', '.', '-'"
     (["scenario", "OCWC", "--seed", "two"], "argument --seed: expected a whole number, got 'two'"),
     (["demos", "synth", "ocwc", "out/x", "--seed", "-1"], "argument --seed: must be 0 or more, got '-1'"),
     (["topics", "--namespace", "a//b"], f"argument --namespace: namespace segment '' {SEGMENT_RULE}"),
+    # a list that starts with a negative number is the option's value, checked by its type
+    (["scenario", "OCWC", "--obstacle", "-0.1,0.2"],
+     "argument --obstacle: width and height must lie in 0.02..0.4 m; got '-0.1,0.2'"),
+    (["eval", "demos", "--ratios", "-0.1,0.5"], "argument --ratios: observation ratios must lie in (0, 1), "
+                                                 "got '-0.1,0.5'"),
+    (["eval", "demos", "--ratios", "-1e-3"], "argument --ratios: observation ratios must lie in (0, 1)"),
 ])
 def test_a_bad_option_value_is_a_usage_error(capsys, argv, expected):
     with pytest.raises(SystemExit) as e:

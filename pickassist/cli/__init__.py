@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from pickassist import __version__
+from pickassist.cli.arg_types import ArgumentParser
 from pickassist.errors import UserError
 
 # Modules providing sub-commands, in the order they appear in --help.
@@ -27,7 +28,7 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="pickassist",
         description="Proactive robot assistance: EIProMP prediction, demonstrations, the cell.",
     )

@@ -5,8 +5,27 @@ connects."""
 from __future__ import annotations
 
 import argparse
+import re
 
 from pickassist.errors import UserError
+
+_NUMBER = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+NEGATIVE_VALUES = re.compile(rf"^-{_NUMBER}(?:\s*,\s*-?{_NUMBER})*$")
+"""What argparse takes for a value, not an option, though it starts with ``-``: a negative
+number or a comma-separated list that starts with one (``--obstacle -0.1,0.2,0.3``).
+argparse's own pattern has no lists, and no exponents."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, reading :data:`NEGATIVE_VALUES` as values: ``--obstacle
+    -0.1,0.2,0.3`` was argparse's "expected one argument" instead of the option's own
+    check of its range.  The sub-command parsers are of this class too."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # (argparse 3.11-3.13 sets this in __init__ and matches arguments that start with a
+        # prefix character against it; no option of ours looks like a negative number)
+        self._negative_number_matcher = NEGATIVE_VALUES
 
 _KIND_NAMES = {int: "a whole number", float: "a number"}
 
