@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence, TextIO
 
 from pickassist import realtime as rt
-from pickassist.bus.session import free_port, open_router
+from pickassist.bus.session import free_port, open_router, router_refused
 from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions,
                              service_command)
 from pickassist.errors import UserError
@@ -163,8 +163,7 @@ class Launcher:
         try:
             self.router = open_router(self.port)
         except Exception as exc:  # zenoh raises its own error type for a taken port
-            raise UserError(f"cannot start the Zenoh router on 127.0.0.1:{self.port} ({exc}); "
-                            "is another cell running? choose another --port") from None
+            raise UserError(router_refused(self.port, exc)) from None
         self.say("launcher", f"router listening on {self.endpoint}")
         if self.realtime and not rt.fifo_permitted(max(self.realtime.values())):
             self.realtime_permitted = False

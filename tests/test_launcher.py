@@ -171,6 +171,21 @@ def test_up_refuses_bad_arguments(tmp_path, capsys):
     assert "task 'NOPE' is not one of" in capsys.readouterr().err
 
 
+def test_up_on_a_taken_port_says_so_in_one_line_as_the_router_process_does(capsys):
+    """The launcher's message carried Zenoh's Rust source paths; it is now the router
+    process's (test_bus_config), with what to do."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["up", "--services", "recorder", "--port", str(port), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: cannot listen on 127.0.0.1:{port}: " in err, err
+    assert "choose another --port" in err and ".rs:" not in err and "Traceback" not in err, err
+
+
 def test_up_from_another_directory_gives_the_services_absolute_paths(tmp_path, monkeypatch, capsys):
     """The services run in the repository: the cell's own scenarios are found from any
     directory, and the user's relative paths (a scenario, the runs folder) are the user's."""

@@ -14,7 +14,7 @@ import sys
 
 import zenoh
 
-from pickassist.bus.session import DEFAULT_PORT, open_router, zenoh_reason
+from pickassist.bus.session import DEFAULT_PORT, open_router, router_refused
 from pickassist.cli.arg_types import check_port
 from pickassist.errors import UserError
 
@@ -30,8 +30,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"router: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except zenoh.ZError as exc:  # the port is taken
-        print(f"router: error: cannot listen on 127.0.0.1:{args.port}: {zenoh_reason(exc)}",
-              file=sys.stderr, flush=True)
+        print(f"router: error: {router_refused(args.port, exc)}", file=sys.stderr, flush=True)
         return 2
     print(f"ready {args.port}", flush=True)
     try:

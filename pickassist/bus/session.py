@@ -215,6 +215,13 @@ def zenoh_reason(exc: BaseException) -> str:
     return _RUST_SOURCE.sub("", str(exc))
 
 
+def router_refused(port: int, exc: BaseException) -> str:
+    """The message for a router that cannot listen on ``port`` (``pickassist up`` and the
+    router process say the same)."""
+    return (f"cannot listen on 127.0.0.1:{port}: {zenoh_reason(exc)}; "
+            "is another cell or router running? choose another --port")
+
+
 def _check_with_zenoh(cfg: dict, where: str, path: Path | None) -> None:
     """Zenoh's own check of the whole configuration where it is loaded: an unknown field or
     a bad value is refused naming ``where`` (and the line and column Zenoh finds it at in
