@@ -19,7 +19,7 @@ def register(sub) -> None:
     p = sub.add_parser("up", help="bring the cell up: an embedded Zenoh router and every service",
                        description="Run a Zenoh router in this process and every service as a child "
                                    "process (output prefixed with its name, restarted if it dies, "
-                                   "the recorder writing runs/<time>.mcap). Ctrl-C stops everything.")
+                                   "the recorder writing runs/all-<UTC time>.mcap). Ctrl-C stops everything.")
     p.add_argument("--scenario", default="scenarios/ocwc_env5.json", help="world scenario file")
     p.add_argument("--model", default=DEFAULT_MODEL,
                    help=f"predictor model (default {DEFAULT_MODEL}; trained from the synthetic sets "
