@@ -433,10 +433,14 @@ class PredictorCore:
         can, the plan is the decided task's whatever the other candidates score, and it
         is computed (and published) before they are scored:
         ~0.8 ms per other candidate off the plan's latency
-        (``benchmarks/bench_cell_latency.py``).
+        (``benchmarks/bench_cell_latency.py``).  A motion with one candidate (the covering
+        and the fetch start where no other task does) plans for it before it is decided
+        too: its score cannot lose to a task that is not a candidate (probability 0).
+        Replayed, a covering's first plans spent 0.4-0.7 ms of their 2-2.5 ms scoring it.
         """
         if self._decided is None:
-            return None
+            alone = self._candidates[0] if len(self._candidates) == 1 else None
+            return None if resting else alone
         if resting:
             return None if self._may_stop_short(stamp) else self._decided
         leader, run = self._leading

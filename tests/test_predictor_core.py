@@ -524,6 +524,40 @@ def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, mon
     assert early > 5
 
 
+@pytest.mark.parametrize("label", ["OCWC", "fetch_screwdriver"])
+def test_a_motion_only_one_task_starts_like_is_planned_before_it_is_scored(setup, label, monkeypatch):
+    """The covering and the fetch each start where no other task does: their plan is the
+    first output from the motion's first plan on, decided or not, yielded before the
+    candidate's likelihood is computed (the same messages: the test above)."""
+    from pickassist.forecast import IndexForecaster
+
+    models, held = setup
+    demo = held[label]
+    msgs, _, _ = stream(demo, rest_s=0.5)
+    scored = []
+    real = IndexForecaster.log_likelihood
+    monkeypatch.setattr(IndexForecaster, "log_likelihood",
+                        lambda self, est: scored.append(1) or real(self, est))
+    core = PredictorCore(models)
+    if label == "OCWC":
+        core.on_obstacle(obstacle_of(demo), "env/obstacle")
+    undecided = 0
+    for m in msgs:
+        decided_before = core._decided
+        gen = core.outputs(m, "hands/right")
+        scored.clear()
+        first = next(gen, None)
+        if first is None:
+            continue
+        assert len(core.candidates) == 1, core.candidates
+        assert first[0] == "robot_plan" and first[1]["task"] == core.candidates[0]
+        assert not scored
+        undecided += decided_before is None
+        assert [t for t, _ in gen] == ["task_intent", "human_prediction"]
+        assert scored
+    assert undecided >= 1  # the first plans, before the decision
+
+
 def test_the_warm_up_plans_for_every_task(setup):
     from pickassist.predictor_warmup import warm_up
 
