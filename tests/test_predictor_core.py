@@ -494,20 +494,16 @@ def test_planning_before_scoring_gives_the_same_messages(setup, label, monkeypat
     assert staged == reference
 
 
-def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, monkeypatch):
-    """Both hand-over tasks start at the same place, so both stay candidates for the whole
-    reach; once one is decided (and cannot be replaced on the sample) the plan is the
-    first output, yielded before any task's likelihood is computed."""
+def _first_outputs(core, msgs, monkeypatch):
+    """Per sample that gives outputs: (decided before it, the candidates at its first
+    output, that output, whether any task was scored before it, the types of the rest,
+    whether any was scored by the end)."""
     from pickassist.forecast import IndexForecaster
 
-    models, held = setup
-    msgs, _, _ = stream(held["handover_screwdriver"], rest_s=0.5)
     scored = []
     real = IndexForecaster.log_likelihood
     monkeypatch.setattr(IndexForecaster, "log_likelihood",
                         lambda self, est: scored.append(1) or real(self, est))
-    core = PredictorCore(models)
-    early = 0
     for m in msgs:
         decided_before = core._decided
         gen = core.outputs(m, "hands/right")
@@ -515,11 +511,24 @@ def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, mon
         first = next(gen, None)
         if first is None:
             continue
+        candidates, early_scored = core.candidates, bool(scored)
+        yield decided_before, candidates, first, early_scored, [t for t, _ in gen], bool(scored)
+
+
+def test_a_decided_plan_is_out_before_the_other_candidates_are_scored(setup, monkeypatch):
+    """Both hand-over tasks start at the same place, so both stay candidates for the whole
+    reach; once one is decided (and cannot be replaced on the sample) the plan is the
+    first output, yielded before any task's likelihood is computed."""
+    models, held = setup
+    msgs, _, _ = stream(held["handover_screwdriver"], rest_s=0.5)
+    core = PredictorCore(models)
+    early = 0
+    for decided_before, candidates, first, early_scored, rest, scored in _first_outputs(core, msgs, monkeypatch):
         assert first[0] == "robot_plan"
-        if decided_before is not None and len(core.candidates) > 1:
-            assert not scored  # nothing scored yet
+        if decided_before is not None and len(candidates) > 1:
+            assert not early_scored  # nothing scored yet
             early += 1
-        assert [t for t, _ in gen] == ["task_intent", "human_prediction"]
+        assert rest == ["task_intent", "human_prediction"]
         assert scored  # the intent's probabilities: every candidate scored after the plan
     assert early > 5
 
@@ -529,31 +538,19 @@ def test_a_motion_only_one_task_starts_like_is_planned_before_it_is_scored(setup
     """The covering and the fetch each start where no other task does: their plan is the
     first output from the motion's first plan on, decided or not, yielded before the
     candidate's likelihood is computed (the same messages: the test above)."""
-    from pickassist.forecast import IndexForecaster
-
     models, held = setup
     demo = held[label]
     msgs, _, _ = stream(demo, rest_s=0.5)
-    scored = []
-    real = IndexForecaster.log_likelihood
-    monkeypatch.setattr(IndexForecaster, "log_likelihood",
-                        lambda self, est: scored.append(1) or real(self, est))
     core = PredictorCore(models)
     if label == "OCWC":
         core.on_obstacle(obstacle_of(demo), "env/obstacle")
     undecided = 0
-    for m in msgs:
-        decided_before = core._decided
-        gen = core.outputs(m, "hands/right")
-        scored.clear()
-        first = next(gen, None)
-        if first is None:
-            continue
-        assert len(core.candidates) == 1, core.candidates
-        assert first[0] == "robot_plan" and first[1]["task"] == core.candidates[0]
-        assert not scored
+    for decided_before, candidates, first, early_scored, rest, scored in _first_outputs(core, msgs, monkeypatch):
+        assert len(candidates) == 1, candidates
+        assert first[0] == "robot_plan" and first[1]["task"] == candidates[0]
+        assert not early_scored
         undecided += decided_before is None
-        assert [t for t, _ in gen] == ["task_intent", "human_prediction"]
+        assert rest == ["task_intent", "human_prediction"]
         assert scored
     assert undecided >= 1  # the first plans, before the decision
 
