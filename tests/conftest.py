@@ -94,8 +94,8 @@ def router_process_factory():
     """Make RouterProcess objects that are all stopped when the test ends."""
     made: list[RouterProcess] = []
 
-    def make(port: int) -> RouterProcess:
-        r = RouterProcess(port)
+    def make(port: int, connect: tuple[str, ...] = ()) -> RouterProcess:
+        r = RouterProcess(port, connect)
         made.append(r)
         return r
 

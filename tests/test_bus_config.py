@@ -116,15 +116,17 @@ def test_good_endpoints_and_where_a_bad_one_came_from(tmp_path, monkeypatch):
         load_config(path)
 
 
-def test_the_router_process_refuses_a_bad_or_taken_port_in_one_line():
-    """``python -m pickassist.bus.router`` ended in a traceback for both."""
+def test_the_router_process_refuses_a_bad_or_taken_port_or_a_bad_link_in_one_line():
+    """``python -m pickassist.bus.router`` ended in a traceback for a bad or taken port."""
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        for arg, expected in (("99999", "router: error: --port 99999 outside 0..65535"),
-                              (str(port), f"router: error: cannot listen on 127.0.0.1:{port}: ")):
-            proc = subprocess.run([sys.executable, "-m", "pickassist.bus.router", "--port", arg], cwd=REPO,
+        for args, expected in ((["--port", "99999"], "router: error: --port 99999 outside 0..65535"),
+                               (["--port", str(port)], f"router: error: cannot listen on 127.0.0.1:{port}: "),
+                               (["--port", "0", "--connect", "tcp/127.0.0.1"],
+                                "router: error: --connect tcp/127.0.0.1: ")):
+            proc = subprocess.run([sys.executable, "-m", "pickassist.bus.router", *args], cwd=REPO,
                                   env=dict(os.environ, PYTHONPATH=str(REPO)), capture_output=True, text=True,
                                   timeout=60)
             assert proc.returncode == 2 and proc.stderr.startswith(expected), proc.stderr

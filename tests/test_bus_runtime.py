@@ -73,6 +73,38 @@ def test_pub_sub_round_trip_through_router(zenoh_router, services):
     assert sub.counters.per_key[key].accepted >= 1
 
 
+def test_services_on_two_linked_routers_see_each_others_keys_and_liveliness(router_process_factory, services):
+    """The cell across hosts: each host's services on its own router, the routers linked
+    (``python -m pickassist.bus.router --connect``, as zenohd's ``-e``).  A hand sample
+    published on one side reaches a subscriber on the other, both ways, and each side's
+    services are discovered from the other by their liveliness tokens."""
+    from pickassist.bus.session import client_config, free_port
+
+    host_a = router_process_factory(free_port()).start()
+    host_b = router_process_factory(free_port(), connect=(host_a.endpoint,)).start()
+    got_b: list = []
+    on_b = Service("predictor", client_config(host_b.port))
+    on_b.subscribe("hand_observation", lambda m, k: k == "hands/right" and got_b.append(k))
+    to_a = on_b.publisher("hand_observation", side="left")
+    got_a: list = []
+    on_a = Service("tracker", client_config(host_a.port))
+    on_a.subscribe("hand_observation", lambda m, k: k == "hands/left" and got_a.append(k))
+    to_b = on_a.publisher("hand_observation", side="right")
+    services += [on_a, on_b]
+    on_a.start()
+    on_b.start()
+    _publish_until(to_b, got_b, timeout_s=15.0)
+    _publish_until(to_a, got_a, timeout_s=15.0)
+    assert got_b and got_a, "no hand sample crossed the link between the routers"
+    for seen_from, other in ((host_b, "tracker"), (host_a, "predictor")):
+        session = open_session(client_config(seen_from.port), wait_s=10.0)
+        try:
+            tokens = {str(r.ok.key_expr) for r in session.liveliness().get("**", timeout=3.0) if r.ok}
+        finally:
+            session.close()
+        assert keys.alive_key(other) in tokens, (seen_from.port, sorted(tokens))
+
+
 def test_client_started_before_router_connects_when_it_comes_up(zenoh_port, router_process_factory, services):
     from pickassist.bus.session import client_config
     cfg = client_config(zenoh_port)

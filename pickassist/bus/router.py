@@ -3,7 +3,9 @@
 Opens a session in router mode from ``config/router.json5`` listening on
 ``tcp/127.0.0.1:<port>``, prints ``ready <port>`` on stdout once listening, and runs until
 SIGINT or SIGTERM.  Tests start one per test on a free port (``tests/conftest.py``,
-fixture ``zenoh_router``) and stop it by its PID.
+fixture ``zenoh_router``) and stop it by its PID.  ``--connect ENDPOINT`` (repeatable) links
+it to another router, as a host's router links to the cell's other hosts' ``zenohd``: the
+services on either side then see each other's keys and liveliness tokens.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from pickassist.errors import UserError
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pickassist.bus.router", description=__doc__.splitlines()[0])
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port on 127.0.0.1 (default %(default)s)")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="another router to link to, e.g. tcp/127.0.0.1:7448 (repeatable)")
     args = ap.parse_args(argv)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
-        session = open_router(check_port(args.port))
-    except UserError as exc:  # a --port outside 0..65535
+        session = open_router(check_port(args.port), connect=args.connect)
+    except UserError as exc:  # a --port outside 0..65535, a bad --connect endpoint
         print(f"router: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except zenoh.ZError as exc:  # the port is taken

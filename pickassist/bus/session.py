@@ -26,7 +26,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import json5
 import zenoh
@@ -328,9 +328,11 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> dict:
-    """``config/router.json5`` listening on ``tcp/<host>:<port>``."""
-    return load_config("router", listen=[f"tcp/{host}:{port}"])
+def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Sequence[str] = ()) -> dict:
+    """``config/router.json5`` listening on ``tcp/<host>:<port>``, linked to the routers at
+    ``connect`` (another host's: each router then routes between its own clients and the
+    other's, and the services on both see each other's liveliness tokens)."""
+    return load_config("router", listen=[f"tcp/{host}:{port}"], connect=list(connect))
 
 
 def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str = "client") -> dict:
@@ -338,9 +340,10 @@ def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str =
     return load_config(name, connect=[f"tcp/{host}:{port}"])
 
 
-def open_router(port: int = DEFAULT_PORT) -> zenoh.Session:
-    """Run a Zenoh router inside this process (the local launcher's way); close() stops it."""
-    return zenoh.open(to_zenoh(router_config(port)))
+def open_router(port: int = DEFAULT_PORT, connect: Sequence[str] = ()) -> zenoh.Session:
+    """Run a Zenoh router inside this process (the local launcher's way), linked to the
+    routers at ``connect`` (:func:`router_config`); close() stops it."""
+    return zenoh.open(to_zenoh(router_config(port, connect=connect)))
 
 
 def wait_for_port(port: int, host: str = "127.0.0.1", timeout_s: float = 10.0) -> bool:

@@ -20,9 +20,10 @@ REPO = Path(__file__).resolve().parents[2]
 class RouterProcess:
     """A Zenoh router process on ``tcp/127.0.0.1:<port>`` that this test run owns."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, connect: tuple[str, ...] = ()):
         self.port = port
         self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.connect = tuple(connect)  # other routers it links to (``--connect``)
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -35,8 +36,9 @@ class RouterProcess:
 
     def start(self, timeout_s: float = 15.0) -> "RouterProcess":
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        self.proc = subprocess.Popen([sys.executable, "-m", "pickassist.bus.router", "--port", str(self.port)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, cwd=REPO)
+        links = [a for ep in self.connect for a in ("--connect", ep)]
+        self.proc = subprocess.Popen([sys.executable, "-m", "pickassist.bus.router", "--port", str(self.port),
+                                      *links], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, cwd=REPO)
         deadline = time.monotonic() + timeout_s
         line = b""
         while time.monotonic() < deadline:
