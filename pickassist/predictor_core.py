@@ -425,7 +425,9 @@ class PredictorCore:
         return max(done, key=done.get) if done else None
 
     def _decision_holds(self, resting: bool, stamp: int) -> str | None:
-        """The decided task if this sample cannot change the decision, else None.
+        """The task this sample's plan is for when that is known before any task is
+        scored: the decided task if this sample cannot change the decision, or the
+        motion's only candidate; else None.
 
         Only a task that has led for ``revise_samples - 1`` samples of a moving hand in a
         row can replace the decided one on this sample, and on a resting hand's sample
