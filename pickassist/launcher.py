@@ -36,6 +36,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence, TextIO
 
+import zenoh
+
 from pickassist import realtime as rt
 from pickassist.bus.session import free_port, open_router, router_refused
 from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions,
@@ -162,7 +164,7 @@ class Launcher:
     def start(self) -> "Launcher":
         try:
             self.router = open_router(self.port)
-        except Exception as exc:  # zenoh raises its own error type for a taken port
+        except zenoh.ZError as exc:  # a taken port (a bad configuration is a UserError already)
             raise UserError(router_refused(self.port, exc)) from None
         self.say("launcher", f"router listening on {self.endpoint}")
         if self.realtime and not rt.fifo_permitted(max(self.realtime.values())):

@@ -440,9 +440,10 @@ class PredictorCore:
         too: its score cannot lose to a task that is not a candidate (probability 0).
         Replayed, a covering's first plans spent 0.4-0.7 ms of their 2-2.5 ms scoring it.
         """
+        if len(self._candidates) == 1:
+            return self._candidates[0]  # (no other task can be decided, nor stop it short)
         if self._decided is None:
-            alone = self._candidates[0] if len(self._candidates) == 1 else None
-            return None if resting else alone
+            return None
         if resting:
             return None if self._may_stop_short(stamp) else self._decided
         leader, run = self._leading

@@ -116,6 +116,16 @@ def test_good_endpoints_and_where_a_bad_one_came_from(tmp_path, monkeypatch):
         load_config(path)
 
 
+def test_a_router_links_to_the_routers_it_is_given_as_a_list_or_one_string():
+    from pickassist.bus.session import router_config
+
+    assert router_config(7447)["connect"]["endpoints"] == []
+    for given in ("tcp/127.0.0.1:7448", ["tcp/127.0.0.1:7448"], ("tcp/127.0.0.1:7448",)):
+        assert router_config(7447, connect=given)["connect"]["endpoints"] == ["tcp/127.0.0.1:7448"], given
+    assert router_config(7447, connect="tcp/127.0.0.1:7448,tcp/127.0.0.1:7449")["connect"]["endpoints"] == [
+        "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+
+
 def test_the_router_process_refuses_a_bad_or_taken_port_or_a_bad_link_in_one_line():
     """``python -m pickassist.bus.router`` ended in a traceback for a bad or taken port."""
     with socket.socket() as taken:

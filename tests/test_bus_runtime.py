@@ -82,6 +82,12 @@ def test_services_on_two_linked_routers_see_each_others_keys_and_liveliness(rout
 
     host_a = router_process_factory(free_port()).start()
     host_b = router_process_factory(free_port(), connect=(host_a.endpoint,)).start()
+    unlinked = router_process_factory(free_port()).start()  # a third host's, not linked
+    got_c: list = []
+    on_c = Service("recorder", client_config(unlinked.port))
+    on_c.subscribe("hand_observation", lambda m, k: got_c.append(k))
+    services.append(on_c)
+    on_c.start()
     got_b: list = []
     on_b = Service("predictor", client_config(host_b.port))
     on_b.subscribe("hand_observation", lambda m, k: k == "hands/right" and got_b.append(k))
@@ -96,6 +102,9 @@ def test_services_on_two_linked_routers_see_each_others_keys_and_liveliness(rout
     _publish_until(to_b, got_b, timeout_s=15.0)
     _publish_until(to_a, got_a, timeout_s=15.0)
     assert got_b and got_a, "no hand sample crossed the link between the routers"
+    _publish_until(to_b, [], timeout_s=1.0)  # a second more of samples on both linked sides
+    _publish_until(to_a, [], timeout_s=1.0)
+    assert not got_c, "a sample reached a router nothing links to"
     for seen_from, other in ((host_b, "tracker"), (host_a, "predictor")):
         session = open_session(client_config(seen_from.port), wait_s=10.0)
         try:

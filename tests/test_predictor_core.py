@@ -471,7 +471,7 @@ def _all_scored_first(monkeypatch):
     monkeypatch.setattr(PredictorCore, "_decision_holds", lambda self, resting, stamp: None)
 
 
-@pytest.mark.parametrize("label", ["handover_screw", "handover_screwdriver", "OCWC"])
+@pytest.mark.parametrize("label", ["handover_screw", "handover_screwdriver", "OCWC", "fetch_screwdriver"])
 def test_planning_before_scoring_gives_the_same_messages(setup, label, monkeypatch):
     """The decided task's plan, computed before the other candidates are scored, is the
     message the core gave when it scored every task first, and so are the intent and the

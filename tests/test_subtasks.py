@@ -968,10 +968,11 @@ def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     assert rel["subtask"] == "CO-R"
 
 
-def _plans_out_of_reach_until(core, task, hand, plans_s, plan_s, t_max_s):
+def _plans_out_of_reach_until(core, task, hand, plans_s, plan_s, t_max_s, dt_ns=DT):
     """Run ``task`` from its intent: task-level plans out of HO's reach (``plan_s`` long)
     every 100 ms for the person's first ``plans_s``, the ``hand`` sampled every 30 ms;
-    (status events, diags) once it has completed or after ``t_max_s``."""
+    (status events, diags) once it has completed or after ``t_max_s``.  ``dt_ns``: the
+    control steps' interval (over ``max_step_ns``: each made up in sub-steps)."""
     core.on_intent({"decided": task}, T0)
     too_high = HO_POINT + [0.0, 0.0, 0.9]  # out of the workspace: HO cannot take it
     events, diags, t, seq = [], [], T0, 0
@@ -981,11 +982,11 @@ def _plans_out_of_reach_until(core, task, hand, plans_s, plan_s, t_max_s):
             seq += 1
             tt, pp, oo, _ = _waypoint_plan([core.tcp_position, too_high], t, [plan_s])
             core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=seq, task=task), t)
-        if (t // DT) % 3 == 0:
+        if (t // DT) % 3 == 0 or dt_ns >= 3 * DT:
             core.on_hand(_hand_msg(t, hand(t, core)), t)
         for kind, msg in core.drain():
             (events if kind == "task_status" else diags).append(msg)
-        t += DT
+        t += dt_ns
     return events, diags
 
 
@@ -1151,12 +1152,12 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     assert (1, True) in meetings and all(n == 1 for n, ok in meetings if ok), meetings
 
 
-def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_step(arm, monkeypatch):
-    """The person is done before the grasp, the hand rests at the box's corner, and the
-    lift's first routes to it are refused: each control step tries one, the arm holding
-    the object at rest meanwhile, until one passes (replayed screw-box hand-overs tried
-    6-8 in one step, 66-175 ms)."""
+def _own_moves_per_step(monkeypatch, refuse_meetings=False):
+    """Record, per ``ExecutorCore.step`` call: (stamp, labels of the own moves planned in
+    it, its catch-up sub-steps included, whether the arm was at rest after it).  With
+    ``refuse_meetings`` every meeting route is refused."""
     import pickassist.executor_core.own_moves as moves_module
+    from pickassist.executor_core.stages import _Failed
 
     per_step, tried = [], []
     real_step, real_checked = ExecutorCore.step, moves_module.OwnMoves._checked_move
@@ -1168,28 +1169,78 @@ def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_
 
     def checked_move(self, points, quat, now, label, *args, **kwargs):
         tried.append(label)
+        if refuse_meetings and label == "meet_hand":
+            raise _Failed("meet_hand: refused by the test")
         return real_checked(self, points, quat, now, label, *args, **kwargs)
 
     monkeypatch.setattr(ExecutorCore, "step", step)
     monkeypatch.setattr(moves_module.OwnMoves, "_checked_move", checked_move)
+    return per_step
+
+
+def _screw_box_handed_to_the_box_corner(arm, hand=None, dt_ns=DT, t_max_s=25.0):
+    """OHTH_screw, the person done before the grasp, the hand resting at the box's corner
+    (or ``hand``): (events, diags, the hand's resting place)."""
     hand_end = np.array([0.256, -0.084, 0.918])
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
-    hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 0.5)
-    events, diags = _plans_out_of_reach_until(core, "OHTH_screw", hand, 0.5, 0.5, 25.0)
+    hand = hand or _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 0.5)
+    events, diags = _plans_out_of_reach_until(core, "OHTH_screw", hand, 0.5, 0.5, t_max_s, dt_ns=dt_ns)
+    return events, diags, hand_end
+
+
+@pytest.mark.parametrize("dt_ns", [DT, 3 * DT])
+def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_step(arm, monkeypatch, dt_ns):
+    """The person is done before the grasp, the hand rests at the box's corner, and the
+    lift's first routes to it are refused: each control step tries one, the arm holding
+    the object at rest meanwhile, until one passes (replayed screw-box hand-overs tried
+    6-8 in one step, 66-175 ms).  A late step (30 ms: made up in two sub-steps) tries one
+    too."""
+    per_step = _own_moves_per_step(monkeypatch)
+    events, diags, _ = _screw_box_handed_to_the_box_corner(arm, dt_ns=dt_ns)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     met = next(e for e in events if (e["subtask"], e["event"]) == ("PUO", "meet_hand"))
     assert "lifting and meeting" in met["detail"], met
     lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
-    searching = [(t, labels, rest) for t, labels, rest in per_step
-                 if lift <= t <= met["stamp_ns"] and "meet_hand" in labels]
+    # (the steps' own stamps: a late one's sub-step that tries the route is stamped before it)
+    window = [(t, labels, rest) for t, labels, rest in per_step if lift <= t < met["stamp_ns"] + dt_ns]
+    searching = [w for w in window if "meet_hand" in w[1]]
     assert len(searching) >= 3, searching  # refused routes, then the one taken
-    assert all(labels == ["meet_hand"] for _, labels, _ in searching), searching
+    first = window.index(searching[0])
+    assert all(labels == ["meet_hand"] for _, labels, _ in window[first:]), window  # one a step, no gap
     assert all(rest for _, _, rest in searching[:-1]), searching  # held at rest until it starts
     refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected")
                and lift <= d["stamp_ns"] <= met["stamp_ns"]]
     assert len(refused) == len(searching) - 1, refused
-    assert max(len(labels) for _, labels, _ in per_step) == 1
+
+
+def test_when_no_route_to_the_hand_passes_the_lift_goes_straight_up_the_step_after(arm, monkeypatch):
+    """Every route refused: one per step, then the straight lift alone the next step (not
+    with the last refusal), and PUO ends at its top."""
+    per_step = _own_moves_per_step(monkeypatch, refuse_meetings=True)
+    events, _, _ = _screw_box_handed_to_the_box_corner(arm, t_max_s=4.0)
+    lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
+    labels = [lb for t, lb, _ in per_step if t >= lift and lb]
+    n = labels.index(["lift"])
+    assert n == 8 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]  # 4 targets, straight and over
+    assert any(e["subtask"] == "PUO" and e["state"] == "done" for e in events)
+
+
+def test_a_person_who_moves_on_during_the_search_gets_the_straight_lift(arm, monkeypatch):
+    """The hand moves off after two of the lift's routes were refused: the search ends and
+    the straight lift starts at the next step (HO then follows the person)."""
+    per_step = _own_moves_per_step(monkeypatch, refuse_meetings=True)
+    rest = _hand_towards(np.array([0.256, -0.084, 0.918]), CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 0.5)
+
+    def hand(t, core):
+        tried = sum(lb.count("meet_hand") for _, lb, _ in per_step)
+        return rest(t, core) + (np.array([0.0, 0.0, 0.05]) if tried >= 2 else 0.0)
+
+    events, _, _ = _screw_box_handed_to_the_box_corner(arm, hand=hand, t_max_s=4.0)
+    lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
+    labels = [lb for t, lb, _ in per_step if t >= lift and lb]
+    n = labels.index(["lift"])
+    assert 2 <= n < 8 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]
 
 
 def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):

@@ -25,11 +25,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pickassist.bus.router", description=__doc__.splitlines()[0])
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port on 127.0.0.1 (default %(default)s)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="another router to link to, e.g. tcp/127.0.0.1:7448 (repeatable)")
+                    help="another router to link to, e.g. tcp/127.0.0.1:7448 (repeatable, or "
+                         "comma-separated)")
     args = ap.parse_args(argv)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
-        session = open_router(check_port(args.port), connect=args.connect)
+        session = open_router(check_port(args.port), connect=",".join(args.connect))
     except UserError as exc:  # a --port outside 0..65535, a bad --connect endpoint
         print(f"router: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -328,11 +328,11 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Sequence[str] = ()) -> dict:
+def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Sequence[str] | str = ()) -> dict:
     """``config/router.json5`` listening on ``tcp/<host>:<port>``, linked to the routers at
     ``connect`` (another host's: each router then routes between its own clients and the
     other's, and the services on both see each other's liveliness tokens)."""
-    return load_config("router", listen=[f"tcp/{host}:{port}"], connect=list(connect))
+    return load_config("router", listen=[f"tcp/{host}:{port}"], connect=connect or None)
 
 
 def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str = "client") -> dict:
@@ -340,7 +340,7 @@ def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str =
     return load_config(name, connect=[f"tcp/{host}:{port}"])
 
 
-def open_router(port: int = DEFAULT_PORT, connect: Sequence[str] = ()) -> zenoh.Session:
+def open_router(port: int = DEFAULT_PORT, connect: Sequence[str] | str = ()) -> zenoh.Session:
     """Run a Zenoh router inside this process (the local launcher's way), linked to the
     routers at ``connect`` (:func:`router_config`); close() stops it."""
     return zenoh.open(to_zenoh(router_config(port, connect=connect)))

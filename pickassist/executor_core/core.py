@@ -589,6 +589,7 @@ class ExecutorCore(OwnMoves):
         does, instead of moving the whole gap in one integration step.
         """
         now = int(now_ns)
+        self.step_ns = now  # the call's own stamp, also during its catch-up sub-steps
         prev = self._prev_now
         if prev is not None and now - prev > self.cfg.max_step_ns:
             gap = now - prev
@@ -607,6 +608,10 @@ class ExecutorCore(OwnMoves):
             self.arm.set_joints(self.follower.q)
 
     late_steps: int = 0
+    step_ns: int | None = None
+    """The stamp :meth:`step` was last called with (work spread one share per control step,
+    like :class:`~pickassist.executor_core.stages._Lift`'s routes, counts its sub-steps as
+    one)."""
 
     def _step_once(self, now: int) -> None:
         self._now = now

@@ -62,8 +62,7 @@ class OwnMoves:
         return None
 
     def _meet(self, hand: np.ndarray, now: int, dry: bool = False, rise: float = 0.0,
-              course: tuple[np.ndarray, float] | None = None, route: int | None = None
-              ) -> JointTrajectory | None:
+              course: tuple[np.ndarray, float] | None = None) -> JointTrajectory | None:
         """Start a checked move that brings the tool to a resting hand (or only return it,
         ``dry``); None if none passes.
 
@@ -75,19 +74,21 @@ class OwnMoves:
         fingers within the 2 cm margin (17.9 mm in a cell run).  Any point within
         ``release_distance`` of the hand serves CO-R's release rule.  ``rise``: the move
         first lifts the tool this far straight up (PUO's lift going on to the hand,
-        :class:`_Lift`).  ``course``: the arm is moving (:meth:`_course`), and each route
-        goes on from its course at its speed (with ``rise``: the course is the lift's, on up
-        to its top).  ``route``: try only the route of that index (None if there is none),
-        as :class:`_Lift` does, one per control step.
+        :class:`_Lift`, which tries the routes one per control step).  ``course``: the arm
+        is moving (:meth:`_course`), and each route goes on from its course at its speed
+        (with ``rise``: the course is the lift's, on up to its top).
         """
-        routes = self._meet_routes(hand, rise, course)
-        if route is not None:
-            routes = routes[route:route + 1]
-        speed = 0.0 if course is None else course[1]
+        return self._meet_by(self._meet_routes(hand, rise, course), now, dry,
+                             0.0 if course is None else course[1])
+
+    def _meet_by(self, routes, now: int, dry: bool = False, start_speed: float = 0.0
+                 ) -> JointTrajectory | None:
+        """The first of ``routes`` (:meth:`_meet_routes`) that passes the checks, started
+        (or only returned, ``dry``); None if none does."""
         for target, via, over in routes:
             try:
                 traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry,
-                                     start_speed=speed)
+                                     start_speed=start_speed)
             except _Failed:
                 continue  # each rejection is on diag/executor
             if over and not dry:

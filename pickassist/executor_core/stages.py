@@ -174,24 +174,35 @@ class _Lift(_Stage):
         self.started = False
         self.lifted_z: float | None = None  # the meeting move: PUO is done above this height
         self.met_on_course = False  # the lift's course was tried for a meeting move
-        self.route: int | None = None  # the next of the meeting's routes to try, from rest
-        self.lifting = False  # the straight lift started
+        self.routes: list = []  # the meeting's routes from rest (ExecutorCore._meet_routes)
+        self.route: int | None = None  # the next of them to try; None: not searching
+        self.tried_in: int | None = None  # the control step that tried the last one
 
     def update(self, core, now):
         if not self.started:
             self.started = True
             self.top = core._tcp + self.height * np.array([0.0, 0.0, 1.0])
             if self.on_to_hand and core.person_done(now):
-                self.route = 0
-        if self.route is not None:
-            # One route per control step, the arm holding the object where it grasped it:
-            # a hand beside the screw box was met on the 6th-8th route, and trying them all
-            # in one step held the control loop for 66-175 ms in replay (225 ms live), the
-            # move then timed from that step's stamp as if planning took no time.
-            if self._meet_from_rest(core, now) or self.route is not None:
+                self.routes, self.route = core._meet_routes(core.fresh_hand(now), rise=self.height), 0
+            else:
+                core._move_to(self.top, core._tcp_o, now, "lift")
                 return False
-        if self.lifted_z is None and not self.lifting:
-            self.lifting = True
+        if self.route is not None:
+            # One route per control step (a late step's catch-up sub-steps included), the
+            # arm holding the object where it grasped it: a hand beside the screw box was met
+            # on the 6th-8th route, and trying them all in one step held the control loop for
+            # 66-175 ms in replay (225 ms live), the move then timed from that step's stamp
+            # as if planning took no time.
+            if self.tried_in == core.step_ns:
+                return False
+            self.tried_in = core.step_ns
+            k = self.route
+            if k < len(self.routes) and core.person_done(now):
+                self.route = k + 1
+                self._meet_by(core, now, self.routes[k])
+                return False
+            # none passed (the step after the last refusal), or the person moved on
+            self.route = None
             core._move_to(self.top, core._tcp_o, now, "lift")
             return False
         if self.lifted_z is not None:
@@ -214,29 +225,23 @@ class _Lift(_Stage):
                 return False
         return core.follower.reached(now)
 
-    def _meet_from_rest(self, core, now) -> bool:
-        """Try the next of the routes that lift and meet the resting hand in one move; True
-        if it started.  ``route`` becomes None once none is left, or once the person is no
-        longer done: the straight lift then."""
-        k, self.route = self.route, None
-        hand = core.fresh_hand(now) if core.person_done(now) else None
-        n = 0 if hand is None else len(core._meet_routes(hand, rise=self.height))
-        if k >= n:
-            return False
+    def _meet_by(self, core, now, route) -> None:
+        """Start the lift on to the resting hand by ``route`` if it passes the checks (then
+        the search is over)."""
         z0 = float(core._tcp[2])
-        if core._meet(hand, now, rise=self.height, route=k) is None:
-            self.route = k + 1 if k + 1 < n else None
-            return False
+        if core._meet_by([route], now) is None:
+            return  # refused, reported on diag/executor
+        self.route = None
         core._meeting_from_lift = core.follower.traj
         self.lifted_z = z0 + self.height - core.cfg.corner_radius
+        hand = core.fresh_hand(now)
         core._event("meet_hand", f"the person is done: lifting and meeting the resting "
                                  f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
                                  f"away in one move", now)
-        return True
 
     def resume(self, core, now):
         # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
-        self.lifted_z, core._meeting_from_lift, self.route, self.lifting = None, None, None, True
+        self.lifted_z, core._meeting_from_lift, self.route = None, None, None
         core._move_to(self.top, core._tcp_o, now, "lift")
 
 
