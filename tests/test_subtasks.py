@@ -1130,7 +1130,7 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     import pickassist.executor_core.own_moves as moves_module
 
     timed, meetings = [], []
-    real_time_path, real_meet = moves_module.time_path, ExecutorCore._meet
+    real_time_path, real_meet = moves_module.time_path, ExecutorCore._meet_by
 
     def time_path(*args, **kwargs):
         timed.append(1)
@@ -1143,7 +1143,7 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
         return traj
 
     monkeypatch.setattr(moves_module, "time_path", time_path)
-    monkeypatch.setattr(ExecutorCore, "_meet", meet)
+    monkeypatch.setattr(ExecutorCore, "_meet_by", meet)
     events, diags = _hand_over_at_the_box_corner(arm)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
@@ -1212,6 +1212,22 @@ def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_
     refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected")
                and lift <= d["stamp_ns"] <= met["stamp_ns"]]
     assert len(refused) == len(searching) - 1, refused
+
+
+def test_ho_meets_a_hand_at_the_box_corner_trying_one_route_per_control_step(arm, monkeypatch, lift_stops):
+    """The person reaches the box's corner after the lift has started: HO, with no plan it
+    can take, meets the resting hand on its own move, its routes tried one per control
+    step as the lift's are, the arm at rest meanwhile."""
+    per_step = _own_moves_per_step(monkeypatch)
+    late = _hand_towards(np.array([0.256, -0.084, 0.918]), CELL.on_table(CELL.hand_rest_xy, 0.03), 1.5, 1.2)
+    events, diags, _ = _screw_box_handed_to_the_box_corner(arm, hand=late)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    met = next(e for e in events if (e["subtask"], e["event"]) == ("HO", "meet_hand"))
+    ho = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("HO", "started"))
+    searching = [(t, lb, rest) for t, lb, rest in per_step if ho <= t <= met["stamp_ns"] and "meet_hand" in lb]
+    assert len(searching) >= 2, searching  # a route refused, then the one taken
+    assert all(lb == ["meet_hand"] for _, lb, _ in searching) and all(r for _, _, r in searching[:-1]), searching
+    assert [t for t, _, _ in searching] == [searching[0][0] + k * DT for k in range(len(searching))]
 
 
 def test_when_no_route_to_the_hand_passes_the_lift_goes_straight_up_the_step_after(arm, monkeypatch):
@@ -1283,7 +1299,7 @@ def test_meeting_routes_refused_near_their_end_are_refused_before_their_whole_pa
     import pickassist.executor_core.own_moves as moves_module
 
     solved, taken = [], []
-    real_path_joints, real_meet = moves_module.path_joints, ExecutorCore._meet
+    real_path_joints, real_meet = moves_module.path_joints, ExecutorCore._meet_by
 
     def path_joints(*args, **kwargs):
         solved.append(1)
@@ -1296,7 +1312,7 @@ def test_meeting_routes_refused_near_their_end_are_refused_before_their_whole_pa
         return traj
 
     monkeypatch.setattr(moves_module, "path_joints", path_joints)
-    monkeypatch.setattr(ExecutorCore, "_meet", meet)
+    monkeypatch.setattr(ExecutorCore, "_meet_by", meet)
     runs = {}
     for tail in (0.10, 0.0):
         solved.clear()

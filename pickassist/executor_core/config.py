@@ -107,7 +107,7 @@ class ExecutorConfig:
     The routes refused are those that end beside the box, within the margin near their end
     (:func:`~pickassist.executor_core.safety.sweep_clearance`); the lift's meeting of a
     hand beside the screw box tried 7 routes, 6 of them refused (then in one control
-    step; one per step now, :class:`~pickassist.executor_core.stages._Lift`).  A
+    step; one per step now, ``stages._RouteSearch``).  A
     refusal there takes the route to end on the end's IK solution, as the end pose's check
     does; the 40 replays of a series gave the same subtask ends, warnings and box distances
     with it as without."""

@@ -45,7 +45,14 @@ class OwnMoves:
         """A checked move to ``target``, straight or over the top (``meet_lift``): started
         (or only returned, ``dry``), None if none passes.  ``course``: the arm is moving
         (:meth:`_course`), and each route goes on from its course at its speed."""
-        lead, speed = ((), 0.0) if course is None else ((course[0],), course[1])
+        return self._meet_by(self._meet_at_routes(target, course), now, dry,
+                             0.0 if course is None else course[1])
+
+    def _meet_at_routes(self, target: np.ndarray, course: tuple[np.ndarray, float] | None = None
+                        ) -> list[tuple[np.ndarray, list, bool]]:
+        """:meth:`_meet_at`'s routes, in the order tried (as :meth:`_meet_routes` gives
+        them; none counts as over the top)."""
+        lead = () if course is None else (course[0],)
         a = self._tcp if course is None else course[0]  # where the route leaves for the target
         z = max(a[2], target[2]) + self.cfg.meet_lift
         routes = [(), (np.array([a[0], a[1], z]),)]
@@ -53,13 +60,7 @@ class OwnMoves:
         if box is not None:  # up, across above the box, down: the cloth's edge laid beyond it
             z = max(z, box.top_z + self.cfg.meet_lift + 0.05)
             routes.append((np.array([a[0], a[1], z]), np.array([target[0], target[1], z])))
-        for via in routes:
-            try:
-                return self._move_to(target, self._tcp_o, now, "meet_hand", via=[*lead, *via], dry=dry,
-                                     start_speed=speed)
-            except _Failed:
-                continue  # each rejection is on diag/executor
-        return None
+        return [(target, [*lead, *via], False) for via in routes]
 
     def _meet(self, hand: np.ndarray, now: int, dry: bool = False, rise: float = 0.0,
               course: tuple[np.ndarray, float] | None = None) -> JointTrajectory | None:
@@ -74,7 +75,8 @@ class OwnMoves:
         fingers within the 2 cm margin (17.9 mm in a cell run).  Any point within
         ``release_distance`` of the hand serves CO-R's release rule.  ``rise``: the move
         first lifts the tool this far straight up (PUO's lift going on to the hand,
-        :class:`_Lift`, which tries the routes one per control step).  ``course``: the arm
+        :class:`_Lift`).  From rest the stages try the routes one per control step instead
+        (``stages._RouteSearch``).  ``course``: the arm
         is moving (:meth:`_course`), and each route goes on from its course at its speed
         (with ``rise``: the course is the lift's, on up to its top).
         """

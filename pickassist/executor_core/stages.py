@@ -22,6 +22,39 @@ class _Failed(Exception):
     """A stage could not be carried out (the reason goes to task/status and diag)."""
 
 
+class _RouteSearch:
+    """A move from rest to a resting hand, its routes (``ExecutorCore._meet_routes`` or
+    ``_meet_at_routes``, fixed when the search starts) tried one per control step, a late
+    step's catch-up sub-steps counting as one (``ExecutorCore.step_ns``): trying them all in
+    one step held the control loop for 66-175 ms in replayed screw-box hand-overs (225 ms
+    live), whose lift met a hand beside the box on the 6th-8th route, and the move was then
+    timed from that step's stamp as if planning took no time.  The arm rests meanwhile.
+    """
+
+    EXHAUSTED = "exhausted"
+
+    def __init__(self, routes: list):
+        self.routes = routes
+        self.next_route = 0
+        self.tried_in: int | None = None
+
+    def planned_this_step(self, core) -> bool:
+        return self.tried_in == core.step_ns
+
+    def next(self, core, now):
+        """Try the next route (at most one per control step): its trajectory if it
+        started; None if refused or tried already this step; ``EXHAUSTED`` at the step
+        after the last was refused (nothing tried in it: the caller's own fallback)."""
+        if self.planned_this_step(core):
+            return None
+        if self.next_route >= len(self.routes):
+            return self.EXHAUSTED
+        self.tried_in = core.step_ns
+        route = self.routes[self.next_route]
+        self.next_route += 1
+        return core._meet_by([route], now)
+
+
 # ----------------------------------------------------------------------------- stages
 class _Stage:
     label = "stage"
@@ -174,36 +207,33 @@ class _Lift(_Stage):
         self.started = False
         self.lifted_z: float | None = None  # the meeting move: PUO is done above this height
         self.met_on_course = False  # the lift's course was tried for a meeting move
-        self.routes: list = []  # the meeting's routes from rest (ExecutorCore._meet_routes)
-        self.route: int | None = None  # the next of them to try; None: not searching
-        self.tried_in: int | None = None  # the control step that tried the last one
+        self.search: _RouteSearch | None = None  # the lift on to the hand, from rest
 
     def update(self, core, now):
         if not self.started:
             self.started = True
             self.top = core._tcp + self.height * np.array([0.0, 0.0, 1.0])
             if self.on_to_hand and core.person_done(now):
-                self.routes, self.route = core._meet_routes(core.fresh_hand(now), rise=self.height), 0
+                self.search = _RouteSearch(core._meet_routes(core.fresh_hand(now), rise=self.height))
+                self.lifted_z = float(core._tcp[2]) + self.height - core.cfg.corner_radius
             else:
                 core._move_to(self.top, core._tcp_o, now, "lift")
                 return False
-        if self.route is not None:
-            # One route per control step (a late step's catch-up sub-steps included), the
-            # arm holding the object where it grasped it: a hand beside the screw box was met
-            # on the 6th-8th route, and trying them all in one step held the control loop for
-            # 66-175 ms in replay (225 ms live), the move then timed from that step's stamp
-            # as if planning took no time.
-            if self.tried_in == core.step_ns:
+        if self.search is not None:
+            if self.search.planned_this_step(core):
                 return False
-            self.tried_in = core.step_ns
-            k = self.route
-            if k < len(self.routes) and core.person_done(now):
-                self.route = k + 1
-                self._meet_by(core, now, self.routes[k])
+            traj = self.search.next(core, now) if core.person_done(now) else _RouteSearch.EXHAUSTED
+            if traj is None:
+                return False  # refused: the next route at the next step
+            self.search = None
+            if traj is _RouteSearch.EXHAUSTED:  # none passed, or the person moved on
+                self.lifted_z = None
+                core._move_to(self.top, core._tcp_o, now, "lift")
                 return False
-            # none passed (the step after the last refusal), or the person moved on
-            self.route = None
-            core._move_to(self.top, core._tcp_o, now, "lift")
+            core._meeting_from_lift = core.follower.traj
+            core._event("meet_hand", f"the person is done: lifting and meeting the resting hand "
+                                     f"{np.linalg.norm(core.fresh_hand(now) - core._tcp) * 100:.0f} cm "
+                                     f"away in one move", now)
             return False
         if self.lifted_z is not None:
             return core._tcp[2] >= self.lifted_z or core.follower.reached(now)
@@ -225,23 +255,9 @@ class _Lift(_Stage):
                 return False
         return core.follower.reached(now)
 
-    def _meet_by(self, core, now, route) -> None:
-        """Start the lift on to the resting hand by ``route`` if it passes the checks (then
-        the search is over)."""
-        z0 = float(core._tcp[2])
-        if core._meet_by([route], now) is None:
-            return  # refused, reported on diag/executor
-        self.route = None
-        core._meeting_from_lift = core.follower.traj
-        self.lifted_z = z0 + self.height - core.cfg.corner_radius
-        hand = core.fresh_hand(now)
-        core._event("meet_hand", f"the person is done: lifting and meeting the resting "
-                                 f"hand {np.linalg.norm(hand - core._tcp) * 100:.0f} cm "
-                                 f"away in one move", now)
-
     def resume(self, core, now):
         # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
-        self.lifted_z, core._meeting_from_lift, self.route = None, None, None
+        self.lifted_z, core._meeting_from_lift, self.search = None, None, None
         core._move_to(self.top, core._tcp_o, now, "lift")
 
 
@@ -294,6 +310,7 @@ class _FollowPlans(_Stage):
         self.meeting = False
         self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
         self.stalled_since: int | None = None
+        self.search: _RouteSearch | None = None  # the meeting move from rest, under way
         from_lift, core._meeting_from_lift = core._meeting_from_lift, None
         if from_lift is not None and from_lift is core.follower.traj:
             self.meeting = True  # PUO's lift is on its way to the resting hand (_Lift)
@@ -310,6 +327,12 @@ class _FollowPlans(_Stage):
         if self.partner_offset is not None:
             return core._meet_at(hand + np.asarray(self.partner_offset, float), now, dry=dry, course=course)
         return core._meet(hand, now, dry=dry, course=course)
+
+    def _meeting_routes(self, core, hand) -> list:
+        """:meth:`_meet_hand`'s routes from rest."""
+        if self.partner_offset is not None:
+            return core._meet_at_routes(hand + np.asarray(self.partner_offset, float))
+        return core._meet_routes(hand)
 
     def meet_on_course(self, core, now) -> bool:
         """The plans went stale while the arm follows the last one, and the hand rests: the
@@ -375,21 +398,31 @@ class _FollowPlans(_Stage):
         # person is done (person_done: the newest plan ended, and the hand rests)
         waited = stalled and (now - max(self.t0, self.stalled_since) > core.cfg.meet_after_ns
                               or (not self.meet_tried and (core.plans_stopped(now) or core.person_done(now))))
-        if (waited and self.meet_resting_hand
-                and (core.follower.done(now) or core.paused) and core.hand_resting(now)):
+        ready = (self.meet_resting_hand and (core.follower.done(now) or core.paused)
+                 and core.hand_resting(now))
+        if self.search is not None and not (stalled and ready):
+            self.search = None  # a plan was taken, or the hand moved on: the plans again
+        if self.search is None and waited and ready:
             self.meet_tried = True
             hand = core.fresh_hand(now)
-            d = hand - core.tcp_position
-            dist = float(np.linalg.norm(d))
-            met = (self.partner_offset is not None or dist > core.cfg.meet_gap) \
-                and self._meet_hand(core, hand, now)
-            if met:
+            if self.partner_offset is not None or float(np.linalg.norm(hand - core.tcp_position)) > core.cfg.meet_gap:
+                self.search = _RouteSearch(self._meeting_routes(core, hand))
+            else:
+                self.t0 = now  # at the hand already: wait for plans again
+        if self.search is not None:
+            traj = self.search.next(core, now)
+            if traj is None:
+                return False  # refused (on diag/executor): the next route at the next step
+            self.search = None
+            if traj is _RouteSearch.EXHAUSTED:
+                self.t0 = now  # none passed: wait for plans again
+            else:
                 core.paused = False
+                dist = float(np.linalg.norm(core.fresh_hand(now) - core.tcp_position))
                 core._event("meet_hand", f"no acceptable plan: meeting the resting hand "
                                          f"{dist * 100:.0f} cm away", now)
                 self.meeting = True
                 return False
-            self.t0 = now  # reported on diag/executor; wait for plans again
         if self.accepted == 0:
             if now - self.t0 > core.cfg.plan_wait_timeout_ns:
                 raise _Failed(f"{self.label}: no acceptable plan within "
@@ -438,24 +471,32 @@ class _WaitHand(_Stage):
         super().start(core, now)
         self.near_since: int | None = None
         self.met_at: np.ndarray | None = None
+        self.search: _RouteSearch | None = None  # the meeting move from rest, under way
 
     def _meet(self, core, now, hand) -> None:
         cfg = core.cfg
         if not core.follower.done(now) or not core.hand_resting(now):
+            self.search = None  # (the hand moved on: met again once it rests)
             return
-        if self.met_at is not None and np.linalg.norm(hand - self.met_at) < cfg.meet_rest:
-            return  # met this hand already (or tried to)
-        d = hand - core.tcp_position
-        dist = float(np.linalg.norm(d))
-        if not cfg.release_distance <= dist <= cfg.meet_distance:
-            return
-        self.met_at = hand.copy()
-        if core._meet(hand, now):
+        if self.search is None:
+            if self.met_at is not None and np.linalg.norm(hand - self.met_at) < cfg.meet_rest:
+                return  # met this hand already (or tried to)
+            dist = float(np.linalg.norm(hand - core.tcp_position))
+            if not cfg.release_distance <= dist <= cfg.meet_distance:
+                return
+            self.met_at = hand.copy()
+            self.search = _RouteSearch(core._meet_routes(hand))
+        traj = self.search.next(core, now)
+        if traj is None:
+            return  # refused (on diag/executor): the next route at the next step
+        self.search = None
+        if traj is not _RouteSearch.EXHAUSTED:
+            dist = float(np.linalg.norm(hand - core.tcp_position))
             core._event("meet_hand", f"hand rests {dist * 100:.1f} cm from the tool: meeting it", now)
-        # else reported on diag/executor; wait as before
+        # none passed: wait as before
 
     def resume(self, core, now):
-        self.met_at = None  # the meeting move was stopped: the resting hand is met again
+        self.met_at, self.search = None, None  # the meeting move was stopped: the resting hand is met again
 
     def update(self, core, now):
         if now - self.t0 > core.cfg.release_timeout_ns:
