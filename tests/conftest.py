@@ -33,7 +33,7 @@ import os
 
 import pytest
 
-from pickassist.bus.testing import RouterProcess, wait_until  # noqa: F401 - re-exported for tests
+from pickassist.bus.testing import REPO, RouterProcess, wait_until  # noqa: F401 - re-exported for tests
 
 
 ROUTER_TEST_TIMEOUT_S = float(os.environ.get("ROUTER_TEST_TIMEOUT_S", "60"))
@@ -78,6 +78,19 @@ def arm():
 def zenoh_port():
     from pickassist.bus.session import free_port
     return free_port()
+
+
+@pytest.fixture(scope="session")
+def load_benchmark():
+    """Import a script of ``benchmarks/`` by its name (they are scripts, not a package)."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load
 
 
 @pytest.fixture

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +16,8 @@ MODEL = ROOT / "tests" / "recordings" / "model.msgpack"
 
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_cell_latency", ROOT / "benchmarks" / "bench_cell_latency.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bench(load_benchmark):
+    return load_benchmark("bench_cell_latency")
 
 
 def _recorded(key_glob):

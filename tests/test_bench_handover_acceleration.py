@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,12 +12,8 @@ RECORDING = ROOT / "tests" / "recordings" / "OHTH_screwdriver.mcap"
 
 
 @pytest.fixture(scope="module")
-def bench():
-    path = ROOT / "benchmarks" / "bench_handover_acceleration.py"
-    spec = importlib.util.spec_from_file_location("bench_handover_acceleration", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bench(load_benchmark):
+    return load_benchmark("bench_handover_acceleration")
 
 
 def test_faster_joints_end_the_hand_over_sooner_and_the_summary_counts_them(bench, capsys):
