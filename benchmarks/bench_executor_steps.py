@@ -81,8 +81,11 @@ def figures(calls) -> dict:
 
 
 def slowest(calls, n: int) -> list[dict]:
-    return [{"ms": round(ms, 1), "call": name, "planned": dict(Counter(planned))}
-            for ms, name, planned in sorted(calls, key=lambda c: -c[0])[:n]]
+    """The ``n`` slowest calls, each with what it planned (and the recording it came from,
+    for calls that carry one)."""
+    return [{"ms": round(c[0], 1), "call": c[1], "planned": dict(Counter(c[2])),
+             **({"recording": c[3]} if len(c) > 3 else {})}
+            for c in sorted(calls, key=lambda c: -c[0])[:n]]
 
 
 def main(argv=None) -> int:
@@ -105,7 +108,7 @@ def main(argv=None) -> int:
             replay = replay_executor(path)
         finally:
             timer.close()
-        every += timer.calls
+        every += [(*c, path) for c in timer.calls]
         runs.append({"recording": path, "subtasks_done": replay.done(), **figures(timer.calls),
                      "slowest": slowest(timer.calls, args.slowest)})
     print(json.dumps({"benchmark": "executor_steps", "period_ms": 10.0, "all": figures(every),

@@ -30,6 +30,7 @@ def test_every_call_is_timed_and_the_own_moves_each_step_planned_are_named(bench
     assert run["over_45_ms"] <= run["over_20_ms"]
     ms = [s["ms"] for s in run["slowest"]]
     assert len(ms) == 3 and ms == sorted(ms, reverse=True) and ms[0] == run["max_ms"]
+    assert [s["ms"] for s in out["slowest"]] == ms and {s["recording"] for s in out["slowest"]} == {str(RECORDING)}
     planned = {label for s in run["slowest"] for label in s["planned"]}
     assert planned and planned <= {"approach", "approach (dry)", "descend", "lift", "meet_hand", "retreat",
                                    "home", "carry", "place"}, planned
