@@ -12,9 +12,11 @@ their labels.
 
 Without recordings it replays the kept regression recordings (``tests/recordings``).
 Prints one JSON object: over all calls and per recording, the calls' p50 / p99 / largest
-time (ms), how many took 20 ms or more and 45 ms or more (a ``robot/state`` interval of
-45 ms is the scenario report's long gap), the most own moves one step planned, and the
-slowest calls with what they planned.  The figures are this machine's at the time, alone
+time (ms) and how many took 20 ms or more and 45 ms or more; the same for the ticks (a
+``step`` and the input handlers run before it, what the service's loop does between two
+``robot/state`` messages: a tick of 35 ms or more makes the scenario report's long gap of
+45 ms with the 10 ms period); the most own moves one step planned; and the slowest calls
+with what they planned.  The figures are this machine's at the time, alone
 (live, the executor shares the cores with the cameras and perception: about twice these).
 """
 
@@ -71,12 +73,26 @@ class _Timer:
             setattr(cls, name, real)
 
 
+def ticks(calls) -> np.ndarray:
+    """Each ``step``'s time with the handler calls made since the step before (ms)."""
+    out, pending = [], 0.0
+    for ms, name, *_ in calls:
+        pending += ms
+        if name == "step":
+            out.append(pending)
+            pending = 0.0
+    return np.array(out) if out else np.zeros(1)
+
+
 def figures(calls) -> dict:
     ms = np.array([c[0] for c in calls]) if calls else np.zeros(1)
+    tick = ticks(calls)
     steps = [c for c in calls if c[1] == "step"]
     return {"calls": len(calls), "p50_ms": round(float(np.percentile(ms, 50)), 3),
             "p99_ms": round(float(np.percentile(ms, 99)), 2), "max_ms": round(float(ms.max()), 1),
             "over_20_ms": int((ms >= 20).sum()), "over_45_ms": int((ms >= 45).sum()),
+            "ticks": len(steps), "tick_p99_ms": round(float(np.percentile(tick, 99)), 2),
+            "tick_max_ms": round(float(tick.max()), 1), "ticks_over_35_ms": int((tick >= 35).sum()),
             "most_moves_in_a_step": max((len(c[2]) for c in steps), default=0)}
 
 

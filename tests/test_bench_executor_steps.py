@@ -28,6 +28,8 @@ def test_every_call_is_timed_and_the_own_moves_each_step_planned_are_named(bench
     assert run["calls"] == out["all"]["calls"] > 1000  # a 10 ms tick over ~20 s, and the inputs
     assert 0 < run["p50_ms"] <= run["p99_ms"] <= run["max_ms"]
     assert run["over_45_ms"] <= run["over_20_ms"]
+    assert 1000 < run["ticks"] < run["calls"] and run["max_ms"] <= run["tick_max_ms"]  # a tick holds its step
+    assert run["ticks_over_35_ms"] >= sum(1 for s in run["slowest"] if s["ms"] >= 35)
     ms = [s["ms"] for s in run["slowest"]]
     assert len(ms) == 3 and ms == sorted(ms, reverse=True) and ms[0] == run["max_ms"]
     assert [s["ms"] for s in out["slowest"]] == ms and {s["recording"] for s in out["slowest"]} == {str(RECORDING)}

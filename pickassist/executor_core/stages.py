@@ -401,7 +401,9 @@ class _FollowPlans(_Stage):
         ready = (self.meet_resting_hand and (core.follower.done(now) or core.paused)
                  and core.hand_resting(now))
         if self.search is not None and not (stalled and ready):
-            self.search = None  # a plan was taken, or the hand moved on: the plans again
+            # a plan was taken, or the hand moved on: not a meeting tried, so the next one
+            # may come as soon as the person is done again, not meet_after_ns later
+            self.search, self.meet_tried = None, False
         if self.search is None and waited and ready:
             self.meet_tried = True
             hand = core.fresh_hand(now)
@@ -473,11 +475,18 @@ class _WaitHand(_Stage):
         self.met_at: np.ndarray | None = None
         self.search: _RouteSearch | None = None  # the meeting move from rest, under way
 
+    def _drop_search(self) -> None:
+        """A search cut off before it ended: that hand was not met, so it may be again."""
+        if self.search is not None:
+            self.search = self.met_at = None
+
     def _meet(self, core, now, hand) -> None:
         cfg = core.cfg
         if not core.follower.done(now) or not core.hand_resting(now):
-            self.search = None  # (the hand moved on: met again once it rests)
+            self._drop_search()  # (the hand moved on: met once it rests again)
             return
+        if self.search is not None and np.linalg.norm(hand - self.met_at) >= cfg.meet_rest:
+            self._drop_search()  # it rests somewhere else now: routes to there instead
         if self.search is None:
             if self.met_at is not None and np.linalg.norm(hand - self.met_at) < cfg.meet_rest:
                 return  # met this hand already (or tried to)
@@ -508,7 +517,10 @@ class _WaitHand(_Stage):
             self.near_since = None
             if self.meet and hand is not None:
                 self._meet(core, now, hand)
+            else:
+                self._drop_search()  # (the hand is not seen)
             return False
+        self._drop_search()  # (it came near by itself)
         if self.near_since is None:
             self.near_since = now
         return now - self.near_since >= core.cfg.release_hold_ns

@@ -1,0 +1,114 @@
+"""A meeting's routes tried one per control step (``stages._RouteSearch``), cut off partway.
+
+A stand-in for the executor core gives the stages just what they read: a resting (or not)
+hand, an arm at rest, and a meeting planner that refuses every route and records it.  The
+whole-core cases (a real arm, box and hand-over) are in ``test_subtasks.py``.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from pickassist.executor_core.config import ExecutorConfig
+from pickassist.executor_core.stages import _FollowPlans, _WaitHand
+
+DT = 10_000_000
+ROUTES = [f"r{k}" for k in range(5)]
+
+
+class _Core:
+    """The parts of ``ExecutorCore`` a meeting stage uses; every route is refused."""
+
+    def __init__(self, hand):
+        self.cfg = ExecutorConfig()
+        self.hand = np.asarray(hand, float)
+        self.resting = True
+        self.seen = True
+        self.tcp_position = np.zeros(3)
+        self._tcp = self.tcp_position
+        self.follower = SimpleNamespace(done=lambda now: True, at_rest=True, traj=None,
+                                        reached=lambda now: True)
+        self.paused = False
+        self.step_ns = None
+        self.tried: list[tuple[str, tuple]] = []  # (route, the hand it was planned to)
+        self._meeting_from_lift = None
+        self._pending_plan = None
+
+    def fresh_hand(self, now):
+        return self.hand.copy() if self.seen else None
+
+    def hand_resting(self, now):
+        return self.resting
+
+    def person_done(self, now):
+        return self.resting
+
+    def plans_stopped(self, now):
+        return True
+
+    def _meet_routes(self, hand, rise=0.0, course=None):
+        return [(r, tuple(np.round(hand, 3))) for r in ROUTES]
+
+    def _meet_at_routes(self, target, course=None):
+        return self._meet_routes(target)
+
+    def _meet_by(self, routes, now, dry=False, start_speed=0.0):
+        self.tried += routes
+        return None  # refused
+
+    def _event(self, *args):
+        pass
+
+
+def _steps(stage, core, t0, n):
+    for k in range(n):
+        core.step_ns = t0 + k * DT
+        stage.update(core, core.step_ns)
+    return t0 + n * DT
+
+
+def test_co_r_meets_again_a_hand_whose_search_was_cut_off():
+    """The hand stopped resting after two routes: once it rests there again, the search
+    starts over (it was marked met, and never met, before)."""
+    core = _Core([0.10, 0.0, 0.0])
+    stage = _WaitHand("wait_hand", lambda c: c.tcp_position, meet=True)
+    stage.start(core, 0)
+    t = _steps(stage, core, 0, 2)
+    assert [r for r, _ in core.tried] == ["r0", "r1"]
+    core.resting = False
+    t = _steps(stage, core, t, 3)
+    core.resting = True
+    _steps(stage, core, t, 3)
+    assert [r for r, _ in core.tried] == ["r0", "r1", "r0", "r1", "r2"]
+
+
+def test_co_r_does_not_go_on_to_where_the_hand_used_to_be():
+    """The hand went out of sight mid-search and came back to rest elsewhere: the routes
+    tried then are to where it rests now."""
+    core = _Core([0.10, 0.0, 0.0])
+    stage = _WaitHand("wait_hand", lambda c: c.tcp_position, meet=True)
+    stage.start(core, 0)
+    t = _steps(stage, core, 0, 2)
+    core.seen = False
+    t = _steps(stage, core, t, 2)
+    core.seen, core.hand = True, np.array([0.0, 0.12, 0.0])
+    _steps(stage, core, t, 2)
+    assert [to for _, to in core.tried[2:]] == [(0.0, 0.12, 0.0)] * 2, core.tried
+
+
+def test_ho_meets_at_once_again_after_a_search_cut_off_by_the_hand():
+    """HO with no plan: the search began as soon as the person was done; cut off by the
+    hand moving, it begins again as soon as the hand rests, not meet_after_ns later."""
+    core = _Core([0.30, 0.0, 0.0])
+    stage = _FollowPlans("follow", meet_resting_hand=True)
+    stage.start(core, 0)
+    t = _steps(stage, core, 0, 2)
+    assert [r for r, _ in core.tried] == ["r0", "r1"]
+    core.resting = False
+    t = _steps(stage, core, t, 5)
+    core.resting = True
+    _steps(stage, core, t, 2)
+    assert [r for r, _ in core.tried] == ["r0", "r1", "r0", "r1"]
+    assert t < core.cfg.meet_after_ns
