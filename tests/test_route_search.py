@@ -69,13 +69,19 @@ def _steps(stage, core, t0, n):
     return t0 + n * DT
 
 
-def test_co_r_meets_again_a_hand_whose_search_was_cut_off():
-    """The hand stopped resting after two routes: once it rests there again, the search
-    starts over (it was marked met, and never met, before)."""
+def _co_r_after_two_refused_routes():
+    """CO-R meeting a hand resting 10 cm from the tool, two of its routes refused:
+    (core, stage, the next step's stamp)."""
     core = _Core([0.10, 0.0, 0.0])
     stage = _WaitHand("wait_hand", lambda c: c.tcp_position, meet=True)
     stage.start(core, 0)
-    t = _steps(stage, core, 0, 2)
+    return core, stage, _steps(stage, core, 0, 2)
+
+
+def test_co_r_meets_again_a_hand_whose_search_was_cut_off():
+    """The hand stopped resting after two routes: once it rests there again, the search
+    starts over (it was marked met, and never met, before)."""
+    core, stage, t = _co_r_after_two_refused_routes()
     assert [r for r, _ in core.tried] == ["r0", "r1"]
     core.resting = False
     t = _steps(stage, core, t, 3)
@@ -87,10 +93,7 @@ def test_co_r_meets_again_a_hand_whose_search_was_cut_off():
 def test_co_r_does_not_go_on_to_where_the_hand_used_to_be():
     """The hand went out of sight mid-search and came back to rest elsewhere: the routes
     tried then are to where it rests now."""
-    core = _Core([0.10, 0.0, 0.0])
-    stage = _WaitHand("wait_hand", lambda c: c.tcp_position, meet=True)
-    stage.start(core, 0)
-    t = _steps(stage, core, 0, 2)
+    core, stage, t = _co_r_after_two_refused_routes()
     core.seen = False
     t = _steps(stage, core, t, 2)
     core.seen, core.hand = True, np.array([0.0, 0.12, 0.0])
