@@ -12,6 +12,10 @@
    ``zenoh``: bare ``put`` -> router -> bare subscriber callback + decode, for reference.
    Messages are paced at 500 Hz; the first 200 are warm-up.  The runtime figure is the
    median over 3 runs (each run listed), because the machine is shared.
+   ``*_access_control``: the same through a second router that runs the cell's access
+   control (:mod:`pickassist.bus.access`; publisher and subscriber authenticated as the
+   tracker and the predictor, whose keys these are), its runs alternated with the plain
+   router's in the same process: what checking every message against the rules costs.
 """
 
 from __future__ import annotations
@@ -96,8 +100,15 @@ def bench_codec() -> dict:
             "target_codec_us": 20, "codec_met": min(cpu) <= 20, "load_avg_1min": os.getloadavg()[0]}
 
 
-def bench_latency(port: int, mode: str) -> dict:
+def bench_latency(port: int, mode: str, creds: Path | None = None) -> dict:
+    from pickassist.bus.access import CREDENTIALS_ENV
+
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop(CREDENTIALS_ENV, None)
+    os.environ.pop(CREDENTIALS_ENV, None)
+    if creds is not None:  # the subscriber as the predictor, the publisher (here) as the tracker
+        env[CREDENTIALS_ENV] = str(creds / "predictor.credentials")
+        os.environ[CREDENTIALS_ENV] = str(creds / "tracker.credentials")
     warm = 200
     proc = subprocess.Popen([sys.executable, "-c", SUB_SCRIPT, str(port), mode, str(N_LAT + warm)],
                             stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
@@ -147,17 +158,31 @@ def bench_latency(port: int, mode: str) -> dict:
 def main() -> int:
     result = {"benchmark": "bench_bus", "cpus": os.cpu_count()}
     result.update(bench_codec())
-    port = free_port()
+    import tempfile
+
+    port, secured_port = free_port(), free_port()
+    creds = Path(tempfile.mkdtemp(prefix="bench-bus-access-")) / "creds"
     router = RouterProcess(port).start()
+    secured = RouterProcess(secured_port, access_dir=creds).start()
     try:
-        runs = [bench_latency(port, "runtime") for _ in range(RUNS)]
+        runs, acl_runs = [], []
+        for _ in range(RUNS):  # alternated: the machine's load drifts
+            runs.append(bench_latency(port, "runtime"))
+            acl_runs.append(bench_latency(secured_port, "runtime", creds))
         result["latency_zenoh"] = bench_latency(port, "zenoh")
+        result["latency_zenoh_access_control"] = bench_latency(secured_port, "zenoh", creds)
     finally:
         router.stop()
+        secured.stop()
+        import shutil
+        shutil.rmtree(creds.parent, ignore_errors=True)
     # The machine is shared: report every run and their medians.
     result["latency_runtime_runs"] = runs
     rt = {k: round(sorted(r[k] for r in runs)[len(runs) // 2], 4) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms")}
     result["latency_runtime"] = rt
+    result["latency_runtime_access_control_runs"] = acl_runs
+    result["latency_runtime_access_control"] = {
+        k: round(sorted(r[k] for r in acl_runs)[len(acl_runs) // 2], 4) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms")}
     result["target_p50_ms"], result["target_p99_ms"] = 0.5, 2.0
     result["latency_met"] = rt["p50_ms"] <= 0.5 and rt["p99_ms"] <= 2.0
     result["load_avg_1min_end"] = os.getloadavg()[0]

@@ -34,11 +34,13 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Mapping, Sequence, TextIO
 
 import zenoh
 
 from pickassist import realtime as rt
+from pickassist.bus import access
 from pickassist.bus.session import free_port, open_router, router_refused
 from pickassist.cell import (CELL_NICENESS, CELL_REALTIME, CELL_SERVICES, REPO, ROUTER, CellOptions,
                              service_command)
@@ -125,18 +127,24 @@ class Launcher:
         Service name (or ``router``, the launcher's Zenoh threads) → ``SCHED_FIFO``
         priority (1..99); default :data:`pickassist.cell.CELL_REALTIME`; ``{}`` runs
         everything under the fair scheduler.
+    access_dir :
+        Access control (:mod:`pickassist.bus.access`): the router admits only the roles'
+        users of this credentials directory (made there if it has none), and each service
+        connects as its own role.  None: no access control.
     """
 
     def __init__(self, services: Sequence[str], opts: CellOptions = CellOptions(), port: int = 7447,
                  namespace: str | None = None, restart: bool = True, out: TextIO = sys.stdout,
                  max_backoff_s: float = 10.0, stable_s: float = 30.0, grace_s: float = 5.0,
-                 niceness: Mapping[str, int] | None = None, realtime: Mapping[str, int] | None = None):
+                 niceness: Mapping[str, int] | None = None, realtime: Mapping[str, int] | None = None,
+                 access_dir: str | os.PathLike | None = None):
         nice = _check_niceness(CELL_NICENESS if niceness is None else niceness)
         self.realtime = _check_realtime(CELL_REALTIME if realtime is None else realtime)
         self.realtime_permitted = True  # until the kernel refuses
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace
+        self.access_dir = access_dir
         self.children = [Child(n, service_command(n, opts, connect=self.endpoint, namespace=namespace),
                                niceness=nice.get(n, 0), realtime=self.realtime.get(n))
                          for n in services]
@@ -163,10 +171,14 @@ class Launcher:
 
     def start(self) -> "Launcher":
         try:
-            self.router = open_router(self.port)
+            self.router = open_router(self.port, access_dir=self.access_dir, namespace=self.namespace)
         except zenoh.ZError as exc:  # a taken port (a bad configuration is a UserError already)
             raise UserError(router_refused(self.port, exc)) from None
         self.say("launcher", f"router listening on {self.endpoint}")
+        if self.access_dir is not None:
+            tools = Path(self.access_dir, "observer.credentials")
+            self.say("launcher", f"access control on: each service is held to its role (pickassist.bus.access); "
+                                 f"tools connect with {access.CREDENTIALS_ENV}={tools}")
         if self.realtime and not rt.fifo_permitted(max(self.realtime.values())):
             self.realtime_permitted = False
             self.say("launcher", "real-time scheduling (SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE "
@@ -185,6 +197,9 @@ class Launcher:
         if child.realtime is not None and self.realtime_permitted:
             env[rt.PRIORITY_ENV] = str(child.realtime)
         env.pop(rt.NICENESS_ENV, None)
+        env.pop(access.CREDENTIALS_ENV, None)
+        if self.access_dir is not None:  # each service authenticates as its own role
+            env[access.CREDENTIALS_ENV] = str(Path(self.access_dir, f"{child.name}.credentials"))
         if child.niceness:
             env[rt.NICENESS_ENV] = str(child.niceness)  # applied once its session is open
         child.proc = subprocess.Popen(child.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -84,16 +84,16 @@ def test_services_on_two_linked_routers_see_each_others_keys_and_liveliness(rout
     host_b = router_process_factory(free_port(), connect=(host_a.endpoint,)).start()
     unlinked = router_process_factory(free_port()).start()  # a third host's, not linked
     got_c: list = []
-    on_c = Service("recorder", client_config(unlinked.port))
+    on_c = Service("host-c", client_config(unlinked.port))
     on_c.subscribe("hand_observation", lambda m, k: got_c.append(k))
     services.append(on_c)
     on_c.start()
     got_b: list = []
-    on_b = Service("predictor", client_config(host_b.port))
+    on_b = Service("host-b", client_config(host_b.port))
     on_b.subscribe("hand_observation", lambda m, k: k == "hands/right" and got_b.append(k))
     to_a = on_b.publisher("hand_observation", side="left")
     got_a: list = []
-    on_a = Service("tracker", client_config(host_a.port))
+    on_a = Service("host-a", client_config(host_a.port))
     on_a.subscribe("hand_observation", lambda m, k: k == "hands/left" and got_a.append(k))
     to_b = on_a.publisher("hand_observation", side="right")
     services += [on_a, on_b]
@@ -105,7 +105,7 @@ def test_services_on_two_linked_routers_see_each_others_keys_and_liveliness(rout
     _publish_until(to_b, [], timeout_s=1.0)  # a second more of samples on both linked sides
     _publish_until(to_a, [], timeout_s=1.0)
     assert not got_c, "a sample reached a router nothing links to"
-    for seen_from, other in ((host_b, "tracker"), (host_a, "predictor")):
+    for seen_from, other in ((host_b, "host-a"), (host_a, "host-b")):
         session = open_session(client_config(seen_from.port), wait_s=10.0)
         try:
             tokens = {str(r.ok.key_expr) for r in session.liveliness().get("**", timeout=3.0) if r.ok}

@@ -47,10 +47,10 @@ from typing import Any, Callable
 
 import zenoh
 
-from pickassist.bus import keys
+from pickassist.bus import access, keys
 from pickassist.bus.codec import DecodeError, EncodeError, decode, encode
 from pickassist.bus.schemas import SCHEMA_VERSION, compile_all
-from pickassist.bus.session import endpoints, load_config, open_session
+from pickassist.bus.session import credentials_hint, endpoints, load_config, open_session
 from pickassist.signal_flag import SignalFlag
 
 #: FIFO depth of streams that are not latest-value streams.
@@ -323,6 +323,7 @@ class Service:
         to reproduce it (measured: 200 hand samples in a tight loop on a loaded machine lost
         some to Zenoh's drop policy before any subscriber saw them).
         """
+        access.check_publish(self.name, msg_type)  # (the router enforces the same table)
         if block is None:
             block = not keys.MESSAGE_TYPES[msg_type].latest
         local = keys.key_for(msg_type, None, **fields)
@@ -353,6 +354,7 @@ class Service:
             own FIFO and a pump thread moves them on, so Zenoh's network threads never
             wait for Python.  When that FIFO is full Zenoh applies back-pressure instead.
         """
+        access.check_subscribe(self.name, what)
         if what in keys.MESSAGE_TYPES:
             msg_type = what
             key_expr = keys.subscription_key(what, self.namespace, **fields)
@@ -501,8 +503,9 @@ class Service:
 
     def _waiting_for_router(self, waited_s: float) -> None:
         # a cell's services may start before its router: keep waiting, but say so
-        self.log.warning("no Zenoh router at %s after %.0f s; still waiting for it",
-                         ", ".join(endpoints(self.config)) or "(no connect endpoint)", waited_s)
+        self.log.warning("no Zenoh router at %s after %.0f s%s; still waiting for it",
+                         ", ".join(endpoints(self.config)) or "(no connect endpoint)", waited_s,
+                         credentials_hint())
 
     def _on_query(self, query: zenoh.Query) -> None:
         self._queries.append(query)  # answered on the service thread

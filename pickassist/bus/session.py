@@ -7,7 +7,9 @@ use and in tests is on 127.0.0.1; a client waits for its router instead of exiti
 Overrides, so a test or launcher can point a service at its router without a new file:
 
 - ``PICKASSIST_ZENOH_CONFIG``: configuration name (``client``, ``router``, ``compose``) or path;
-- ``PICKASSIST_ZENOH_CONNECT``: comma-separated connect endpoints (e.g. ``tcp/127.0.0.1:7448``).
+- ``PICKASSIST_ZENOH_CONNECT``: comma-separated connect endpoints (e.g. ``tcp/127.0.0.1:7448``);
+- ``PICKASSIST_ZENOH_CREDENTIALS``: a credentials file (``user:password``) the client
+  authenticates to an access-controlled router with (:mod:`pickassist.bus.access`).
 
 A configuration is checked where it is loaded (:func:`load_config`), by this module and by
 Zenoh's own parser: a mistake is one :class:`~pickassist.errors.UserError` naming the file
@@ -31,6 +33,7 @@ from typing import Any, Callable, Sequence
 import json5
 import zenoh
 
+from pickassist.bus import access
 from pickassist.errors import UserError
 from pickassist.paths import read_text
 
@@ -204,6 +207,10 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         _set(cfg, "connect/endpoints", _endpoint_list(connect, connect_from))
     if listen is not None:
         _set(cfg, "listen/endpoints", _endpoint_list(listen, "listen endpoint", listen=True))
+    if cfg.get("mode", "peer") != "router" and os.environ.get(access.CREDENTIALS_ENV):
+        path = os.environ[access.CREDENTIALS_ENV]
+        user, password = access.read_credentials(path, f"{access.CREDENTIALS_ENV} {path}")
+        _set(cfg, "transport/auth/usrpwd", {"user": user, "password": password})
     # Never scout the LAN, whatever a file says.
     _set(cfg, "scouting/multicast/enabled", False)
     _check_with_zenoh(cfg, where, None if isinstance(name, dict) else path)
@@ -292,7 +299,7 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
             return zenoh.open(to_zenoh(cfg))
         except zenoh.ZError as exc:
             raise UserError(f"no Zenoh router reachable at {', '.join(endpoints(cfg)) or '(none)'} "
-                            f"within {wait_s:g} s ({zenoh_reason(exc)})") from None
+                            f"within {wait_s:g} s ({zenoh_reason(exc)}){credentials_hint()}") from None
     zcfg = to_zenoh(cfg)
     result: dict[str, Any] = {}
     done = threading.Event()
@@ -321,6 +328,16 @@ def open_session(cfg: dict, *, stop: threading.Event | None = None, wait_s: floa
     return result["session"]
 
 
+def credentials_hint() -> str:
+    """What to add to "no router reachable": an access-controlled router refuses a client
+    without valid credentials exactly as an absent one does."""
+    given = os.environ.get(access.CREDENTIALS_ENV)
+    if given:
+        return f"; or it refused the credentials of {access.CREDENTIALS_ENV}={given}"
+    return (f"; or it runs with access control and wants credentials: set {access.CREDENTIALS_ENV} "
+            "to a credentials file of its directory (observer.credentials for the tools)")
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free on ``host`` right now (for a test router)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -328,11 +345,27 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Sequence[str] | str = ()) -> dict:
+def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Sequence[str] | str = (),
+                  access_dir: str | os.PathLike | None = None, namespace: str | None = None) -> dict:
     """``config/router.json5`` listening on ``tcp/<host>:<port>``, linked to the routers at
     ``connect`` (another host's: each router then routes between its own clients and the
-    other's, and the services on both see each other's liveliness tokens)."""
-    return load_config("router", listen=[f"tcp/{host}:{port}"], connect=connect or None)
+    other's, and the services on both see each other's liveliness tokens).
+
+    With ``access_dir``, access control (:mod:`pickassist.bus.access`): the router admits
+    only the users of that credentials directory (made there if it has none yet), with
+    the rules of their roles for the keys of ``namespace``.  Not with ``connect``: a user
+    name authenticates the router's clients to it, not the router to the one it links to,
+    whose traffic it would then deny (two linked routers passed nothing either way);
+    routers that check each other need TLS certificates (``cert_common_names``)."""
+    cfg = load_config("router", listen=[f"tcp/{host}:{port}"], connect=connect or None)
+    if access_dir is not None:
+        if endpoints(cfg, "connect"):
+            raise UserError("access control on a router linked to others (--connect) is not supported: "
+                            "linked routers would have to authenticate each other with TLS certificates")
+        d = access.write_credentials(access_dir)
+        _set(cfg, "transport/auth/usrpwd", {"dictionary_file": str((d / access.DICTIONARY_FILE).resolve())})
+        cfg["access_control"] = access.access_control(namespace)
+    return cfg
 
 
 def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str = "client") -> dict:
@@ -340,10 +373,12 @@ def client_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str =
     return load_config(name, connect=[f"tcp/{host}:{port}"])
 
 
-def open_router(port: int = DEFAULT_PORT, connect: Sequence[str] | str = ()) -> zenoh.Session:
+def open_router(port: int = DEFAULT_PORT, connect: Sequence[str] | str = (),
+                access_dir: str | os.PathLike | None = None, namespace: str | None = None) -> zenoh.Session:
     """Run a Zenoh router inside this process (the local launcher's way), linked to the
-    routers at ``connect`` (:func:`router_config`); close() stops it."""
-    return zenoh.open(to_zenoh(router_config(port, connect=connect)))
+    routers at ``connect``, with access control from ``access_dir`` if given
+    (:func:`router_config`); close() stops it."""
+    return zenoh.open(to_zenoh(router_config(port, connect=connect, access_dir=access_dir, namespace=namespace)))
 
 
 def wait_for_port(port: int, host: str = "127.0.0.1", timeout_s: float = 10.0) -> bool:

@@ -20,10 +20,11 @@ REPO = Path(__file__).resolve().parents[2]
 class RouterProcess:
     """A Zenoh router process on ``tcp/127.0.0.1:<port>`` that this test run owns."""
 
-    def __init__(self, port: int, connect: tuple[str, ...] = ()):
+    def __init__(self, port: int, connect: tuple[str, ...] = (), access_dir: str | os.PathLike | None = None):
         self.port = port
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.connect = tuple(connect)  # other routers it links to (``--connect``)
+        self.access_dir = access_dir  # its credentials directory (``--access-control``), if any
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -37,6 +38,8 @@ class RouterProcess:
     def start(self, timeout_s: float = 15.0) -> "RouterProcess":
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         links = [a for ep in self.connect for a in ("--connect", ep)]
+        if self.access_dir is not None:
+            links += ["--access-control", str(self.access_dir)]
         self.proc = subprocess.Popen([sys.executable, "-m", "pickassist.bus.router", "--port", str(self.port),
                                       *links], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, cwd=REPO)
         deadline = time.monotonic() + timeout_s

@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+from pickassist.cli import access_option
 from pickassist.cli.arg_types import check_port, namespace, positive
 from pickassist.errors import UserError
 from pickassist.paths import input_file, output_folder
@@ -34,6 +35,7 @@ def register(sub) -> None:
     p.add_argument("--no-realtime", action="store_true",
                    help="run the router and the predictor fair-scheduled, not at SCHED_FIFO "
                         "(pickassist.cell.CELL_REALTIME)")
+    access_option.add_option(p)
     p.set_defaults(func=up)
 
     r = sub.add_parser("run", help="run one service alone against a running cell (for debugging)",
@@ -44,6 +46,9 @@ def register(sub) -> None:
     r.add_argument("--model", default=DEFAULT_MODEL)
     r.add_argument("--connect", default="tcp/127.0.0.1:7447")
     r.add_argument("--namespace", type=namespace, default=None)
+    r.add_argument("--access-control", default=None, metavar="DIR",
+                   help="the running cell's credentials directory (its up --access-control DIR): "
+                        "the service connects as its own role")
     r.set_defaults(func=run_one)
 
 
@@ -121,8 +126,13 @@ def up(args) -> int:
     # checked here, not by a recorder restarted over and over
     runs_dir = output_folder(args.runs, "--runs") if "recorder" in names else Path(args.runs)
     opts = CellOptions(scenario=scenario, model=model, runs_dir=str(runs_dir.resolve()))
-    launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
-                        realtime={} if args.no_realtime else None).start()
+    with access_option.credentials_dir(args.access_control) as creds:
+        launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
+                            realtime={} if args.no_realtime else None, access_dir=creds).start()
+        return _supervise(launcher, names, args.duration)
+
+
+def _supervise(launcher, names, duration) -> int:
     ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)
     if ok:
         launcher.say("launcher", f"all {len(names)} services alive after {seconds:.1f} s")
@@ -130,9 +140,9 @@ def up(args) -> int:
         launcher.say("launcher", f"after {seconds:.0f} s only {sorted(seen)} are alive; "
                                  f"missing {sorted(set(names) - seen)}")
     until = None
-    if args.duration is not None:
+    if duration is not None:
         import time
-        t_end = time.monotonic() + args.duration
+        t_end = time.monotonic() + duration
         until = lambda: time.monotonic() >= t_end  # noqa: E731
     return launcher.run(until=until)
 
@@ -147,6 +157,12 @@ def run_one(args) -> int:
         scenario = scenario_file(scenario)
     cmd = service_command(args.service, CellOptions(scenario=scenario, model=model),
                           connect=args.connect, namespace=args.namespace)
+    if args.access_control is not None:
+        from pickassist.bus import access
+
+        creds = Path(args.access_control, f"{args.service}.credentials")
+        access.read_credentials(creds, f"--access-control {args.access_control}: {creds.name}")
+        os.environ[access.CREDENTIALS_ENV] = str(creds.resolve())
     sys.stdout.flush()
     os.execv(cmd[0], cmd)  # the service replaces this process: signals go straight to it
     return 0  # pragma: no cover

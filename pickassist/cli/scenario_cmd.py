@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from pickassist.bus.keys import key_for
+from pickassist.cli import access_option
 from pickassist.cli.arg_types import check_port, non_negative_int, positive
 from pickassist.errors import UserError
 from pickassist.paths import output_folder
@@ -79,6 +80,7 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=0, help="router port (0: a free one)")
     p.add_argument("--no-realtime", action="store_true",
                    help="run the router and the predictor fair-scheduled, not at SCHED_FIFO")
+    access_option.add_option(p)
     p.set_defaults(func=run)
 
 
@@ -152,7 +154,8 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
                        record_file=str(recording.resolve()), seed=seed)
     log = open(run_dir / "cell.log", "w")
     launcher = Launcher(list(CELL_SERVICES), opts, port=args.port, out=log,
-                        realtime={} if getattr(args, "no_realtime", False) else None).start()
+                        realtime={} if getattr(args, "no_realtime", False) else None,
+                        access_dir=getattr(args, "access_dir", None)).start()
     subtasks = subtasks_of(name)
     t0 = time.monotonic()
     watch = None
@@ -179,6 +182,7 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     if len(parts) > 1:
         report["recording_parts"] = [str(p) for p in parts]
     report.update({"scenario": str(scenario), "seed": seed, "recording": str(recording),
+                   "access_control": getattr(args, "access_dir", None) is not None,
                    "services_alive_s": alive_s if ok else None, "services_seen": sorted(seen),
                    "wall_s": time.monotonic() - t0})
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -237,13 +241,14 @@ def run(args) -> int:
 
     signal.signal(signal.SIGTERM, _interrupt)
     reports = []
-    for name in names:
-        for k in range(args.runs):
-            seed = args.seed + k
-            print(f"scenario {name} seed {seed} ...", flush=True)
-            r = run_once(name, seed, args, args.out)
-            reports.append(r)
-            print(_markdown([r]), flush=True)
+    with access_option.credentials_dir(args.access_control) as args.access_dir:
+        for name in names:
+            for k in range(args.runs):
+                seed = args.seed + k
+                print(f"scenario {name} seed {seed} ...", flush=True)
+                r = run_once(name, seed, args, args.out)
+                reports.append(r)
+                print(_markdown([r]), flush=True)
     summary = {"runs": len(reports), "successes": sum(bool(r.get("success")) for r in reports),
                "by_task": {n: {"runs": sum(r["task"] == n for r in reports),
                                "successes": sum(r["task"] == n and bool(r.get("success")) for r in reports)}
