@@ -90,15 +90,64 @@ def test_co_r_meets_again_a_hand_whose_search_was_cut_off():
     assert [r for r, _ in core.tried] == ["r0", "r1", "r0", "r1", "r2"]
 
 
-def test_co_r_does_not_go_on_to_where_the_hand_used_to_be():
-    """The hand went out of sight mid-search and came back to rest elsewhere: the routes
-    tried then are to where it rests now."""
+def test_co_r_starts_over_to_a_hand_that_went_out_of_sight_and_rests_elsewhere():
+    """The hand went out of sight mid-search (the search is dropped: it is not seen) and
+    came back to rest elsewhere: the routes tried then are to where it rests now."""
     core, stage, t = _co_r_after_two_refused_routes()
     core.seen = False
     t = _steps(stage, core, t, 2)
     core.seen, core.hand = True, np.array([0.0, 0.12, 0.0])
     _steps(stage, core, t, 2)
     assert [to for _, to in core.tried[2:]] == [(0.0, 0.12, 0.0)] * 2, core.tried
+
+
+def test_co_r_does_not_go_on_to_where_the_hand_used_to_be():
+    """The hand, seen and resting at every step, rests 2 cm further on after two routes
+    (it moved between two steps, each judged at rest): the search starts over, its routes
+    to where the hand rests now, not on through the old search's routes to where it was."""
+    core, stage, t = _co_r_after_two_refused_routes()
+    core.hand = np.array([0.10, 0.02, 0.0])
+    _steps(stage, core, t, 2)
+    assert core.tried[2:] == [("r0", (0.10, 0.02, 0.0)), ("r1", (0.10, 0.02, 0.0))], core.tried
+
+
+def test_co_r_goes_on_with_its_search_for_a_hand_that_rests_within_meet_rest():
+    """A resting hand seen 5 mm off (under ``meet_rest``) is the same hand: the search goes
+    on with its next routes to where it was found."""
+    core, stage, t = _co_r_after_two_refused_routes()
+    assert 0.005 < core.cfg.meet_rest
+    core.hand = np.array([0.10, 0.005, 0.0])
+    _steps(stage, core, t, 2)
+    assert core.tried[2:] == [("r2", (0.1, 0.0, 0.0)), ("r3", (0.1, 0.0, 0.0))], core.tried
+
+
+def _late_step(stage, core, prev, now, sub_steps=3):
+    """One late control step: ``ExecutorCore.step(now)``'s catch-up sub-steps from ``prev``,
+    all under the step's own stamp (``core.step_ns``), as the core makes them."""
+    core.step_ns = now
+    for k in range(1, sub_steps + 1):
+        stage.update(core, prev + (now - prev) * k // sub_steps)
+
+
+def test_co_r_tries_one_route_per_step_in_a_late_steps_catch_up_sub_steps():
+    """A late step made up in three sub-steps (one ``step_ns``) tries one route, not three;
+    the next step the next one."""
+    core, stage, t = _co_r_after_two_refused_routes()
+    _late_step(stage, core, t - DT, t + 2 * DT)
+    assert [r for r, _ in core.tried] == ["r0", "r1", "r2"], core.tried
+    _late_step(stage, core, t + 2 * DT, t + 5 * DT)
+    assert [r for r, _ in core.tried] == ["r0", "r1", "r2", "r3"], core.tried
+
+
+def test_ho_tries_one_route_per_step_in_a_late_steps_catch_up_sub_steps():
+    """HO's meeting search, likewise: one route per control step however many sub-steps."""
+    core = _Core([0.30, 0.0, 0.0])
+    stage = _FollowPlans("follow", meet_resting_hand=True)
+    stage.start(core, 0)
+    _late_step(stage, core, 0, 3 * DT)
+    assert [r for r, _ in core.tried] == ["r0"], core.tried
+    _late_step(stage, core, 3 * DT, 6 * DT)
+    assert [r for r, _ in core.tried] == ["r0", "r1"], core.tried
 
 
 def test_ho_meets_at_once_again_after_a_search_cut_off_by_the_hand():
@@ -113,5 +162,6 @@ def test_ho_meets_at_once_again_after_a_search_cut_off_by_the_hand():
     t = _steps(stage, core, t, 5)
     core.resting = True
     _steps(stage, core, t, 2)
+    # at once: the first step the hand rests again tries r0 (these 90 ms are far short of
+    # meet_after_ns; a cut-off search that counted as a meeting tried waits that long)
     assert [r for r, _ in core.tried] == ["r0", "r1", "r0", "r1"]
-    assert t < core.cfg.meet_after_ns
