@@ -1243,20 +1243,31 @@ def test_when_no_route_to_the_hand_passes_the_lift_goes_straight_up_the_step_aft
 
 
 def test_a_person_who_moves_on_during_the_search_gets_the_straight_lift(arm, monkeypatch):
-    """The hand moves off after two of the lift's routes were refused: the search ends and
-    the straight lift starts at the next step (HO then follows the person)."""
+    """The hand moves off after two of the lift's routes were refused: the search goes on,
+    one route a step, only until the executor learns of it (the next hand sample, every
+    30 ms: here one step after the second route, so a third route is tried); the step
+    after that sample the search ends and the straight lift starts (HO then follows the
+    person)."""
     per_step = _own_moves_per_step(monkeypatch, refuse_meetings=True)
     rest = _hand_towards(np.array([0.256, -0.084, 0.918]), CELL.on_table(CELL.hand_rest_xy, 0.03), 0.0, 0.5)
+    moved_at: list[int] = []  # the stamp of the first hand sample off the resting place
 
     def hand(t, core):
         tried = sum(lb.count("meet_hand") for _, lb, _ in per_step)
+        if tried >= 2 and not moved_at:
+            moved_at.append(t)
         return rest(t, core) + (np.array([0.0, 0.0, 0.05]) if tried >= 2 else 0.0)
 
     events, _, _ = _screw_box_handed_to_the_box_corner(arm, hand=hand, t_max_s=4.0)
     lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
-    labels = [lb for t, lb, _ in per_step if t >= lift and lb]
+    steps = [(t, lb) for t, lb, _ in per_step if t >= lift and lb]
+    labels = [lb for _, lb in steps]
     n = labels.index(["lift"])
-    assert 2 <= n < 8 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]
+    assert n == 3 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]
+    # the search's steps follow one another, and the straight lift is the step after the
+    # sample that showed the hand moving (taken after the step of the same stamp)
+    assert [t for t, _ in steps[:n + 1]] == [steps[0][0] + k * DT for k in range(n + 1)], steps[:n + 1]
+    assert moved_at and steps[n][0] == moved_at[0] + DT, (moved_at, steps[:n + 1])
 
 
 def test_a_retreat_may_start_closer_than_2_cm_but_never_comes_closer(arm):
