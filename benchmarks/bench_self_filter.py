@@ -9,6 +9,9 @@ from the box (over the tool places).  Then the process is pinned to one CPU
 * ``filter_ms``: :meth:`~pickassist.perception.self_filter.RobotSelfFilter.mask` on the
   workspace crop of the cloud (what :class:`~pickassist.perception.obstacle.ObstacleEstimator`
   gives it), forward kinematics included; p50 / p99 / max over frames (target: <= 10 ms);
+* ``filter_full_cloud_ms``: the same on the whole rendered cloud, not cropped, one call
+  per frame (the figure ``tests/test_self_filter.py`` once asserted under 50 ms; the crop
+  is what runs in the cell);
 * ``fk_ms``: the forward-kinematics part alone (one ``getLinkStates`` call);
 * ``points_removed``: median and max of the points removed per cloud;
 * ``measure_ms``: the whole measurement with and without the filter (budget 150 ms);
@@ -109,11 +112,11 @@ def _bench(frames, box) -> dict:
     est = ObstacleEstimator(cfg, self_filter=filt)
     lo, hi = np.asarray(cfg.workspace_min), np.asarray(cfg.workspace_max)
     est.measure(frames[0][0])  # open3d's first call
-    t_filter, t_fk, removed, t_with, t_without = [], [], [], [], []
+    t_filter, t_full, t_fk, removed, t_with, t_without = [], [], [], [], [], []
     err = {True: {"with": [], "without": []}, False: {"with": [], "without": []}}
     for frame, robot, near in frames:
-        pts, _ = frame.points()
-        pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+        full, _ = frame.points()
+        pts = full[np.all((full >= lo) & (full <= hi), axis=1)]
         best = np.inf
         for _ in range(3):
             t = time.perf_counter()
@@ -124,6 +127,9 @@ def _bench(frames, box) -> dict:
         t = time.perf_counter()
         filt.link_frames(robot.joints + 1e-6, robot.gripper_width)
         t_fk.append((time.perf_counter() - t) * 1e3)
+        t = time.perf_counter()  # (other joints than those above: its forward kinematics included)
+        filt.mask(full, robot.joints + 2e-6, robot.gripper_width, robot.held_object)
+        t_full.append((time.perf_counter() - t) * 1e3)
         t = time.perf_counter()
         m_without = est.measure(frame)
         t_without.append((time.perf_counter() - t) * 1e3)
@@ -140,7 +146,7 @@ def _bench(frames, box) -> dict:
 
     return {
         "frames": len(frames), "frames_arm_near_box": int(sum(n for _, _, n in frames)),
-        "filter_ms": _stats(t_filter), "fk_ms": _stats(t_fk),
+        "filter_ms": _stats(t_filter), "filter_full_cloud_ms": _stats(t_full), "fk_ms": _stats(t_fk),
         "points_removed": {"median": int(np.median(removed)), "max": int(np.max(removed))},
         "measure_ms": {"with_filter": _stats(t_with), "without_filter": _stats(t_without)},
         "box_error_m": {"arm_near_box": errs(err[True]), "arm_elsewhere": errs(err[False])},

@@ -170,17 +170,3 @@ def test_robot_pose_from_message():
     p = RobotPose.from_message(_state(5, seq=3, width=0.05, held="screw_box"), "ns/robot/state")
     assert (p.stamp_ns, p.seq, p.gripper_width, p.held_object, p.key) == (5, 3, 0.05, "screw_box", "ns/robot/state")
     assert p.joints.shape == (6,)
-
-
-def test_filter_time_per_cloud(filt, scene_over_box):
-    """The filter's budget: ~10 ms per cloud (measured on the whole rendered cloud, not the crop)."""
-    import time
-
-    sc = scene_over_box
-    ts = []
-    for k in range(5):
-        t = time.perf_counter()
-        filt.mask(sc["pts"], np.asarray(sc["q"]) + 1e-4 * k, sc["width"], "screw_box")
-        ts.append(time.perf_counter() - t)
-    # generous for a loaded 2-core machine (benchmarks/bench_self_filter.py gives the figure)
-    assert np.median(ts) < 0.05, ts
