@@ -193,26 +193,33 @@ def test_callback_exception_counted_and_service_keeps_running(zenoh_router, serv
 
 
 def test_latest_ring_slow_consumer_sees_newest_and_never_blocks(zenoh_router, services):
+    """A latest-value stream whose callback is held blocked: every publish returns while it
+    is still blocked in its first message (the ring drops the older ones, counted), and
+    once released it gets the newest."""
     seen: list = []
+    returned: list = []  # the callback calls that have returned
     release = threading.Event()
 
     def slow(msg, key):
         seen.append(msg["seq"])
-        release.wait(5)
+        release.wait(30)  # (set at the end, also on failure: this only bounds a hang)
+        returned.append(msg["seq"])
 
     got, sub, _, pub = _pair(zenoh_router.client_config(), services, latest=True, callback=slow)
-    _publish_until(pub, seen)  # first message blocks the consumer
-    t0 = time.monotonic()
-    for seq in range(10_000, 10_200):
-        pub.publish(_hand(seq))
-        # Paced so that Zenoh's own congestion control (DROP, for express publishers) does
-        # not drop them on a loaded machine: the drops counted must be the ring's.
-        time.sleep(0.002)
-    publish_s = time.monotonic() - t0
-    assert wait_until(lambda: sub.counters.total("dropped") > 100, 5), sub.counters.as_dict()
-    release.set()
+    try:
+        _publish_until(pub, seen)  # first message blocks the consumer
+        for seq in range(10_000, 10_200):
+            pub.publish(_hand(seq))
+            # Paced so that Zenoh's own congestion control (DROP, for express publishers) does
+            # not drop them on a loaded machine: the drops counted must be the ring's.
+            time.sleep(0.002)
+        # never blocks: all 200 publishes are done, the callback still held in its first call
+        assert len(seen) == 1 and not returned, (seen, returned)
+        assert wait_until(lambda: sub.counters.total("dropped") > 100, 5), sub.counters.as_dict()
+        assert len(seen) == 1 and not returned
+    finally:
+        release.set()
     assert wait_until(lambda: seen and seen[-1] == 10_199, 5), seen[-5:]
-    assert publish_s < 3.0, "publishing must not wait for a slow consumer"
     # Every arrival was either overwritten in the ring (counted) or handed to the callback.
     assert sub.counters.total("received") == len(seen)
     assert len(seen) + sub.counters.total("dropped") >= 200
@@ -421,26 +428,39 @@ def test_configs_are_local_and_never_scout():
 
 def test_slow_callback_on_a_busy_stream_does_not_starve_timers(zenoh_router, services):
     """A callback slower than its stream (the executor's plan checks under load) must leave
-    room for the control tick: timers run between the messages queued at each wake-up."""
+    room for the control tick: timers run between the messages queued at each wake-up.
+
+    The callback (30 ms) outlasts the timer's period (10 ms), so after each message the
+    timer is due and runs before the next one: in the service thread's own order of calls
+    no two messages follow each other without a tick between them, whatever the machine's
+    load.  Messages do queue up (the stream is three times faster than the callback), so
+    a loop that drained the queue first would put them back to back."""
+    events: list = []  # ("msg", seq, messages still queued) or ("tick",), in the order run
+    holder: list = []
+
     got: list = []
 
     def slow(msg, key):
         got.append(msg["seq"])
+        events.append(("msg", msg["seq"], len(holder[0].buffer)))
         time.sleep(0.03)
 
     _, sub, _, pub = _pair(zenoh_router.client_config(), services, callback=slow)
-    ticks: list[float] = []
-    sub.every(0.01, lambda: ticks.append(time.monotonic()))
+    holder.append(sub._subs[0])
+    sub.every(0.01, lambda: events.append(("tick",)))
     seq = _publish_until(pub, got)
     t_end = time.monotonic() + 1.5
     while time.monotonic() < t_end:  # three times faster than the callback keeps up with
         pub.publish(_hand(seq))
         seq += 1
         time.sleep(0.01)
-    window = [t for t in ticks if t >= t_end - 1.5]
-    assert len(got) > 10 and len(window) > 10, (len(got), len(window))
-    gaps = [b - a for a, b in zip(window, window[1:])]
-    assert max(gaps) < 0.5, f"timer starved for {max(gaps):.2f} s"
+    run = list(events)
+    msgs = [e for e in run if e[0] == "msg"]
+    assert len(msgs) > 10, len(msgs)
+    assert max(e[2] for e in msgs) >= 2, msgs  # a backlog: several messages at one wake-up
+    kinds = [e[0] for e in run]
+    back_to_back = [k for k in range(1, len(kinds)) if kinds[k] == kinds[k - 1] == "msg"]
+    assert not back_to_back, [run[k - 1:k + 1] for k in back_to_back[:5]]
 
 
 def test_stop_ends_the_pump_threads_of_channel_subscriptions(zenoh_router, services):
