@@ -55,18 +55,30 @@ def test_world_publishes_frames_and_truth(zenoh_router):
     tester.start()
     try:
         assert wait_until(lambda: len(c.get("hand")) > 3, 15.0)
-        t0, n0, s0 = time.monotonic(), len(c.get("hand")), len(c.get("scene"))
-        time.sleep(2.0)
-        rate = (len(c.get("hand")) - n0) / (time.monotonic() - t0)
-        scene_rate = (len(c.get("scene")) - s0) / (time.monotonic() - t0)
-        # >= 15 Hz is measured by benchmarks/bench_world_render.py --service (the world as
-        # its own process); here the world shares this process and its cores with the test
-        # and the rest of the suite, so the test only asks for a steady stream
-        assert rate >= 5.0, rate
-        # each camera on its own clock: the scene camera at its 2 Hz, the hand camera not held to it
-        assert 0.5 <= scene_rate <= 3.0, scene_rate
-        hand_stamps = [m["stamp_ns"] for _, m in c.get("hand")]
-        assert hand_stamps == sorted(hand_stamps) and len(set(hand_stamps)) == len(hand_stamps)
+        assert wait_until(lambda: len(c.get("scene")) >= 7, 15.0)
+
+        def stamps_and_seqs(name):  # (per seq: a frame dropped on the way skips one)
+            msgs = [m for _, m in c.get(name)]
+            stamps = np.array([m["stamp_ns"] for m in msgs])
+            seqs = np.array([m["seq"] for m in msgs])
+            assert np.all(np.diff(seqs) > 0) and np.all(np.diff(stamps) > 0), (name, seqs, stamps)
+            return stamps, seqs
+
+        # The frames' stamps (the world time each shows), not when they got here: each
+        # camera's schedule is what is checked (FrameClock: frame k at t0 + k / fps, exactly
+        # so in test_frame_clock.py).  A frame taken late by this loaded process (or by the
+        # world's start: the first scene frames came 1.8 s, then 0.13 s apart, the clock
+        # catching up) moves its own spacings only, not the median.  Each camera on its own
+        # clock: the scene camera at its 2 Hz (0.5 s; its default is 5 Hz)...
+        stamps, seqs = stamps_and_seqs("scene")
+        scene_period = float(np.median(np.diff(stamps) / np.diff(seqs))) / 1e9
+        assert 0.35 <= scene_period <= 0.7, (scene_period, np.diff(stamps) / 1e9, seqs)
+        # ... and the hand camera not held to it: a steady stream at several frames per
+        # scene frame (its 20 fps is measured by benchmarks/bench_world_render.py
+        # --service; here the world shares this process and its cores with the test)
+        stamps, seqs = stamps_and_seqs("hand")
+        hand_gaps = np.diff(stamps) / np.diff(seqs) / 1e9
+        assert np.median(hand_gaps) <= 0.2, hand_gaps
         _, frame = c.get("scene")[-1]
         rgb = decode_jpeg(frame["color"]["data"])
         depth = decode_png16(frame["depth"]["data"])
