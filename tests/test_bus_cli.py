@@ -59,18 +59,31 @@ def test_token_parsing():
     assert parse_token("hands/right") is None
 
 
-def _publishing(cfg, key_side="right", period=0.01, namespace=None):
+def _publishing(cfg, key_side="right", period=0.01, namespace=None, sent=None):
+    """A talker publishing on a timer; ``sent`` gets each publish's ``time.monotonic()``."""
     svc = Service("talker", cfg, namespace=namespace)
     pub = svc.publisher("hand_observation", side=key_side)
     seq = iter(range(10**9))
-    svc.every(period, lambda: pub.publish(example("hand_observation", seq=next(seq))))
+
+    def tick():
+        pub.publish(example("hand_observation", seq=next(seq)))
+        if sent is not None:
+            sent.append(time.monotonic())
+    svc.every(period, tick)
     svc.start()
     return svc
 
 
+def _sent_between(sent, t0, t1):
+    """(count, rate in Hz) of the talker's publishes between t0 and t1."""
+    ts = [t for t in list(sent) if t0 <= t <= t1]
+    return len(ts), (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+
+
 @pytest.mark.router
 def test_echo_hz_topics_live(zenoh_router, capsys):
-    svc = _publishing(zenoh_router.client_config(), namespace="c1")
+    sent: list[float] = []
+    svc = _publishing(zenoh_router.client_config(), namespace="c1", sent=sent)
     try:
         ep = ["--connect", zenoh_router.endpoint]
         assert main(["echo", "c1/hands/right", "--count", "3", "--duration", "10", "--json"] + ep) == 0
@@ -80,13 +93,27 @@ def test_echo_hz_topics_live(zenoh_router, capsys):
         assert first["key"] == "c1/hands/right" and first["msg"]["side"] == "right"
         assert main(["echo", "c1/hands/*", "--count", "1", "--duration", "10"] + ep) == 0
         assert capsys.readouterr().out.startswith("c1/hands/right: {")
+        # The rates reported are checked against what the talker really sent meanwhile
+        # (its timer runs at 100 Hz on an idle machine, slower on a loaded one), so they
+        # hold at any load: hz's is the receive rate of the messages it got, all of them
+        # in its 1000-interval window.
+        t0 = time.monotonic()
         assert main(["hz", "c1/hands/right", "--count", "2", "--json"] + ep) == 0
+        n_sent, talker_hz = _sent_between(sent, t0, time.monotonic())
         reports = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
-        assert len(reports) == 2 and 40 < reports[-1]["rate_hz"] < 130  # timer at 100 Hz
+        assert len(reports) == 2, reports
+        last = reports[-1]
+        assert 10 < last["window"] + 1 <= n_sent, (last, n_sent)
+        assert abs(last["rate_hz"] / talker_hz - 1) < 0.25, (last, talker_hz)
+        assert last["min_s"] <= 1 / last["rate_hz"] <= last["max_s"], last
+        # topics counts what it got over --duration (and while it asked for the tokens)
+        t0 = time.monotonic()
         assert main(["topics", "--json", "--duration", "1"] + ep) == 0
+        n_sent, talker_hz = _sent_between(sent, t0, time.monotonic())
         res = json.loads(capsys.readouterr().out)
         row = [r for r in res["topics"] if r["key"] == "c1/hands/right"][0]
-        assert row["publishers"] == ["talker"] and row["msg_type"] == "hand_observation" and row["rate_hz"] > 20
+        assert row["publishers"] == ["talker"] and row["msg_type"] == "hand_observation"
+        assert 0.5 * talker_hz <= row["rate_hz"] <= n_sent, (row, talker_hz, n_sent)
         assert "c1/talker" in res["services"]
         assert main(["topics", "--duration", "0.5"] + ep) == 0
         assert "c1/hands/right" in capsys.readouterr().out
