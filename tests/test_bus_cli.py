@@ -139,18 +139,32 @@ def test_record_and_replay_commands(zenoh_router, tmp_path, capsys):
         made.append(self)
 
     recmod.Recorder.__init__ = spy
+    prober = Service("probe", zenoh_router.client_config(), namespace="ns2")
+    probe = prober.publisher("diagnostic", service="probe")
+    prober.start()
     try:
         t.start()
         assert _until(lambda: made and made[0].service.running, 10)
-        time.sleep(0.5)
+        # the recorder's subscription has reached the router once it records a probe
+        seq = 0
+        while made[0].writer.counts.get("ns2/diag/probe", 0) == 0 and seq < 500:
+            probe.publish({"stamp_ns": time.time_ns(), "service": "probe", "level": "info", "code": "probe",
+                           "message": "probe", "seq": seq})
+            seq += 1
+            time.sleep(0.02)
+        assert made[0].writer.counts.get("ns2/diag/probe", 0) > 0, "the recorder never saw a probe"
         assert main(["replay", str(src), "--rate", "max", "--namespace", "ns2"] + ep) == 0
         assert _until(lambda: made[0].writer.counts.get("ns2/hands/right", 0) == 20, 10)
-        made[0].service.stop()
-        t.join(10)
     finally:
         recmod.Recorder.__init__ = orig
-    assert rc == [0]
-    got = [m.message["seq"] for m in iter_messages(out)]
+        prober.stop()
+        if t.is_alive():  # (a recorder made late, after the wait above gave up, is stopped too)
+            _until(lambda: made, 10)
+            for r in made:
+                r.service.stop()
+        t.join(10)
+    assert not t.is_alive() and rc == [0]
+    got = [m.message["seq"] for m in iter_messages(out, keys=["ns2/hands/right"])]
     assert got == list(range(20))
 
 
