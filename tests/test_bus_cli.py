@@ -179,10 +179,11 @@ def _until(pred, timeout_s):
 
 def test_replay_refuses_a_missing_or_non_mcap_file_before_connecting(tmp_path, capsys):
     """No router runs here: the file is checked first, so the error names the file."""
-    assert main(["replay", str(tmp_path / "missing.mcap"), "--wait", "0.1"]) == 2
+    nowhere = ["--connect", "tcp/127.0.0.1:9", "--wait", "0.1"]  # (never the default 7447)
+    assert main(["replay", str(tmp_path / "missing.mcap")] + nowhere) == 2
     assert "missing.mcap not found" in capsys.readouterr().err
     (tmp_path / "notes.mcap").write_text("not a recording\n")
-    assert main(["replay", str(tmp_path / "notes.mcap"), "--wait", "0.1"]) == 2
+    assert main(["replay", str(tmp_path / "notes.mcap")] + nowhere) == 2
     err = capsys.readouterr().err
     assert "notes.mcap: not an MCAP recording" in err and "router" not in err
 
