@@ -189,15 +189,33 @@ def test_replay_through_router_keeps_order_and_spacing(zenoh_router, tmp_path):
     try:
         pub = s.declare_publisher("cellB/hands/right")
         assert wait_until(lambda: pub.put(b"\xc1") or sub.counters.per_key["cellB/hands/right"].rejected > 0, 10)
-        stats = replay(path, lambda k, p: s.put(k, p), rate=1.0)
+        start: list[float] = []  # the replay's own clock: its first reading is its start
+        put_at: list[float] = []
+
+        def clock():
+            now = time.monotonic()
+            if not start:
+                start.append(now)
+            return now
+
+        def put(key, payload):
+            put_at.append(time.monotonic())
+            s.put(key, payload)
+
+        stats = replay(path, put, rate=1.0, clock=clock)
         assert stats["messages"] == 20
         assert wait_until(lambda: len(got) == 20, 5)
     finally:
         sub.stop()
         s.close()
     assert [g[0] for g in got] == list(range(20))
-    span = got[-1][1] - got[0][1]
-    assert 0.30 < span < 0.9, span  # recorded span 0.38 s
+    # The recorded spacing is kept: no message is put before its offset from the replay's
+    # start (20 ms apart), so the last arrives 0.38 s after it at the earliest.  How much
+    # later is this machine's load (the schedule itself, late or not, is checked on a
+    # stand-in clock in test_recording_files.py).
+    offsets = [i * 0.020 for i in range(20)]
+    assert all(t - start[0] >= off - 1e-6 for t, off in zip(put_at, offsets)), [t - start[0] for t in put_at]
+    assert got[-1][1] - start[0] >= offsets[-1] - 1e-6
 
 
 def test_an_existing_out_file_is_refused_unless_forced_and_default_names_never_collide(tmp_path, monkeypatch):
