@@ -21,6 +21,14 @@
     One :class:`pickassist.robot.UR5eArm` (a pybullet DIRECT client) per test module,
     closed when the module's tests are done.
 
+Hypothesis: the ``pickassist`` profile (loaded here, before any test module makes its
+``settings``, which inherit from it) is derandomized: every property test draws the same
+examples on every run and machine (a seed derived from the test), and no example
+database carries failures from one run into the next.  Each test's own ``max_examples``
+stays as it is.  ``--hypothesis-profile explore`` (or ``PICKASSIST_HYPOTHESIS_PROFILE=explore``)
+searches randomly instead, for a deliberate hunt; a failure found there prints its
+``@reproduce_failure`` blob.
+
 Hang guard: every test marked ``router`` runs under ``faulthandler.dump_traceback_later``
 (``ROUTER_TEST_TIMEOUT_S``, default 60 s): a test that hangs prints every thread's stack
 and ends the run with a failure instead of blocking CI.
@@ -32,11 +40,16 @@ import faulthandler
 import os
 
 import pytest
+from hypothesis import settings
 
 from pickassist.bus.testing import REPO, RouterProcess, wait_until  # noqa: F401 - re-exported for tests
 
 
 ROUTER_TEST_TIMEOUT_S = float(os.environ.get("ROUTER_TEST_TIMEOUT_S", "60"))
+
+settings.register_profile("pickassist", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, database=None, print_blob=True)
+settings.load_profile(os.environ.get("PICKASSIST_HYPOTHESIS_PROFILE", "pickassist"))
 
 
 @pytest.fixture

@@ -26,6 +26,16 @@ TYPES = sorted(keys.MESSAGE_TYPES)
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+def test_property_tests_are_derandomized_by_the_projects_hypothesis_profile():
+    """tests/conftest.py loads the ``pickassist`` profile before the test modules make their
+    settings: they inherit ``derandomize`` (the same examples every run) and no database."""
+    if settings._current_profile != "pickassist":
+        pytest.skip(f"hypothesis profile {settings._current_profile!r} chosen for this run")
+    assert FUZZ.derandomize and FUZZ.database is None and FUZZ.max_examples == 150
+    used = test_random_bytes_rejected_or_valid._hypothesis_internal_use_settings  # (defined below)
+    assert used.derandomize and used.max_examples == 150
+
+
 def _reject(msg_type, payload):
     with pytest.raises(DecodeError) as info:
         decode(msg_type, payload)
