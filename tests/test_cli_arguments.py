@@ -8,6 +8,9 @@ import pytest
 from pickassist.cli import main
 
 SEGMENT_RULE = "is not a valid key segment (letters, digits, '_', '.', '-'"
+UP_SAFE = ["--port", "0", "--duration", "1", "--no-realtime"]
+"""For ``up`` runs that should be refused: were the check ever made after the cell
+started, it would bind a free port (not 7447) and end after a second, not hang."""
 
 
 @pytest.mark.parametrize("argv, expected", [
@@ -36,8 +39,8 @@ def test_a_bad_option_value_is_a_usage_error(capsys, argv, expected):
 
 
 @pytest.mark.parametrize("argv, expected", [
-    (["up", "--services", ""], "--services: none given; choose from world, tracker"),
-    (["up", "--services", " , "], "--services: none given"),
+    (["up", "--services", "", *UP_SAFE], "--services: none given; choose from world, tracker"),
+    (["up", "--services", " , ", *UP_SAFE], "--services: none given"),
     (["regress", "regenerate", "--tasks", ""], "--tasks: none given; choose from OHTH_screwdriver"),
 ])
 def test_an_empty_list_is_refused_not_run_as_nothing(capsys, argv, expected):
@@ -60,8 +63,8 @@ def test_scenario_refuses_a_bad_model_or_port_before_its_first_run(tmp_path, cap
 @pytest.mark.parametrize("argv, expected", [
     (["train", "nope", "-o", "/proc/m.msgpack"], "-o /proc/m.msgpack: cannot write in /proc"),
     (["demos", "synth", "handover_screw", "/proc/ds"], "OUT /proc/ds: cannot make folder /proc/ds"),
-    (["up", "--services", "recorder", "--runs", "/proc/runs"], "--runs /proc/runs: cannot make folder"),
-    (["up", "--services", "world,recorder", "--runs", __file__], "is a file, not a folder"),
+    (["up", "--services", "recorder", "--runs", "/proc/runs", *UP_SAFE], "--runs /proc/runs: cannot make folder"),
+    (["up", "--services", "world,recorder", "--runs", __file__, *UP_SAFE], "is a file, not a folder"),
 ])
 def test_an_output_that_cannot_be_written_is_refused_before_anything_starts(capsys, argv, expected):
     """A traceback from the writer before (train, demos synth), or a recorder restarted
