@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from pickassist.bus.testing import REPO, wait_until
+from pickassist.cli import main
 
 
 def _alive(pid: int) -> bool:
@@ -116,3 +117,26 @@ def test_env_takes_the_table_name_and_excludes_obstacle(capsys):
         with pytest.raises(SystemExit) as exc:
             main(["scenario", "OCWC", *argv])
         assert exc.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_a_taken_port_is_refused_before_the_earlier_run_is_replaced(tmp_path, capsys):
+    import socket
+
+    earlier = tmp_path / "sc" / "OCWC-s0"
+    earlier.mkdir(parents=True)
+    (earlier / "run.mcap").write_bytes(b"the earlier run")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["scenario", "OCWC", "--port", str(port), "--out", str(tmp_path / "sc")]) == 2
+    assert f"--port {port}: cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
+    assert (earlier / "run.mcap").read_bytes() == b"the earlier run"
+
+
+@pytest.mark.parametrize("services,says", [("recorder,tracker,recorder", "recorder given more than once"),
+                                           ("recorder --no-record", "nothing to start")])
+def test_up_refuses_a_service_twice_or_none_left(services, says, capsys):
+    argv = ["up", "--port", "0", "--duration", "1", "--no-realtime", "--services", *services.split()]
+    assert main(argv) == 2
+    assert says in capsys.readouterr().err

@@ -54,8 +54,14 @@ def register(sub) -> None:
 
 def ensure_model(path: str, out_dir: str = "out") -> str:
     """The model file; the default one is (re)trained from the synthetic sets when missing
-    or when it was trained on other sets than the generators make now (its stored hashes
-    tell), so a changed generator never leaves a stale model behind."""
+    or when it was trained on other versions of them than the generators make now (its
+    stored hashes tell), so a changed generator never leaves a stale model behind.
+
+    Nothing of the user's is lost on the way: a default-path model trained on other sets
+    (``pickassist train MY_DEMOS -o out/model.msgpack``) is used as it is; an unreadable
+    one is kept as ``.unreadable`` before the new one is trained; a set folder under
+    ``out_dir`` holding another set is moved to ``<folder>.replaced-<hash>`` before the
+    synthetic set is written there."""
     p = Path(path)
     if path != DEFAULT_MODEL:
         if not p.exists():
@@ -70,25 +76,50 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     from pickassist.forecast import ForecastConfig
     from pickassist.models import load_model, save_model, train
 
-    sets, hashes = {}, {}
-    for name, make in (("ocwc", lambda: synth_ocwc(seed=0)), ("assembly", lambda: synth_assembly_all(seed=0))):
-        folder = Path(out_dir) / name
-        fresh = make()
-        h = demo_set_hash(fresh)
-        if not (folder / "demos.json").exists() or demo_set_hash(load_demo_set(folder)) != h:
-            save_demo_set(fresh, folder, force=True)
-        sets[str(folder)], hashes[str(folder)] = fresh, h
+    made = {str(Path(out_dir) / name): make for name, make in
+            (("ocwc", lambda: synth_ocwc(seed=0)), ("assembly", lambda: synth_assembly_all(seed=0)))}
+    sets = {folder: make() for folder, make in made.items()}
+    hashes = {folder: demo_set_hash(ds) for folder, ds in sets.items()}
     if p.exists():
         try:
             _, header = load_model(p)
-            if sorted(header["created_from"]["hashes"]) == sorted(hashes.values()):
+        except UserError as exc:  # unreadable, or of another format: kept, then trained again
+            kept = p.with_name(p.name + ".unreadable")
+            p.replace(kept)
+            print(f"[launcher] {p} could not be read ({exc}); kept as {kept}, training a new one", flush=True)
+        else:
+            created = header["created_from"]
+            if sorted(created["hashes"]) == sorted(hashes.values()):
                 return path
-        except UserError:
-            pass  # unreadable or of another format: trained again below
+            if sorted(created["paths"]) != sorted(made):
+                print(f"[launcher] {p}: trained from {', '.join(created['paths'])}, not the synthetic "
+                      "sets; using it as it is", flush=True)
+                return path
+    for folder, ds in sets.items():
+        _write_set(Path(folder), ds, hashes[folder], load_demo_set, save_demo_set, demo_set_hash)
     models = train(sets, ForecastConfig())
     save_model(p, models, ForecastConfig(), hashes)  # atomic: a starting cell reads old or new
     print(f"[launcher] trained {p} ({', '.join(sorted(models))}) from {', '.join(sets)}", flush=True)
     return path
+
+
+def _write_set(folder: Path, ds, h: str, load_demo_set, save_demo_set, demo_set_hash) -> None:
+    """The synthetic set ``ds`` (hash ``h``) into ``folder``, moving another set found there
+    to ``<folder>.replaced-<its hash>`` first (a user's, or an older generator's)."""
+    if (folder / "demos.json").exists():
+        try:
+            old = demo_set_hash(load_demo_set(folder))
+        except UserError:
+            old = "unreadable"
+        if old == h:
+            return
+        aside, k = folder.with_name(f"{folder.name}.replaced-{old[:12]}"), 1
+        while aside.exists():
+            k += 1
+            aside = folder.with_name(f"{folder.name}.replaced-{old[:12]}-{k}")
+        folder.replace(aside)
+        print(f"[launcher] {folder} held another demonstration set; moved to {aside}", flush=True)
+    save_demo_set(ds, folder, force=True)
 
 
 def scenario_file(path: str) -> str:
@@ -117,8 +148,13 @@ def up(args) -> int:
         raise UserError(f"--services: unknown {unknown}; choose from {', '.join(CELL_SERVICES)}")
     if not names:
         raise UserError(f"--services: none given; choose from {', '.join(CELL_SERVICES)}")
+    twice = sorted({s for s in names if names.count(s) > 1})
+    if twice:
+        raise UserError(f"--services: {', '.join(twice)} given more than once")
     if args.no_record:
         names = [s for s in names if s != "recorder"]
+        if not names:
+            raise UserError("--services recorder with --no-record: nothing to start")
     check_port(args.port)
     # absolute paths: the services run in the repository, not in the user's directory
     scenario = scenario_file(args.scenario) if "world" in names else args.scenario

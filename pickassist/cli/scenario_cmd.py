@@ -84,6 +84,20 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _check_port_free(port: int) -> None:
+    """UserError if something listens on 127.0.0.1:``port`` already (said before any run
+    starts, and so before the earlier run's files of the same name are replaced)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # (a closed router's TIME_WAIT is free)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise UserError(f"--port {port}: cannot listen on 127.0.0.1:{port} ({exc.strerror}); is another "
+                            "cell or router running? choose another --port (0: a free one)") from None
+
+
 def _scenario_doc(name: str, seed: int, env: int | None, obstacle: dict | None) -> dict:
     from pickassist.cell import REPO
 
@@ -148,7 +162,10 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     scenario = run_dir / "scenario.json"
     scenario.write_text(json.dumps(_scenario_doc(name, seed, args.env, args.obstacle), indent=2) + "\n")
     recording = run_dir / "run.mcap"
-    for old in recording_parts(recording):  # a run of this name and seed recorded before
+    earlier = recording_parts(recording)  # a run of this name and seed recorded before
+    if earlier:
+        print(f"  (replacing the earlier run's recording in {run_dir})", flush=True)
+    for old in earlier:
         old.unlink(missing_ok=True)
     opts = CellOptions(scenario=str(scenario.resolve()), model=str(Path(args.model).resolve()),
                        record_file=str(recording.resolve()), seed=seed)
@@ -225,6 +242,8 @@ def run(args) -> int:
     if (args.env is not None or args.obstacle is not None) and args.name not in ("OCWC", "all"):
         raise UserError("--env and --obstacle choose the covering task's box (OCWC)")
     check_port(args.port)
+    if args.port:
+        _check_port_free(args.port)  # before a run replaces the last one's files
     names = list(SCENARIO_FILES) if args.name == "all" else [args.name]
     output_folder(args.out, "--out")
     from pickassist.cli.cell_cmds import ensure_model
