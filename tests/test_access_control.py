@@ -23,6 +23,7 @@ from pickassist.cell import CELL_SERVICES, CellOptions
 from pickassist.cli import main
 from pickassist.errors import UserError
 from pickassist.launcher import Launcher
+from pickassist.recording.reader import metadata
 
 
 def test_every_cell_service_has_a_role_of_known_message_types():
@@ -197,6 +198,9 @@ def test_the_whole_cell_does_a_covering_under_access_control(tmp_path, capsys):
     report = json.loads((out / "OCWC-s0" / "report.json").read_text())
     assert report["success"] and report["access_control"]
     assert report["recognised"] is not None and report["proactivity"] is not None
+    meta = metadata(out / "OCWC-s0" / "run.mcap")["pickassist.run"]
+    usrpwd = json.loads(meta["zenoh_config"])["transport"]["auth"]["usrpwd"]
+    assert usrpwd == {"user": "recorder", "password": "(not recorded)"}  # no password in a recording
     log = (out / "OCWC-s0" / "cell.log").read_text()
     assert "access control on" in log
     received = {m[2]: json.loads(m[3])["received"] for m in re.finditer(r"\[(\w+)\] .* \[(\w+)\] stopped: (\{.*\})", log)}

@@ -217,6 +217,16 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     return cfg
 
 
+def public_config(cfg: dict) -> dict:
+    """A copy of a configuration fit to be written down (a recording's metadata, a log):
+    the password of ``transport/auth/usrpwd`` left out."""
+    out = copy.deepcopy(cfg)
+    usrpwd = out.get("transport", {}).get("auth", {}).get("usrpwd")
+    if isinstance(usrpwd, dict) and "password" in usrpwd:
+        usrpwd["password"] = "(not recorded)"
+    return out
+
+
 def zenoh_reason(exc: BaseException) -> str:
     """What a Zenoh error says, without where in Zenoh's Rust source it was raised."""
     return _RUST_SOURCE.sub("", str(exc))

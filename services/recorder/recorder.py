@@ -19,7 +19,7 @@ from pathlib import Path
 import json5
 
 from pickassist.bus.runtime import Service
-from pickassist.bus.session import load_config
+from pickassist.bus.session import load_config, public_config
 from pickassist.errors import UserError
 from pickassist.paths import input_file, output_file, output_folder, read_text, refuse_existing
 from pickassist.recording.reader import part_path
@@ -68,7 +68,7 @@ class Recorder:
     def __init__(self, path, config=None, namespace: str | None = None, metadata: dict | None = None,
                  flush_interval_s: float = 0.5, connect=None):
         self.service = Service("recorder", config, namespace=namespace or "", connect=connect)
-        meta = {"namespace": namespace or "", "zenoh_config": self.service.config, **(metadata or {})}
+        meta = {"namespace": namespace or "", "zenoh_config": public_config(self.service.config), **(metadata or {})}
         self.writer = RecordingWriter(path, meta, flush_interval_s=flush_interval_s)
         self.path = self.writer.path
         self._sub = self.service.subscribe("**", self._on_message, raw=True, depth=QUEUE_DEPTH,
