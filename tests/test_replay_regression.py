@@ -181,3 +181,19 @@ def test_regress_names_a_folder_or_a_missing_dir_and_warns_of_a_task_the_model_l
     lacking.write_bytes(msgpack.packb(doc, use_bin_type=True))
     assert main(["regress", "executor", str(RECORDINGS / "OCWC.mcap"), "--repredict", str(lacking)]) == 0
     assert f"decided OCWC, which {lacking} has no model of" in capsys.readouterr().err
+
+
+def test_regenerate_with_the_model_already_in_dir_copies_nothing(tmp_path, monkeypatch, capsys):
+    """``--dir D --model D/model.msgpack`` (tests/recordings' own model) was a
+    ``shutil.SameFileError`` traceback: the model is there already, nothing to copy."""
+    import pickassist.cli.scenario_cmd as scenario_cmd
+
+    model = tmp_path / "model.msgpack"
+    model.write_bytes((RECORDINGS / "model.msgpack").read_bytes())
+    before = model.read_bytes()
+    monkeypatch.setattr(scenario_cmd, "run_once", lambda task, seed, args, out: {
+        "task": task, "service_exits": {"world": 1}, "recording": str(out / "run.mcap")})
+    rc = main(["regress", "regenerate", "--tasks", "OCWC", "--dir", str(tmp_path), "--model", str(model)])
+    out, err = capsys.readouterr()
+    assert rc == 1 and "OCWC: a service died during the run (world x1)" in out and "Traceback" not in err
+    assert model.read_bytes() == before

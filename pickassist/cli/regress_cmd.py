@@ -157,6 +157,14 @@ def _counts(path: Path) -> dict:
     return {c["key"]: c["count"] for c in summary(path)["channels"]}
 
 
+def _keep_model(model: Path, kept: Path) -> None:
+    """``model`` copied to ``kept``, beside the recordings; nothing to copy if it is that
+    file already (``--model tests/recordings/model.msgpack`` was a SameFileError traceback)."""
+    if kept.exists() and model.samefile(kept):
+        return
+    shutil.copyfile(model, kept)
+
+
 def regenerate(args) -> int:
     from pickassist.cli.cell_cmds import ensure_model
     from pickassist.cli.scenario_cmd import SCENARIO_FILES, run_once
@@ -171,7 +179,7 @@ def regenerate(args) -> int:
                         f"choose from {', '.join(SCENARIO_FILES)}")
     model = Path(ensure_model(args.model))
     output_folder(args.dir, "--dir")
-    shutil.copyfile(model, args.dir / "model.msgpack")
+    _keep_model(model, args.dir / "model.msgpack")
     run_args = argparse.Namespace(env=None, obstacle=None, model=str(model), timeout=20.0, port=0)
     failed = 0
     with tempfile.TemporaryDirectory() as tmp:
