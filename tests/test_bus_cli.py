@@ -166,6 +166,18 @@ def test_bad_keys_and_numbers_are_usage_errors_before_connecting(capsys, argv, e
     assert f"pickassist {argv[0]}: error: {expected}" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("rate", ["1e-300", "0", "-1", "5000", "inf", "nan", "fast"])
+def test_replay_refuses_a_rate_outside_its_range_before_connecting(tmp_path, capsys, rate):
+    """``--rate 1e-300`` was an OverflowError traceback (the wait before the second
+    message did not fit a sleep); a rate is now 0.001 to 1000, or max."""
+    _file(tmp_path / "a.mcap").close()
+    assert main(["replay", str(tmp_path / "a.mcap"), "--rate", rate, "--wait", "0.1",
+                 "--connect", "tcp/127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert (f"pickassist replay: error: --rate {rate!r}: give a speed from 0.001 to 1000 (1 = real time), "
+            "or 'max' for no waiting") in err and "Traceback" not in err and "router" not in err
+
+
 def test_a_rate_of_one_message_so_far_has_no_interval():
     """``hz`` on a key that has sent one message: no interval yet, reported as none (it
     printed min/max of None and failed)."""

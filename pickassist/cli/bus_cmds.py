@@ -76,7 +76,7 @@ def register(subparsers) -> None:
     p.add_argument("file")
     p.add_argument("--keys", nargs="+", type=key_expr, default=None, metavar="KEY",
                    help="key expressions to replay (default all)")
-    p.add_argument("--rate", default="1", help="playback speed: 1 = real time, 2 = double, max = no waiting")
+    p.add_argument("--rate", default="1", help="playback speed, 0.001 to 1000: 1 = real time, 2 = double; max = no waiting")
     p.add_argument("--namespace", type=namespace, default=None, help="republish under this namespace")
     _bus_args(p)
     p.set_defaults(func=_replay)
@@ -171,15 +171,22 @@ def _readable(args, nothing_recorded_ok: bool = False):
 
 
 # --- replay -------------------------------------------------------------------------
+RATE_RANGE = (1e-3, 1e3)
+"""Playback speeds ``--rate`` takes: 1000 times slower to 1000 times faster (``max``: no
+waiting).  Outside it a replay is not one a user meant: 1e-300 overflowed the sleep."""
+
+
 def _rate(text: str) -> float | None:
     if text == "max":
         return None
     try:
         rate = float(text)
     except ValueError:
-        rate = -1.0
-    if not rate > 0:
-        raise UserError(f"--rate {text!r}: give a positive number or 'max'")
+        rate = float("nan")
+    low, high = RATE_RANGE
+    if not low <= rate <= high:  # (NaN, inf and non-numbers too)
+        raise UserError(f"--rate {text!r}: give a speed from {low:g} to {high:g} (1 = real time), "
+                        f"or 'max' for no waiting")
     return rate
 
 
