@@ -293,3 +293,96 @@ def test_a_whole_recording_of_no_messages_is_shown_by_info_but_not_replayed_or_e
                  ["replay", str(tmp_path / "none.mcap"), "--wait", "0.1", "--connect", "tcp/127.0.0.1:9"]):
         assert main(argv) == 2
         assert "none.mcap: the recording holds no messages (nothing was recorded)" in capsys.readouterr().err
+
+
+def _foreign(path, good=False):
+    """A recording not made by PickAssist: a ROS-style topic ``/chatter`` (msgpack, so only
+    its key is wrong), ``chatter`` in ``cdr``, and with ``good`` a PickAssist hands/right."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="elsewhere")
+        ros = w.register_channel("/chatter", "msgpack", 0)
+        cdr = w.register_channel("chatter", "cdr", 0)
+        hands = w.register_channel("hands/right", "msgpack", 0, {"msg_type": "hand_observation"}) if good else None
+        for i in range(5):
+            w.add_message(ros, log_time=i * 1000, publish_time=i * 1000, data=b"\x91\x01")
+            w.add_message(cdr, log_time=i * 1000 + 1, publish_time=i * 1000, data=b"\x00\x01\x00\x00")
+            if good:
+                w.add_message(hands, log_time=i * 1000 + 2, publish_time=i * 1000,
+                              data=encode("hand_observation", example("hand_observation", seq=i)))
+        w.finish()
+    return path
+
+
+def test_a_recording_with_nothing_of_pickassist_in_it_is_refused_not_taken_silently(tmp_path, capsys):
+    """A json copy made by export, or a ROS-style recording: export wrote an empty export
+    ("messages": 0), replay published every payload (each consumer rejected them) or was a
+    ZError traceback at ``/chatter``, regress executor said "subtasks done: none"; all
+    exit 0.  Now each is refused, naming the file, the channels and why; nothing written."""
+    _file(tmp_path / "a.mcap").close()
+    assert main(["export", str(tmp_path / "a.mcap"), str(tmp_path / "copy.mcap")]) == 0
+    capsys.readouterr()
+    json_copy = "json-encoded, not msgpack (a copy made by `pickassist export`? use the recording it was made from)"
+    foreign = _foreign(tmp_path / "ros.mcap")
+    no_bus = "no channel holds PickAssist bus messages"
+    for argv, expected in [
+        (["export", "{copy}", "{x}"], f"{{copy}}: nothing to export: none of its 10 messages is a PickAssist "
+                                      f"message: {json_copy}: 'hands/right' (10 messages)"),
+        (["export", "{ros}", "{x}"], "'cdr'-encoded, not msgpack: 'chatter' (5 messages)"),
+        (["replay", "{copy}"], f"{{copy}}: nothing to replay: {no_bus}: {json_copy}: 'hands/right' (10 messages)"),
+        (["replay", "{ros}"], f"{{ros}}: nothing to replay: {no_bus}: not a bus key (Invalid Key Expr `/chatter`"),
+        (["replay", "{ros}"], "'cdr'-encoded, not msgpack: 'chatter' (5 messages)"),
+        (["regress", "executor", "{copy}"], f"{{copy}}: no executor input in it: none of its task/intent, "
+                                            f"plan/robot, grasp/pose, env/obstacle or hands messages is a "
+                                            f"PickAssist message: {json_copy}: 'hands/right' (10 messages)"),
+        (["regress", "executor", "{ros}"], "{ros}: no executor input in it (no task/intent, plan/robot, "
+                                           "grasp/pose, env/obstacle or hands message): not a recording of a cell run"),
+    ]:
+        fill = {"copy": str(tmp_path / "copy.mcap"), "ros": str(foreign), "x": str(tmp_path / "x.mcap")}
+        argv = [a.format(**fill) for a in argv]
+        if argv[0] == "replay":
+            argv += ["--wait", "0.1", "--connect", "tcp/127.0.0.1:9"]
+        assert main(argv) == 2, argv
+        out, err = capsys.readouterr()
+        assert f"pickassist {argv[0]}: error: " in err and expected.format(**fill) in err, (argv, err)
+        assert "Traceback" not in err and "router" not in err and "subtasks done" not in out
+    assert not (tmp_path / "x.mcap").exists() and not list(tmp_path.glob("*.exporting"))
+
+
+def test_replay_keys_that_match_no_channel_are_an_error_or_a_warning(tmp_path, capsys):
+    """``--keys nothing/here`` replayed 0 messages, exit 0."""
+    _file(tmp_path / "a.mcap").close()
+    argv = ["replay", str(tmp_path / "a.mcap"), "--wait", "0.1", "--connect", "tcp/127.0.0.1:9", "--keys"]
+    assert main(argv + ["nothing/here"]) == 2
+    assert (f"pickassist replay: error: --keys nothing/here: matches no channel of {tmp_path / 'a.mcap'} "
+            "(it has 'hands/right')") in capsys.readouterr().err
+    assert main(argv + ["nothing/here", "hands/*"]) == 2  # on to connecting (no router here)
+    err = capsys.readouterr().err
+    assert f"warning: --keys nothing/here: matches no channel of {tmp_path / 'a.mcap'}" in err
+    assert "no Zenoh router reachable" in err
+
+
+@pytest.mark.router
+def test_replay_leaves_out_the_channels_that_are_not_bus_messages_and_says_so(zenoh_router, tmp_path, capsys):
+    """A recording with PickAssist channels and foreign ones (``/chatter``, which was a
+    ZError traceback, and a cdr one): the PickAssist ones are replayed, the others named."""
+    src = _foreign(tmp_path / "mixed.mcap", good=True)
+    assert main(["replay", str(src), "--rate", "max", "--connect", zenoh_router.endpoint]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["messages"] == 5
+    assert (f"pickassist replay: warning: {src}: left out 2 channels that hold no PickAssist bus messages: "
+            "not a bus key (Invalid Key Expr `/chatter`") in err
+    assert "): '/chatter' (5 messages); 'cdr'-encoded, not msgpack: 'chatter' (5 messages)\n" in err
+
+
+def test_export_names_the_channels_it_left_out(tmp_path, capsys):
+    """Messages left out were only counted ("skipped": 10), without which or why."""
+    src = _foreign(tmp_path / "mixed.mcap", good=True)
+    assert main(["export", str(src), str(tmp_path / "x.mcap")]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["messages"] == 5 and json.loads(out)["skipped"] == 10
+    assert (f"pickassist export: warning: {src}: left out 10 messages that are not PickAssist messages: "
+            "no message type for this key: '/chatter' (5 messages); 'cdr'-encoded, not msgpack: 'chatter' "
+            "(5 messages)") in err

@@ -199,6 +199,14 @@ def test_export_json_copy_for_foxglove(tmp_path):
     dst = tmp_path / "out" / "r.json.mcap"
     stats = export_json(src, dst)
     assert stats["messages"] == 11 and stats["skipped"] == 2  # unknown key and bad payload left out
+    assert [(c["key"], c["messages"]) for c in stats["left_out"]] == [("some/other/key", 1), ("cell1/hands/left", 1)]
+    assert stats["left_out"][0]["reason"] == "no message type for this key"
+    # the copy is no PickAssist recording: exported again, nothing of it decodes (it was an
+    # export of 0 messages)
+    with pytest.raises(UserError, match=r"r.json.mcap: nothing to export: none of its 13 messages is a PickAssist "
+                                        r"message: json-encoded, not msgpack \(a copy made by `pickassist export`"):
+        export_json(dst, tmp_path / "again.mcap")
+    assert not (tmp_path / "again.mcap").exists()
     with open(dst, "rb") as f:
         reader = make_reader(f)
         topics = set()

@@ -14,7 +14,8 @@
 A damaged recording (cut off, or a chunk that fails its CRC check) is replayed, shown and
 exported with the messages of its whole chunks, and a warning on stderr says what is
 missing and where; one with no readable message (an empty file, one cut off in its first
-chunk) is an error.
+chunk) is an error, and so is one with nothing of PickAssist in it (a ROS recording, a
+json copy made by ``export``): channels that are not are left out and named.
 
 Live commands connect as Zenoh clients (``config/client.json5``, ``--connect`` to
 override) and give up with an error if no router answers within ``--wait`` seconds.
@@ -72,7 +73,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("replay", help="republish a recording with its original spacing",
                               description="Republish a recording with its original spacing.  A damaged "
                                           "recording is replayed without its unreadable chunks, with a warning; "
-                                          "one with no readable message is refused.")
+                                          "one with no readable message is refused.  Channels that hold no "
+                                          "PickAssist bus messages (not msgpack, or a topic that is no bus key) "
+                                          "are left out with a warning, and refused if that leaves none; so are "
+                                          "--keys that match no channel.")
     p.add_argument("file")
     p.add_argument("--keys", nargs="+", type=key_expr, default=None, metavar="KEY",
                    help="key expressions to replay (default all)")
@@ -117,7 +121,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("export", help="json-encoded copy of a recording that Foxglove can open",
                               description="Write a json-encoded copy of a recording that Foxglove can open.  A "
                                           "damaged recording is exported without its unreadable chunks, with a "
-                                          "warning; one with no readable message is refused.")
+                                          "warning; one with no readable message is refused, and so is one none "
+                                          "of whose messages is a PickAssist message.")
     p.add_argument("file")
     p.add_argument("out")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists (else refused)")
@@ -190,11 +195,61 @@ def _rate(text: str) -> float | None:
     return rate
 
 
+def _not_a_bus_key(topic: str) -> str | None:
+    """Why a recorded topic cannot be published on, None if it can: a ROS topic
+    (``/chatter``) was a ``zenoh.ZError`` traceback at its first message."""
+    import zenoh
+
+    from pickassist.bus.session import zenoh_reason
+
+    if "*" in topic:
+        return "a key expression with wildcards, not a key"
+    try:
+        zenoh.KeyExpr(topic)
+    except zenoh.ZError as exc:
+        return f"not a bus key ({zenoh_reason(exc)})"
+    return None
+
+
+def _replay_topics(args, res) -> set[str]:
+    """The topics of ``args.file`` to replay: those of its channels that ``--keys`` selects
+    (an error if it selects none) and that hold PickAssist bus messages on a bus key; the
+    others are left out with a warning naming them, or refused if that leaves none (they
+    were published, and rejected by every consumer, or a ZError traceback)."""
+    from pickassist.bus.keys import key_matches
+    from pickassist.recording.reader import channel_problem, describe_channels
+
+    counts: dict[str, int] = defaultdict(int)  # (a foreign file may have a topic on two channels)
+    problems: dict[str, str] = {}
+    for cid, ch in res.channels.items():
+        if res.channel_counts.get(cid):
+            counts[ch.topic] += res.channel_counts[cid]
+            why = channel_problem(ch) or _not_a_bus_key(ch.topic)
+            if why:
+                problems.setdefault(ch.topic, why)
+    if args.keys:
+        unmatched = [e for e in args.keys if not any(key_matches(e, t) for t in counts)]
+        some = ", ".join(repr(t) for t in sorted(counts)[:8]) + (" ..." if len(counts) > 8 else "")
+        if len(unmatched) == len(args.keys):  # (replayed 0 messages, exit 0)
+            raise UserError(f"--keys {' '.join(args.keys)}: matches no channel of {args.file} (it has {some})")
+        if unmatched:
+            _warn(args, f"--keys {' '.join(unmatched)}: matches no channel of {args.file}")
+        counts = {t: n for t, n in counts.items() if any(key_matches(e, t) for e in args.keys)}
+    left_out = [(t, problems[t], n) for t, n in sorted(counts.items()) if t in problems]
+    if len(left_out) == len(counts):
+        raise UserError(f"{args.file}: nothing to replay: no channel holds PickAssist bus messages: "
+                        f"{describe_channels(left_out)}")
+    if left_out:
+        _warn(args, f"{args.file}: left out {len(left_out)} channels that hold no PickAssist bus messages: "
+                    f"{describe_channels(left_out)}")
+    return set(counts) - set(problems)
+
+
 def _replay(args) -> int:
     from pickassist.recording.replay import replay
 
     rate = _rate(args.rate)
-    _readable(args)  # before connecting: the error names the file
+    topics = _replay_topics(args, _readable(args))  # before connecting: the error names the file
     session = _session(args)
     pubs: dict = {}
 
@@ -206,7 +261,7 @@ def _replay(args) -> int:
 
     try:
         time.sleep(0.2)  # let the publishers' routes settle
-        stats = replay(args.file, put, keys=args.keys, rate=rate, namespace=args.namespace)
+        stats = replay(args.file, put, keys=args.keys, topics=topics, rate=rate, namespace=args.namespace)
     finally:
         session.close()
     print(json.dumps(stats))
@@ -416,6 +471,12 @@ def _info(args) -> int:
 def _export(args) -> int:
     from pickassist.recording.export import export_json
 
+    from pickassist.recording.export import describe_left_out
+
     _readable(args)
-    print(json.dumps(export_json(args.file, args.out, images=not args.no_images, force=args.force)))
+    res = export_json(args.file, args.out, images=not args.no_images, force=args.force)
+    if res["left_out"]:  # (counted in "skipped" only, without a word of which or why)
+        _warn(args, f"{args.file}: left out {res['skipped']} messages that are not PickAssist messages: "
+                    f"{describe_left_out(res['left_out'])}")
+    print(json.dumps(res))
     return 0

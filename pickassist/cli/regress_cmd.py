@@ -108,8 +108,9 @@ def executor(args) -> int:
         print(f"warning: {res.warning()}", file=sys.stderr, flush=True)
     with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
         from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE
-        from pickassist.executor_replay import replay_executor
+        from pickassist.executor_replay import INPUT_KEYS, replay_executor
 
+        _require_inputs(args.recording, INPUT_KEYS)
         scale = DEFAULT_ACCELERATION_SCALE if args.acceleration_scale is None else args.acceleration_scale
         predictor = None
         if args.repredict is not None:
@@ -134,6 +135,25 @@ def executor(args) -> int:
         print(f"least TCP distance to the true box: {r.min_box_distance * 1000:.1f} mm "
               f"at {(r.min_box_distance_at_ns - t0) * 1e-9:.2f} s")
     return 0
+
+
+def _require_inputs(recording: Path, keys: tuple[str, ...]) -> None:
+    """UserError naming ``recording`` if none of its messages on ``keys`` (the executor's
+    inputs) is a PickAssist message: a foreign recording, or a json copy made by export,
+    replayed nothing and said "subtasks done: none", exit 0."""
+    from pickassist.recording.reader import describe_channels, iter_messages
+
+    left_out: dict[str, list] = {}
+    for m in iter_messages(recording, keys=keys):
+        if m.message is not None:
+            return
+        left_out.setdefault(m.key, [m.key, m.error, 0])[2] += 1
+    inputs = "task/intent, plan/robot, grasp/pose, env/obstacle or hands"
+    if not left_out:
+        raise UserError(f"{recording}: no executor input in it (no {inputs} message): "
+                        f"not a recording of a cell run")
+    raise UserError(f"{recording}: no executor input in it: none of its {inputs} messages is a "
+                    f"PickAssist message: {describe_channels(tuple(c) for c in left_out.values())}")
 
 
 def _warn_of_tasks_not_in(models: dict, recording: Path, model: Path) -> None:

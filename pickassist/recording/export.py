@@ -6,8 +6,10 @@ JSON: bytes fields become base64 strings (the schemas mark them
 lists so they can be plotted.  The channels keep their key as topic and their jsonschema
 schema.  Camera frames also get ``<key>/color`` and ``<key>/depth`` channels with the
 ``foxglove.CompressedImage`` schema so the Image panel shows them.  Messages that do not
-decode are left out and counted, and so are the chunks of a damaged recording that fail
-their CRC check (:func:`~pickassist.recording.reader.scan`).
+decode are left out and counted (per channel, with why), and so are the chunks of a
+damaged recording that fail their CRC check (:func:`~pickassist.recording.reader.scan`);
+a recording none of whose messages decodes (not PickAssist's, or an export itself) is
+refused.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pickassist.bus.arrays import as_array
 from pickassist.bus.schemas import bundled_schema
 from pickassist.errors import UserError
 from pickassist.paths import output_file, refuse_existing
-from pickassist.recording.reader import iter_messages, metadata, scan
+from pickassist.recording.reader import describe_channels, iter_messages, metadata, scan
 from pickassist.recording.writer import LIBRARY, create_file, schema_name
 
 COMPRESSED_IMAGE_SCHEMA = {
@@ -89,14 +91,23 @@ def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = T
     tmp = dst.with_name(dst.name + ".exporting")
     try:
         out = _export_to(src, create_file(tmp, named=str(dst)), images)
+        if not out["messages"]:  # (an export of nothing was written, and exit 0)
+            raise UserError(f"{src}: nothing to export: none of its {out['skipped']} messages is a "
+                            f"PickAssist message: {describe_left_out(out['left_out'])}")
         os.replace(tmp, dst)
     finally:
         tmp.unlink(missing_ok=True)
     return dict(out, out=str(dst), problem=scanned.problem)
 
 
+def describe_left_out(left_out: list[dict]) -> str:
+    """The channels an export left out (its result's ``left_out``), for a message."""
+    return describe_channels((c["key"], c["reason"], c["messages"]) for c in left_out)
+
+
 def _export_to(src, f: BinaryIO, images: bool) -> dict:
     written, skipped = 0, 0
+    left_out: dict[str, dict] = {}  # per key: messages left out, and why the first one was
     with f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library=LIBRARY + " (json export)")
@@ -115,6 +126,8 @@ def _export_to(src, f: BinaryIO, images: bool) -> dict:
         for rm in iter_messages(src, decode=True):
             if rm.message is None:
                 skipped += 1
+                c = left_out.setdefault(rm.key, {"key": rm.key, "messages": 0, "reason": rm.error})
+                c["messages"] += 1
                 continue
             cid = channel(rm.key, schema_name(rm.msg_type), _json_schema(rm.msg_type), {"msg_type": rm.msg_type})
             data = json.dumps(to_json_value(rm.message), separators=(",", ":"), allow_nan=False).encode()
@@ -132,4 +145,4 @@ def _export_to(src, f: BinaryIO, images: bool) -> dict:
                     w.add_message(icid, log_time=rm.log_time_ns, data=json.dumps(img).encode(),
                                   publish_time=rm.publish_time_ns, sequence=rm.sequence)
         w.finish()
-    return {"messages": written, "skipped": skipped}
+    return {"messages": written, "skipped": skipped, "left_out": list(left_out.values())}

@@ -25,6 +25,7 @@ from pickassist.bus.codec import DecodeError, decode
 from pickassist.bus.keys import key_matches
 from pickassist.errors import UserError
 from pickassist.paths import input_file
+from pickassist.recording.writer import MESSAGE_ENCODING
 
 
 @dataclass
@@ -102,6 +103,8 @@ class ScanResult:
     bad_chunks: list[BadChunk] = field(default_factory=list)
     stopped_at: int | None = None
     message_count: int = 0
+    channel_counts: dict[int, int] = field(default_factory=dict)
+    """Readable messages per channel id."""
 
     @property
     def damaged(self) -> bool:
@@ -208,6 +211,7 @@ def scan(path: str | os.PathLike, keep_messages: bool = True) -> ScanResult:
                         res.channels[r.id] = r
                     elif isinstance(r, Message):
                         n_messages += 1
+                        res.channel_counts[r.channel_id] = res.channel_counts.get(r.channel_id, 0) + 1
                         if keep_messages:
                             res.messages.append(r)
                     elif isinstance(r, Metadata):
@@ -231,11 +235,40 @@ def _wanted(keys: Iterable[str] | None):
     return lambda topic: any(key_matches(e, topic) for e in exprs)
 
 
+def channel_problem(channel: Channel) -> str | None:
+    """Why ``channel`` holds no PickAssist bus messages (they are msgpack), None if it may:
+    a ROS recording's ``cdr``, or the ``json`` copy ``pickassist export`` makes (whose
+    payloads were taken for msgpack and rejected one by one, or replayed to consumers that
+    all reject them)."""
+    enc = channel.message_encoding
+    if enc == MESSAGE_ENCODING:
+        return None
+    if enc == "json":
+        return ("json-encoded, not msgpack (a copy made by `pickassist export`? "
+                "use the recording it was made from)")
+    return f"{enc!r}-encoded, not msgpack" if enc else "no message encoding, not msgpack"
+
+
+def describe_channels(channels: Iterable[tuple[str, str, int]], limit: int = 6) -> str:
+    """Channels left out, as (topic, why, messages), grouped by why for a message:
+    ``why: 'a' (3 messages), 'b' (1 message); other why: 'c' (2 messages)``."""
+    by_reason: dict[str, list[str]] = {}
+    for topic, reason, n in channels:
+        by_reason.setdefault(reason, []).append(f"{topic!r} ({n} message{'' if n == 1 else 's'})")
+    parts = []
+    for reason, named in by_reason.items():
+        more = f" and {len(named) - limit} more" if len(named) > limit else ""
+        parts.append(f"{reason}: {', '.join(named[:limit])}{more}")
+    return "; ".join(parts)
+
+
 def _make(channel: Channel, m: Message, do_decode: bool) -> RecordedMessage:
     msg_type = channel.metadata.get("msg_type") or None
     rm = RecordedMessage(channel.topic, msg_type, m.log_time, m.publish_time, m.sequence, bytes(m.data))
     if do_decode:
-        if msg_type is None:
+        if (problem := channel_problem(channel)) is not None:
+            rm.error = problem
+        elif msg_type is None:
             rm.error = "no message type for this key"
         else:
             try:

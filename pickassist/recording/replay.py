@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Callable, Iterable
+from typing import Callable, Collection, Iterable
 
 from pickassist.bus import keys as bus_keys
 from pickassist.recording.reader import iter_messages
@@ -27,7 +27,7 @@ def remap_namespace(key: str, namespace: str | None) -> str:
 
 
 def replay(path: str | os.PathLike, put: Callable[[str, bytes], object], *, keys: Iterable[str] | None = None,
-           rate: float | None = 1.0, namespace: str | None = None, stop: threading.Event | None = None,
+           topics: Collection[str] | None = None, rate: float | None = 1.0, namespace: str | None = None, stop: threading.Event | None = None,
            sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic) -> dict:
     """Put every message of ``path`` through ``put(key, payload)`` with the recorded spacing.
 
@@ -37,6 +37,8 @@ def replay(path: str | os.PathLike, put: Callable[[str, bytes], object], *, keys
         ``put(key, payload)``; e.g. a Zenoh session's ``put``.
     keys : iterable of str, optional
         Key expressions selecting channels.
+    topics : collection of str, optional
+        Only the channels of these topics (those that hold bus messages, say).
     rate : float or None
         Playback speed (1 = real time, 2 = twice as fast); None = as fast as possible.
     namespace : str, optional
@@ -60,6 +62,8 @@ def replay(path: str | os.PathLike, put: Callable[[str, bytes], object], *, keys
     for rm in iter_messages(path, keys=keys, decode=False):
         if stop is not None and stop.is_set():
             break
+        if topics is not None and rm.key not in topics:
+            continue
         if t0_log is None:
             t0_log = rm.log_time_ns
         if rate is not None:
