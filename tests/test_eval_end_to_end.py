@@ -1,6 +1,7 @@
 """`pickassist eval` end to end on small seeded sets (the paper's experiments, shrunk)."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -78,3 +79,19 @@ def test_eval_on_a_missing_folder_is_a_clear_error(tmp_path, capsys):
     rc = main(["eval", str(tmp_path / "nope"), "--no-progress"])
     assert rc == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_the_default_output_is_beside_the_set_folder_however_it_is_named(tmp_path, monkeypatch):
+    """``pickassist eval .`` in a set's folder was a ValueError traceback ("has an empty
+    name"), and ``eval DIR/demos.json`` wrote into ``DIR/demos.json-eval``."""
+    from pickassist.cli.eval_cmd import default_out
+
+    save_demo_set(synth_assembly_all(seed=1, n_demos=4), tmp_path / "asm")
+    monkeypatch.chdir(tmp_path / "asm")
+    assert default_out(Path(".")) == tmp_path / "asm-eval"
+    assert default_out(Path("demos.json")) == tmp_path / "asm-eval"
+    assert default_out(tmp_path / "asm" / "demos.json") == tmp_path / "asm-eval"
+    assert default_out(Path("../asm/")) == tmp_path / "asm-eval"
+    assert default_out(tmp_path / "asm") == tmp_path / "asm-eval"
+    assert main(["eval", ".", "--ratios", "0.3", "--only", "phase", "--test-demos", "1,2,3", "--no-progress"]) == 0
+    assert (tmp_path / "asm-eval" / "report.json").exists()

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from pickassist.cli.arg_types import forecast_config, non_negative_int, positive
+from pickassist.errors import UserError
 from pickassist.paths import output_folder
 
 HELP = """Reproduce the paper's experiments (§5.1-5.2) on a demonstration set and write
@@ -37,7 +39,7 @@ def register(sub) -> None:
     p = sub.add_parser("eval", help="reproduce the paper's experiments on a demonstration set",
                        description=HELP)
     p.add_argument("demos", type=Path, help="demonstration set folder (with demos.json)")
-    p.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: DEMOS-eval)")
+    p.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: DEMOS-eval, beside the set folder)")
     p.add_argument("--test-demos", type=_int_list, default=None,
                    help="1-based held-out demos (default: the paper's 10,40,70,90)")
     p.add_argument("--all", action="store_true", help="leave-one-out over every demo")
@@ -63,6 +65,20 @@ def _git_revision() -> str | None:
         return None
 
 
+def default_out(demos: Path) -> Path:
+    """``<set folder>-eval`` beside the set: of the folder itself when given its demos.json,
+    and of the folder's name when given ``.`` (``with_name`` of ``.`` was a ValueError
+    traceback, and of ``DIR/demos.json`` made ``DIR/demos.json-eval``)."""
+    from pickassist.demos.format import INDEX_FILE
+
+    folder = Path(os.path.abspath(demos))  # (no symlinks resolved: beside the path given)
+    if folder.name == INDEX_FILE and folder.is_file():
+        folder = folder.parent
+    if not folder.name:  # the root folder
+        raise UserError(f"{demos}: give -o OUT (no folder beside it to write DEMOS-eval in)")
+    return folder.with_name(folder.name + "-eval")
+
+
 def run(args) -> int:
     from dataclasses import asdict
 
@@ -78,7 +94,7 @@ def run(args) -> int:
     config = forecast_config(args)
     demo_set = load_demo_set(args.demos)
     unseen = load_demo_set(args.unseen) if args.unseen else None
-    out = args.out or args.demos.with_name(args.demos.name + "-eval")
+    out = args.out or default_out(args.demos)
     output_folder(out, "-o")
     ratios = tuple(args.ratios) if args.ratios else DEFAULT_RATIOS
     plan = plan_for(demo_set, test_demos=args.test_demos, all_demos=args.all, trials=args.trials,
