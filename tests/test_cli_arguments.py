@@ -26,6 +26,10 @@ SEGMENT_RULE = "is not a valid key segment (letters, digits, '_', '.', '-'"
     (["eval", "demos", "--ratios", "-0.1,0.5"], "argument --ratios: observation ratios must lie in (0, 1), "
                                                  "got '-0.1,0.5'"),
     (["eval", "demos", "--ratios", "-1e-3"], "argument --ratios: observation ratios must lie in (0, 1)"),
+    # ran 0 trials, exit 0; ran demo 1 twice; --all took no notice of --test-demos
+    (["eval", "demos", "--test-demos", ""], "argument --test-demos: no demo given, got ''"),
+    (["eval", "demos", "--test-demos", "1,2,1"], "argument --test-demos: demo 1 given more than once in '1,2,1'"),
+    (["eval", "demos", "--all", "--test-demos", "1"], "argument --test-demos: not allowed with argument --all"),
 ])
 def test_a_bad_option_value_is_a_usage_error(capsys, argv, expected):
     with pytest.raises(SystemExit) as e:

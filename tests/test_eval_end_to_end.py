@@ -95,3 +95,34 @@ def test_the_default_output_is_beside_the_set_folder_however_it_is_named(tmp_pat
     assert default_out(tmp_path / "asm") == tmp_path / "asm-eval"
     assert main(["eval", ".", "--ratios", "0.3", "--only", "phase", "--test-demos", "1,2,3", "--no-progress"]) == 0
     assert (tmp_path / "asm-eval" / "report.json").exists()
+
+
+def test_an_earlier_evaluation_is_kept_unless_forced_and_a_failed_run_leaves_no_folder(tmp_path, capsys,
+                                                                                        monkeypatch):
+    """A rerun into the same -o overwrote report.json without a word (train, export and
+    demos synth refuse without --force); a run that failed left an empty output folder."""
+    save_demo_set(synth_assembly_all(seed=1, n_demos=4), tmp_path / "asm")
+    out = tmp_path / "eval"
+    argv = ["eval", str(tmp_path / "asm"), "-o", str(out), "--ratios", "0.3", "--only", "phase", "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    (out / "notes.txt").write_text("mine")
+    before = (out / "report.json").read_bytes()
+    assert main(argv) == 2
+    assert (f"pickassist eval: error: -o {out} holds an earlier evaluation (report.json, report.md, "
+            "trials.jsonl, ...): give another folder, or --force to overwrite it") in capsys.readouterr().err
+    assert (out / "report.json").read_bytes() == before
+    assert main(argv + ["--force"]) == 0 and (out / "notes.txt").read_text() == "mine"
+
+    import pickassist.evaluation.suite as suite
+
+    def fails(*a, **k):
+        raise RuntimeError("a trial failed")
+
+    monkeypatch.setattr(suite, "run_plan", fails)
+    fresh = tmp_path / "new" / "eval"
+    with pytest.raises(RuntimeError):
+        main(["eval", str(tmp_path / "asm"), "-o", str(fresh), "--ratios", "0.3", "--no-progress"])
+    assert not (tmp_path / "new").exists()
+    assert main(["eval", str(tmp_path / "asm"), "-o", str(fresh), "--test-demos", "99", "--no-progress"]) == 2
+    assert "--test-demos: [99] out of range 1..12" in capsys.readouterr().err and not (tmp_path / "new").exists()

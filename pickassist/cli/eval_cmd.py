@@ -18,11 +18,19 @@ HELP = """Reproduce the paper's experiments (§5.1-5.2) on a demonstration set a
 report.json, report.md, trials.jsonl and PNG plots into OUT."""
 
 
-def _int_list(text: str) -> list[int]:
+def _demo_numbers(text: str) -> list[int]:
+    """``--test-demos``: demo numbers, none twice (``1,1`` ran demo 1 twice, and ``""``
+    ran no trial at all, exit 0)."""
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    if not values:
+        raise argparse.ArgumentTypeError(f"no demo given, got {text!r}")
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"demo {', '.join(map(str, twice))} given more than once in {text!r}")
+    return values
 
 
 def _float_list(text: str) -> list[float]:
@@ -40,9 +48,10 @@ def register(sub) -> None:
                        description=HELP)
     p.add_argument("demos", type=Path, help="demonstration set folder (with demos.json)")
     p.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: DEMOS-eval, beside the set folder)")
-    p.add_argument("--test-demos", type=_int_list, default=None,
-                   help="1-based held-out demos (default: the paper's 10,40,70,90)")
-    p.add_argument("--all", action="store_true", help="leave-one-out over every demo")
+    held_out = p.add_mutually_exclusive_group()  # (--all took no notice of --test-demos)
+    held_out.add_argument("--test-demos", type=_demo_numbers, default=None,
+                          help="1-based held-out demos (default: the paper's 10,40,70,90)")
+    held_out.add_argument("--all", action="store_true", help="leave-one-out over every demo")
     p.add_argument("--ratios", type=_float_list, default=None, help="observation ratios (default 0.1..0.9)")
     p.add_argument("--trials", type=positive(int), default=10, help="random held-out demos for env_trials (Fig. 15)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the trial draw")
@@ -54,7 +63,43 @@ def register(sub) -> None:
     p.add_argument("--n-points", type=int, default=100)
     p.add_argument("--obs-noise", type=float, default=1e-4, help="observation noise variance (m^2)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--force", action="store_true", help="overwrite an earlier evaluation in OUT (else refused)")
     p.set_defaults(func=run)
+
+
+EVAL_FILES = ("report.json", "report.md", "trials.jsonl")
+"""What an evaluation writes into OUT, besides its plots (``fig*.png``)."""
+
+
+def _refuse_earlier_eval(out: Path, force: bool) -> None:
+    """UserError if ``out`` holds an evaluation's files and ``force`` is not given: like
+    train, export and demos synth, an earlier result is not lost to a rerun (report.json
+    was overwritten without a word).  Other files in the folder are left alone."""
+    found = [n for n in EVAL_FILES if (out / n).exists()] + sorted(p.name for p in out.glob("fig*.png"))
+    if found and not force:
+        listed = ", ".join(found[:3]) + (", ..." if len(found) > 3 else "")
+        raise UserError(f"-o {out} holds an earlier evaluation ({listed}): give another folder, "
+                        f"or --force to overwrite it")
+
+
+def _folders_to_make(out: Path) -> list[Path]:
+    """The folders of ``out`` that do not exist yet, deepest first."""
+    missing = []
+    for folder in (out, *out.parents):
+        if folder.exists():
+            break
+        missing.append(folder)
+    return missing
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove ``folders`` (deepest first) while they are empty: a run that failed leaves
+    no empty output folder behind."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:  # not empty (or gone): leave it, and its parents
+            return
 
 
 def _git_revision() -> str | None:
@@ -80,25 +125,38 @@ def default_out(demos: Path) -> Path:
 
 
 def run(args) -> int:
+    from pickassist.demos.format import load_demo_set
+    from pickassist.evaluation.experiments import DEFAULT_RATIOS
+    from pickassist.evaluation.suite import plan_for
+
+    config = forecast_config(args)
+    demo_set = load_demo_set(args.demos)
+    unseen = load_demo_set(args.unseen) if args.unseen else None
+    ratios = tuple(args.ratios) if args.ratios else DEFAULT_RATIOS
+    plan = plan_for(demo_set, test_demos=args.test_demos, all_demos=args.all, trials=args.trials,
+                    seed=args.seed, ratios=ratios, unseen=unseen, only=args.only)
+    out = args.out or default_out(args.demos)
+    made = _folders_to_make(out)
+    output_folder(out, "-o")
+    try:
+        _refuse_earlier_eval(out, args.force)
+        return _evaluate(args, out, demo_set, unseen, ratios, plan, config)
+    except BaseException:  # (also Ctrl-C)
+        _remove_empty(made)
+        raise
+
+
+def _evaluate(args, out: Path, demo_set, unseen, ratios: tuple, plan, config) -> int:
+    """Run ``plan`` and write its report, trials and plots into ``out``."""
     from dataclasses import asdict
 
     from tqdm import tqdm
 
-    from pickassist.demos.format import demo_set_hash, load_demo_set
-    from pickassist.evaluation.experiments import DEFAULT_RATIOS
+    from pickassist.demos.format import demo_set_hash
     from pickassist.evaluation.plots import plot_all
-    from pickassist.evaluation.report import (REPORT_FORMAT, check_targets, summarise, write_json,
-                                              write_markdown)
-    from pickassist.evaluation.suite import plan_for, run_plan
+    from pickassist.evaluation.report import REPORT_FORMAT, check_targets, summarise, write_json, write_markdown
+    from pickassist.evaluation.suite import run_plan
     from pickassist.evaluation.unseen import yz_cases
-    config = forecast_config(args)
-    demo_set = load_demo_set(args.demos)
-    unseen = load_demo_set(args.unseen) if args.unseen else None
-    out = args.out or default_out(args.demos)
-    output_folder(out, "-o")
-    ratios = tuple(args.ratios) if args.ratios else DEFAULT_RATIOS
-    plan = plan_for(demo_set, test_demos=args.test_demos, all_demos=args.all, trials=args.trials,
-                    seed=args.seed, ratios=ratios, unseen=unseen, only=args.only)
 
     timings: dict[str, float] = {}
     trials = []
