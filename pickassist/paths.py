@@ -10,12 +10,13 @@ is read or written.
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
 
 from pickassist.errors import UserError
 
-__all__ = ["input_file", "os_reason", "output_file", "output_folder", "refuse_existing"]
+__all__ = ["input_file", "os_reason", "output_file", "output_folder", "refuse_existing", "refuse_special"]
 
 
 def _named(path: Path, what: str | None) -> str:
@@ -96,9 +97,30 @@ def os_reason(exc: OSError) -> str:
     return (exc.strerror or type(exc).__name__).lower()
 
 
+_SPECIAL_FILES = ((stat.S_ISFIFO, "a named pipe (FIFO)"), (stat.S_ISCHR, "a character device"),
+                  (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def refuse_special(path: Path, what: str | None = None) -> Path:
+    """``path``, unless it exists and is not a regular file (a FIFO, ``/dev/null``): outputs
+    are written beside it and renamed onto it, which replaced such a file with a regular
+    one, even with ``--force`` meant for an earlier output (UserError naming ``what``)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:  # missing (or unreadable: the writer says so)
+        return path
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):  # (a folder is output_file's to name)
+        return path
+    kind = next((name for test, name in _SPECIAL_FILES if test(mode)), "not a regular file")
+    raise UserError(f"{_named(path, what)}: is {kind}, not a regular file; give a file to write "
+                    f"(it would be replaced by one)")
+
+
 def refuse_existing(path: Path, force: bool, what: str | None = None) -> Path:
     """``path``, unless it exists and ``force`` is not given: a recording, an export or a
-    model made before is not lost to a typo (UserError naming ``what``, the option)."""
+    model made before is not lost to a typo (UserError naming ``what``, the option); nor,
+    even with ``force``, a file that is not a regular one (:func:`refuse_special`)."""
+    refuse_special(path, what)
     if path.exists() and not force:
         raise UserError(f"{_named(path, what)} exists: give another file, or --force to overwrite it")
     return path

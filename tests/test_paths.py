@@ -73,3 +73,48 @@ def test_a_folder_or_file_in_the_wrong_place_is_one_line_naming_it(tmp_path, cap
     assert err[-1] == f"pickassist {argv[0]}: error: {expected.format(**fill)}"
     assert "Traceback" not in "\n".join(err)
     assert afile.read_text() == "not a folder" and list(folder.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["export", str(RECORDING), "{special}", "--force"], ""),
+    (["export", str(RECORDING), "{special}"], ""),
+    (["record", "recover", str(RECORDING), "-o", "{special}", "--force"], "-o "),
+    (["train", "{demos}", "-o", "{special}", "--force"], "-o "),
+    # (a socket here: before the fix the recorder opened a FIFO to write, and waited for a reader)
+    (["record", "--out", "{special}", "--force", "--connect", "tcp/127.0.0.1:9"], ""),
+])
+def test_an_output_that_is_not_a_regular_file_is_refused_even_with_force(tmp_path, capsys, argv, option):
+    """``--force`` onto a FIFO (as root, even /dev/null) replaced it with a regular file:
+    the output is written beside it and renamed onto it."""
+    import os
+    import socket
+    import stat
+
+    special = tmp_path / "special"
+    if argv[0] == "record" and argv[1] != "recover":
+        sock = socket.socket(socket.AF_UNIX)
+        sock.bind(str(special))
+        sock.close()
+        kind, is_kind = "a socket", stat.S_ISSOCK
+    else:
+        os.mkfifo(special)
+        kind, is_kind = "a named pipe (FIFO)", stat.S_ISFIFO
+    save_demo_set(synth_ocwc(seed=1, n_per_env=1), tmp_path / "demos")
+    fill = {"special": str(special), "demos": str(tmp_path / "demos")}
+    assert main([a.format(**fill) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"pickassist {argv[0]}: error: {option}{special}: is {kind}, not a regular "
+                       "file; give a file to write (it would be replaced by one)")
+    assert is_kind(os.stat(special).st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "special"]
+
+
+def test_a_device_is_not_replaced_by_an_export(tmp_path):
+    from pickassist.paths import refuse_special
+    from pickassist.recording.export import export_json
+
+    with pytest.raises(UserError, match=r"^/dev/null: is a character device, not a regular file"):
+        export_json(RECORDING, "/dev/null", force=True)
+    assert Path("/dev/null").is_char_device()
+    assert refuse_special(tmp_path / "missing") == tmp_path / "missing"
+    assert refuse_special(Path(__file__)) == Path(__file__)

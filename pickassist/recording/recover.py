@@ -21,7 +21,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from pickassist.errors import UserError
-from pickassist.paths import os_reason, output_file
+from pickassist.paths import os_reason, output_file, refuse_special
 from pickassist.recording.reader import ScanResult, scan
 from pickassist.recording.writer import LIBRARY, PROFILE, create_file
 
@@ -46,7 +46,7 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
                         f"the file is left as it is")
     if out is not None and Path(out).exists() and Path(out).resolve() == src.resolve():
         raise UserError(f"{out}: that is the recording being recovered; leave out -o to recover it in place")
-    dst = output_file(out) if out is not None else src
+    dst = refuse_special(output_file(out)) if out is not None else src
     backup = src.with_name(src.name + ".damaged") if out is None and res.bad_chunks else None
     if backup is not None and backup.exists():
         raise UserError(f"{src}: {backup} exists (kept by an earlier recovery); "
