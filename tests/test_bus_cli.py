@@ -43,9 +43,20 @@ def test_info_export_and_recover(tmp_path, capsys):
     # (the size varies with the git revision stored in the file: "+dirty" or not)
     assert f"damaged:   cut off at byte {(tmp_path / 'cut.mcap').stat().st_size}, before its footer" in out
     assert f"warning: {tmp_path / 'cut.mcap'} is damaged" in err and "record recover" in err
+    cut = (tmp_path / "cut.mcap").read_bytes()
     assert main(["record", "recover", str(tmp_path / "cut.mcap")]) == 0
-    rec = json.loads(capsys.readouterr().out)
+    out, err = capsys.readouterr()
+    rec = json.loads(out)
     assert rec["messages"] == 6 and summary(tmp_path / "cut.mcap")["complete"]
+    # as the help says, also for a cut-off file (it was kept only when a chunk failed its CRC)
+    assert f"the damaged original is kept as {tmp_path / 'cut.mcap.damaged'}" in err
+    assert (tmp_path / "cut.mcap.damaged").read_bytes() == cut
+    whole = (tmp_path / "a.mcap").read_bytes()
+    assert main(["record", "recover", str(tmp_path / "a.mcap")]) == 0  # was rewritten
+    out, err = capsys.readouterr()
+    assert json.loads(out)["rewritten"] is False and (tmp_path / "a.mcap").read_bytes() == whole
+    assert (f"pickassist record: warning: {tmp_path / 'a.mcap'} is complete and undamaged: nothing to recover; "
+            "it is left as it is") in err
     assert main(["export", str(tmp_path / "a.mcap"), str(tmp_path / "a.json.mcap")]) == 0
     assert json.loads(capsys.readouterr().out)["messages"] == 10
     assert main(["info", str(tmp_path / "missing.mcap")]) == 2

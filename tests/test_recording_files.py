@@ -130,7 +130,9 @@ def test_truncated_anywhere_never_crashes_and_keeps_whole_chunks(tmp_path_factor
             recover(cut, out)
         assert cut.read_bytes() == data[: int(len(data) * frac)] and not out.exists()
         return
-    recover(cut, out)
+    if not recover(cut, out)["rewritten"]:  # the whole file: nothing to recover, nothing written
+        assert not res.damaged and not out.exists()
+        return
     assert summary(out)["complete"]
 
 
@@ -327,7 +329,7 @@ def test_an_unwritable_output_is_an_error_naming_it(tmp_path, lock_folder):
     with pytest.raises(UserError, match=r"ro/x.mcap: cannot write in \S+/ro \((permission denied|operation not permitted)\)$"):
         export_json(src, unwritable_dir / "x.mcap")
     with pytest.raises(UserError, match=r"ro/x.mcap: cannot write (in \S+ )?\("):
-        recover(src, unwritable_dir / "x.mcap")
+        recover(unwritable_dir / "cut.mcap", unwritable_dir / "x.mcap")  # (a whole src: nothing to write)
     cut = unwritable_dir / "cut.mcap"
     before = cut.read_bytes()
     with pytest.raises(UserError, match=r"ro/cut.mcap: cannot write (in \S+ )?\(.*\); give -o OUT in a folder you can write"):
@@ -335,3 +337,51 @@ def test_an_unwritable_output_is_an_error_naming_it(tmp_path, lock_folder):
     with pytest.raises(UserError, match=r"ro/w.mcap: cannot write (in \S+ )?\("):
         RecordingWriter(unwritable_dir / "w.mcap")
     assert [p.name for p in unwritable_dir.iterdir()] == ["cut.mcap"] and cut.read_bytes() == before
+
+
+def _ros_recording(path, n=20):
+    """A recording made elsewhere: a ROS profile, an attachment, ``cdr`` messages in two chunks."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=200)
+        w.start(profile="ros2", library="elsewhere")
+        w.add_attachment(create_time=1, log_time=1, name="calibration.yaml", media_type="text/yaml", data=b"fx: 1\n")
+        cid = w.register_channel("chatter", "cdr", w.register_schema("std_msgs/String", "ros2msg", b"string data"))
+        for i in range(n):
+            w.add_message(cid, log_time=i * 1000, publish_time=i * 1000, data=b"\x00\x01\x00\x00hi" + bytes([i]))
+        w.finish()
+    return path
+
+
+def test_recover_in_place_always_keeps_the_original_and_leaves_a_whole_file_alone(tmp_path):
+    """The help promised "the damaged original is kept as FILE.damaged", but only a chunk
+    failing its CRC kept it: a cut-off file was rewritten with ``kept_original: null``, and a
+    complete ROS recording was rewritten, losing its profile and its attachment."""
+    run = tmp_path / "run.mcap"
+    _write(run, n=40, flush_every=5)
+    whole = run.read_bytes()
+    info = recover(run)  # complete and undamaged: nothing to recover
+    assert info["rewritten"] is False and info["out"] is None and info["kept_original"] is None
+    assert run.read_bytes() == whole and sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+    assert recover(run, tmp_path / "copy.mcap")["rewritten"] is False and not (tmp_path / "copy.mcap").exists()
+
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])
+    info = recover(cut)
+    assert info["rewritten"] and info["kept_original"] == str(tmp_path / "cut.mcap.damaged")
+    assert (tmp_path / "cut.mcap.damaged").read_bytes() == whole[: len(whole) * 2 // 3]
+    assert summary(cut)["complete"]
+
+    ros = _ros_recording(tmp_path / "ros.mcap")
+    before = ros.read_bytes()
+    assert recover(ros)["rewritten"] is False and ros.read_bytes() == before
+    ros.write_bytes(before[:-60])  # its footer and part of its summary lost
+    info = recover(ros)
+    assert info["rewritten"] and info["messages"] == 20 and info["kept_original"] == str(ros) + ".damaged"
+    with open(ros, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        (att,) = list(reader.iter_attachments())
+        assert (att.name, att.media_type, att.data) == ("calibration.yaml", "text/yaml", b"fx: 1\n")
+        assert len(list(reader.iter_messages())) == 20

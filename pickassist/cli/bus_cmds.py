@@ -63,8 +63,9 @@ def register(subparsers) -> None:
                        description="Rewrite a recording whose recorder was killed (cut off) or that has "
                                    "chunks failing their CRC check as a complete file: every readable message "
                                    "is kept, damaged chunks are left out and reported (byte offset, messages "
-                                   "lost).  In place, the damaged original is kept as FILE.damaged; a file "
-                                   "with no readable message is refused and left as it is.")
+                                   "lost).  In place, the damaged original is kept as FILE.damaged; a "
+                                   "complete, undamaged file is left as it is (nothing to recover, nothing "
+                                   "written), and a file with no readable message is refused and left as it is.")
     r.add_argument("file")
     r.add_argument("-o", "--out", dest="recover_out", default=None, help="write here instead of in place")
     r.add_argument("--force", dest="recover_force", action="store_true", help="overwrite -o if it exists (else refused)")
@@ -148,6 +149,9 @@ def _recover(args) -> int:
         if out.resolve() != Path(args.file).resolve():  # (that one recover refuses itself)
             refuse_existing(out, args.recover_force, "-o")
     res = recover(args.file, args.recover_out)
+    if not res["rewritten"]:
+        _warn(args, f"{args.file} is complete and undamaged: nothing to recover; it is left as it is"
+                    + (f" and {args.recover_out} is not written" if args.recover_out else ""))
     for b in res["bad_chunks"]:
         _warn(args, f"{args.file}: left out the chunk at byte {b['offset']}: it {b['reason']} "
                     f"({b['messages']} messages lost)")

@@ -18,7 +18,7 @@ from typing import Iterable, Iterator
 
 from mcap.reader import make_reader
 from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 from pickassist.bus.codec import DecodeError, decode
@@ -105,6 +105,10 @@ class ScanResult:
     message_count: int = 0
     channel_counts: dict[int, int] = field(default_factory=dict)
     """Readable messages per channel id."""
+    profile: str = ""
+    """The header's profile (``ros2`` for a ROS recording; PickAssist's is empty)."""
+    attachments: list[Attachment] = field(default_factory=list)
+    """Attachment records (kept with the messages, ``keep_messages``): recover keeps them."""
 
     @property
     def damaged(self) -> bool:
@@ -216,6 +220,10 @@ def scan(path: str | os.PathLike, keep_messages: bool = True) -> ScanResult:
                             res.messages.append(r)
                     elif isinstance(r, Metadata):
                         res.metadata.append(r)
+                    elif isinstance(r, Header):
+                        res.profile = r.profile
+                    elif isinstance(r, Attachment) and keep_messages:
+                        res.attachments.append(r)
                 if isinstance(rec, Footer):
                     res.complete = True
                 start = f.tell()
