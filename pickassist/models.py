@@ -85,12 +85,27 @@ def train(demo_sets: Mapping[str, DemoSet], config: ForecastConfig = ForecastCon
             if len(sub.demos) < 2:
                 raise UserError(f"{path}: task {label!r} has {len(sub.demos)} demo; need at least 2")
             task_kind = kind if sub.env_names else "ipromp"
-            fc = IndexForecaster(sub, kind=task_kind, config=config)
+            try:
+                # values that overflow the fit (1e200) printed numpy's RuntimeWarnings before
+                # the error; a non-finite result is refused by the fit itself
+                with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                    fc = IndexForecaster(sub, kind=task_kind, config=config)
+            except UserError as exc:  # (it did not say which set, nor where the values are)
+                raise UserError(f"{path}: task {label!r}: cannot fit its model: {exc}"
+                                f"{_largest_value(sub) if 'non-finite' in str(exc) else ''}") from None
             models[name] = TaskModel(name, fc, label, sub.human_columns, sub.robot_columns,
                                      sub.env_names, len(sub.demos), demo_set_hash(sub))
     if not models:
         raise UserError("no tasks to train")
     return models
+
+
+def _largest_value(ds: DemoSet) -> str:
+    """Where the set's largest value is, for an error on a fit that overflowed."""
+    columns = (*ds.human_columns, *ds.robot_columns)
+    size, demo, col = max((float(np.abs(np.hstack([d.human, d.robot]))[:, j].max()), d.name, columns[j])
+                          for d in ds.demos for j in range(len(columns)))
+    return f" (the largest value is {size:.3g}, in demo {demo!r}, column {col!r}: values that large overflow the fit)"
 
 
 def _task_to_dict(m: TaskModel) -> dict:

@@ -152,3 +152,22 @@ def test_save_is_atomic(sets, tmp_path):
     models = train({"ocwc": ocwc})
     path = save_model(tmp_path / "m.msgpack", models, ForecastConfig(), {"ocwc": demo_set_hash(ocwc)})
     assert path.exists() and not (tmp_path / "m.msgpack.tmp").exists()
+
+
+def test_a_set_whose_values_overflow_the_fit_is_named_without_numpy_warnings(sets, tmp_path, capsys):
+    """Values x1e200 printed numpy's RuntimeWarnings ("overflow encountered in matmul"),
+    then "error: ProMP cov: non-finite value at row 0, column 0" naming no set."""
+    import warnings
+    from dataclasses import replace
+
+    _, ocwc, _ = sets
+    huge = replace(ocwc, demos=[replace(d, human=d.human * 1e200, robot=d.robot * 1e200) for d in ocwc.demos])
+    save_demo_set(huge, tmp_path / "huge")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy warning would end the command with a traceback
+        assert main(["train", str(tmp_path / "huge"), "-o", str(tmp_path / "m.msgpack")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"pickassist train: error: {tmp_path / 'huge'}: task 'OCWC': "
+                                               "cannot fit its model: ProMP cov: non-finite value")
+    assert "(the largest value is " in err[0] and "values that large overflow the fit)" in err[0]
+    assert not (tmp_path / "m.msgpack").exists()
