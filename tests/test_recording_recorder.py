@@ -325,3 +325,24 @@ def test_the_recorder_refuses_a_binary_run_config_and_a_session_zenoh_refuses_in
     err = capfd.readouterr().err
     assert "recorder: error: cannot open Zenoh session" in err and "Traceback" not in err
     assert not (tmp_path / "b.mcap").exists()
+
+
+@pytest.mark.parametrize("argv, expected", [
+    # json5's own words were "<string>:1 Unexpected "h" at column 1"
+    (["--run-config", "{text}"], "--run-config {text}: line 1, column 1: not valid JSON5 (Unexpected \"h\")"),
+    (["--run-config", "{bad}"], "--run-config {bad}: line 3, column 14: not valid JSON5 (Unexpected \",\")"),
+    # the last one was kept without a word
+    (["--seed", "cell=1", "--seed", "world=2", "--seed", "cell=2"],
+     "--seed 'cell' given twice ('cell=1' and 'cell=2'): give each name once"),
+    (["--meta", "site=a", "--meta", "site=b"], "--meta 'site' given twice ('site=a' and 'site=b'): give each name once"),
+])
+def test_a_bad_run_config_or_a_repeated_seed_is_refused_naming_where(tmp_path, capsys, argv, expected):
+    from services.recorder.recorder import main as recorder_main
+
+    (tmp_path / "text.txt").write_text("hello\n")
+    (tmp_path / "bad.json5").write_text("{\n  seeds: {world: 3},\n  bad: [1, 2,, 3]\n}\n")
+    fill = {"text": str(tmp_path / "text.txt"), "bad": str(tmp_path / "bad.json5")}
+    assert recorder_main(["--out", str(tmp_path / "a.mcap"), "--connect", "tcp/127.0.0.1:9"]
+                         + [a.format(**fill) for a in argv]) == 2
+    assert f"recorder: error: {expected.format(**fill)}" in capsys.readouterr().err
+    assert not (tmp_path / "a.mcap").exists()

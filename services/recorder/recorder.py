@@ -13,6 +13,7 @@ import argparse
 import datetime as _dt
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -117,11 +118,14 @@ class Recorder:
 
 
 def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
-    out = {}
+    out, given = {}, {}
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep or not name:
             raise UserError(f"{what} {item!r} must look like NAME=VALUE")
+        if name in given:  # (the last one was kept without a word)
+            raise UserError(f"{what} {name!r} given twice ({given[name]!r} and {item!r}): give each name once")
+        given[name] = item
         if as_int:
             try:
                 value = int(value)
@@ -129,6 +133,16 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
                 raise UserError(f"{what} {item!r}: value must be an integer") from None
         out[name] = value
     return out
+
+
+_JSON5_AT = re.compile(r"<string>:(\d+) (.*) at column (\d+)$")
+
+
+def _json5_reason(exc: ValueError) -> str:
+    """json5's error as the line and column of the file, as Zenoh configurations say it
+    (pickassist.bus.session): it said ``<string>:1 Unexpected "h" at column 1``."""
+    at = _JSON5_AT.match(str(exc))
+    return f"line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at else str(exc)
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -157,7 +171,7 @@ def from_args(args: argparse.Namespace) -> Recorder:
         try:
             meta["run_config"] = json5.loads(read_text(p, f"--run-config {p}"))
         except ValueError as exc:
-            raise UserError(f"--run-config {p}: {exc}") from None
+            raise UserError(f"--run-config {p}: {_json5_reason(exc)}") from None
     if not 0 < args.flush_interval <= 1.0:
         raise UserError(f"--flush-interval must be in (0, 1] seconds, got {args.flush_interval:g}")
     if args.out:
