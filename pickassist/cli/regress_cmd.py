@@ -108,8 +108,9 @@ def executor(args) -> int:
         print(f"warning: {res.warning()}", file=sys.stderr, flush=True)
     with c_stdout_to_stderr():  # pybullet's banner and warnings as the arm model loads
         from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE
-        from pickassist.executor_replay import replay_executor
+        from pickassist.executor_replay import INPUT_KEYS, replay_executor
 
+        _require_inputs(args.recording, INPUT_KEYS)
         scale = DEFAULT_ACCELERATION_SCALE if args.acceleration_scale is None else args.acceleration_scale
         predictor = None
         if args.repredict is not None:
@@ -136,6 +137,25 @@ def executor(args) -> int:
     return 0
 
 
+def _require_inputs(recording: Path, keys: tuple[str, ...]) -> None:
+    """UserError naming ``recording`` if none of its messages on ``keys`` (the executor's
+    inputs) is a PickAssist message: a foreign recording, or a json copy made by export,
+    replayed nothing and said "subtasks done: none", exit 0."""
+    from pickassist.recording.reader import describe_channels, iter_messages
+
+    left_out: dict[str, list] = {}
+    for m in iter_messages(recording, keys=keys):
+        if m.message is not None:
+            return
+        left_out.setdefault(m.key, [m.key, m.error, 0])[2] += 1
+    inputs = "task/intent, plan/robot, grasp/pose, env/obstacle or hands"
+    if not left_out:
+        raise UserError(f"{recording}: no executor input in it (no {inputs} message): "
+                        f"not a recording of a cell run")
+    raise UserError(f"{recording}: no executor input in it: none of its {inputs} messages is a "
+                    f"PickAssist message: {describe_channels(tuple(c) for c in left_out.values())}")
+
+
 def _warn_of_tasks_not_in(models: dict, recording: Path, model: Path) -> None:
     """Say so if the run decided a task the model does not hold: repredicted, that run
     cannot come out as it did (it exited 0 without a word)."""
@@ -157,6 +177,14 @@ def _counts(path: Path) -> dict:
     return {c["key"]: c["count"] for c in summary(path)["channels"]}
 
 
+def _keep_model(model: Path, kept: Path) -> None:
+    """``model`` copied to ``kept``, beside the recordings; nothing to copy if it is that
+    file already (``--model tests/recordings/model.msgpack`` was a SameFileError traceback)."""
+    if kept.exists() and model.samefile(kept):
+        return
+    shutil.copyfile(model, kept)
+
+
 def regenerate(args) -> int:
     from pickassist.cli.cell_cmds import ensure_model
     from pickassist.cli.scenario_cmd import SCENARIO_FILES, run_once
@@ -171,7 +199,7 @@ def regenerate(args) -> int:
                         f"choose from {', '.join(SCENARIO_FILES)}")
     model = Path(ensure_model(args.model))
     output_folder(args.dir, "--dir")
-    shutil.copyfile(model, args.dir / "model.msgpack")
+    _keep_model(model, args.dir / "model.msgpack")
     run_args = argparse.Namespace(env=None, obstacle=None, model=str(model), timeout=20.0, port=0)
     failed = 0
     with tempfile.TemporaryDirectory() as tmp:
