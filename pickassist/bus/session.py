@@ -192,9 +192,7 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         try:
             cfg = json5.loads(text)
         except ValueError as exc:
-            at = _JSON5_AT.match(str(exc))  # json5 names the text "<string>"
-            raise UserError(f"{where}: line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at
-                            else f"{where}: {exc}") from None
+            raise UserError(f"{where}: {json5_reason(exc)}") from None
         if not isinstance(cfg, dict):
             raise UserError(f"{where}: top level must be an object")
     _check_shape(cfg, where)
@@ -215,6 +213,13 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
     _set(cfg, "scouting/multicast/enabled", False)
     _check_with_zenoh(cfg, where, None if isinstance(name, dict) else path)
     return cfg
+
+
+def json5_reason(exc: ValueError) -> str:
+    """json5's error as the line and column of the file (json5 names the text ``<string>``:
+    ``<string>:1 Unexpected "h" at column 1``)."""
+    at = _JSON5_AT.match(str(exc))
+    return f"line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at else str(exc)
 
 
 def public_config(cfg: dict) -> dict:

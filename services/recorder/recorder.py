@@ -13,14 +13,13 @@ import argparse
 import datetime as _dt
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
 import json5
 
 from pickassist.bus.runtime import Service
-from pickassist.bus.session import load_config, public_config
+from pickassist.bus.session import json5_reason, load_config, public_config
 from pickassist.errors import UserError
 from pickassist.paths import input_file, output_file, output_folder, read_text, refuse_existing
 from pickassist.recording.reader import part_path
@@ -135,16 +134,6 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
     return out
 
 
-_JSON5_AT = re.compile(r"<string>:(\d+) (.*) at column (\d+)$")
-
-
-def _json5_reason(exc: ValueError) -> str:
-    """json5's error as the line and column of the file, as Zenoh configurations say it
-    (pickassist.bus.session): it said ``<string>:1 Unexpected "h" at column 1``."""
-    at = _JSON5_AT.match(str(exc))
-    return f"line {at[1]}, column {at[3]}: not valid JSON5 ({at[2]})" if at else str(exc)
-
-
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-o", "--out", help="output file (default runs/<namespace>-<UTC time>.mcap)")
     keep = ap.add_mutually_exclusive_group()
@@ -171,7 +160,7 @@ def from_args(args: argparse.Namespace) -> Recorder:
         try:
             meta["run_config"] = json5.loads(read_text(p, f"--run-config {p}"))
         except ValueError as exc:
-            raise UserError(f"--run-config {p}: {_json5_reason(exc)}") from None
+            raise UserError(f"--run-config {p}: {json5_reason(exc)}") from None
     if not 0 < args.flush_interval <= 1.0:
         raise UserError(f"--flush-interval must be in (0, 1] seconds, got {args.flush_interval:g}")
     if args.out:
