@@ -144,7 +144,7 @@ class Launcher:
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.namespace = namespace
-        self.access_dir = access_dir
+        self.access_dir = None if access_dir is None else Path(access_dir).resolve()  # (children run in REPO)
         self.children = [Child(n, service_command(n, opts, connect=self.endpoint, namespace=namespace),
                                niceness=nice.get(n, 0), realtime=self.realtime.get(n))
                          for n in services]

@@ -23,7 +23,7 @@ from pickassist.cell import CELL_SERVICES, CellOptions
 from pickassist.cli import main
 from pickassist.errors import UserError
 from pickassist.launcher import Launcher
-from pickassist.recording.reader import metadata
+from pickassist.recording.reader import metadata, summary
 
 
 def test_every_cell_service_has_a_role_of_known_message_types():
@@ -57,8 +57,12 @@ def test_the_routers_configuration_is_zenohs_and_denies_by_default(tmp_path):
 
 
 def test_credentials_are_private_kept_across_calls_and_checked(tmp_path):
-    d = access.write_credentials(tmp_path / "creds")
+    (tmp_path / "creds").mkdir(mode=0o755)
+    (tmp_path / "creds" / "router.dictionary").write_text("old\n")
+    os.chmod(tmp_path / "creds" / "router.dictionary", 0o644)
+    d = access.write_credentials(tmp_path / "creds")  # a directory that was there: made private
     assert stat.S_IMODE(os.stat(d).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(d / access.DICTIONARY_FILE).st_mode) == 0o600
     first = access.read_credentials(d / "tracker.credentials")
     assert first[0] == "tracker" and len(first[1]) >= 24
     assert stat.S_IMODE(os.stat(d / "tracker.credentials").st_mode) == 0o600
@@ -87,12 +91,13 @@ def test_a_service_is_held_to_its_role_when_it_declares():
     Service("some-test-tool").publisher("robot_plan")  # no role: not checked
 
 
-@pytest.fixture
-def secured(tmp_path, monkeypatch):
-    """A router with the cell's access control, and a maker of sessions by role."""
+@pytest.fixture(params=[None])
+def secured(request, tmp_path, monkeypatch):
+    """A router with the cell's access control (for the namespace ``request.param``), and a
+    maker of sessions by role."""
     port = free_port()
     creds = tmp_path / "creds"
-    router = open_router(port, access_dir=creds)
+    router = open_router(port, access_dir=creds, namespace=request.param)
     sessions = []
 
     def as_role(role, password=None):
@@ -125,6 +130,7 @@ def test_each_role_puts_and_receives_only_its_keys(secured):
     tracker, world = as_role("tracker"), as_role("world")
     predictor, executor, recorder = as_role("predictor"), as_role("executor"), as_role("recorder")
     to_predictor, truth_to_predictor = _received(predictor, "hands/*"), _received(predictor, "sim/truth")
+    # (the predictor's sim/truth subscription is refused: only the recorder's ``**`` asks for it)
     to_executor, to_recorder = _received(executor, "plan/robot"), _received(recorder, "**")
     forged = tracker.declare_publisher("plan/robot")  # the tracker is not the predictor
     hands = tracker.declare_publisher("hands/right")
@@ -158,6 +164,27 @@ def test_liveliness_tokens_only_under_a_services_own_name(secured):
     forged.undeclare()
 
 
+@pytest.mark.parametrize("secured", ["cell1"], indirect=True)
+def test_in_a_namespace_the_tools_see_every_token_and_query_every_status(secured):
+    _, as_role = secured
+    tracker = as_role("tracker")
+    token = tracker.liveliness().declare_token(keys.alive_key("tracker", "cell1"))  # (kept: dropped, undeclared)
+    status = tracker.declare_queryable(keys.status_key("tracker", "cell1"),  # (as Service replies: on its own key)
+                                       lambda q: q.reply(keys.status_key("tracker", "cell1"), b"ok"))
+    hands = tracker.declare_publisher("cell1/hands/right")
+    observer = as_role("observer")
+    seen = _received(observer, keys.data_wildcard("cell1"))
+    assert wait_until(lambda: hands.put(b"1") or seen, timeout_s=5.0)  # what `pickassist echo/hz` see
+    def tokens():  # what `pickassist topics` asks
+        return {str(r.ok.key_expr) for r in observer.liveliness().get("**", timeout=1.0) if r.ok}
+
+    assert wait_until(lambda: keys.alive_key("tracker", "cell1") in tokens(), timeout_s=5.0)
+    replies = [r.ok.payload.to_bytes() for r in observer.get("cell1/pickassist/status/*", timeout=2.0) if r.ok]
+    assert replies == [b"ok"]
+    token.undeclare()
+    status.undeclare()
+
+
 def test_without_valid_credentials_no_session_opens(secured):
     _, as_role = secured
     with pytest.raises(UserError, match="no Zenoh router reachable .* wants credentials"):
@@ -166,11 +193,12 @@ def test_without_valid_credentials_no_session_opens(secured):
         as_role("tracker", password="guessed")
 
 
-def test_the_launcher_runs_its_services_under_their_roles(tmp_path):
+def test_the_launcher_runs_its_services_under_their_roles(tmp_path, monkeypatch):
     out = io.StringIO()
-    creds = access.write_credentials(tmp_path / "creds")
+    monkeypatch.chdir(tmp_path)  # a directory given relative to here (the services run in the repository)
+    creds = access.write_credentials("creds").resolve()
     launcher = Launcher(["recorder"], CellOptions(runs_dir=str(tmp_path / "runs")), port=0, out=out,
-                        access_dir=creds, realtime={})
+                        access_dir="creds", realtime={})
     launcher.start()
     try:
         ok, _, seen = launcher.wait_alive(timeout_s=15.0)
@@ -198,6 +226,10 @@ def test_the_whole_cell_does_a_covering_under_access_control(tmp_path, capsys):
     report = json.loads((out / "OCWC-s0" / "report.json").read_text())
     assert report["success"] and report["access_control"]
     assert report["recognised"] is not None and report["proactivity"] is not None
+    recorded = {c["key"] for c in summary(out / "OCWC-s0" / "run.mcap")["channels"]}
+    # every key reached the recorder, asked for by it alone or not
+    assert {"sim/truth", "task/status", "predict/human", "plan/robot", "robot/state", "hands/right"} <= recorded
+    assert any(k.startswith("diag/") for k in recorded), recorded
     meta = metadata(out / "OCWC-s0" / "run.mcap")["pickassist.run"]
     usrpwd = json.loads(meta["zenoh_config"])["transport"]["auth"]["usrpwd"]
     assert usrpwd == {"user": "recorder", "password": "(not recorded)"}  # no password in a recording

@@ -20,9 +20,11 @@ def test_default_model_is_trained_kept_and_retrained_when_stale(tmp_path, monkey
     doc = msgpack.unpackb(model.read_bytes(), raw=False)
     doc["created_from"]["hashes"] = ["0" * 64, "1" * 64]
     model.write_bytes(msgpack.packb(doc, use_bin_type=True))
+    stale = model.read_bytes()
     ensure_model(DEFAULT_MODEL)
     assert "trained" in capsys.readouterr().out
     assert sorted(load_model(model)[1]["created_from"]["hashes"]) != ["0" * 64, "1" * 64]
+    assert (tmp_path / "out" / "model.msgpack.replaced").read_bytes() == stale  # kept, not lost
 
 
 def test_nothing_of_the_users_is_lost_at_the_default_path(tmp_path, monkeypatch, capsys):
@@ -46,3 +48,7 @@ def test_nothing_of_the_users_is_lost_at_the_default_path(tmp_path, monkeypatch,
     assert (tmp_path / "out" / "ocwc.replaced-unreadable" / "demos.json").read_text() == "{}"
     assert "kept as" in said and "moved to" in said and "trained" in said
     assert load_model(model)[0]  # and a new model
+    model.write_bytes(b"a second bad file")  # kept beside the first, not over it
+    ensure_model(DEFAULT_MODEL)
+    assert (tmp_path / "out" / "model.msgpack.unreadable").read_bytes() == b"not a model"
+    assert (tmp_path / "out" / "model.msgpack.unreadable-2").read_bytes() == b"a second bad file"

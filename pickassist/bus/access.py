@@ -114,6 +114,8 @@ def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dic
 def _rules_of(name: str, role: Role, namespace: str) -> list[dict]:
     """The allow rules of one role (the router denies everything else)."""
     rules = []
+    every = keys.data_wildcard(namespace)
+    statuses = keys.with_namespace(keys.STATUS_PATTERN.format(service="*"), namespace)
     puts = _type_keys(role.publishes, namespace) if role.publishes else []
     if role.service:
         puts.append(keys.key_for("diagnostic", namespace, service=name))
@@ -121,24 +123,28 @@ def _rules_of(name: str, role: Role, namespace: str) -> list[dict]:
                         [keys.alive_key(name, namespace),
                          keys.with_namespace(keys.PUBLISHER_PATTERN.format(service=name, key="**"), namespace)]),
                   _rule(f"{name}/status", ["declare_queryable", "reply"], "ingress", [keys.status_key(name, namespace)]),
-                  _rule(f"{name}/status-queries", ["query"], "egress", [keys.status_key(name, namespace)])]
+                  # an observer's query of every status (pickassist/status/*) reaches it too
+                  _rule(f"{name}/status-queries", ["query"], "egress", [statuses])]
     if puts:
-        # a publisher sends only while it knows of a subscriber (Zenoh's write filter): the
-        # router tells it of the subscriptions to its keys
+        # A publisher sends only while it knows of a subscriber (Zenoh's write filter), so
+        # the router tells it of every subscription in the cell: one to ``**`` alone (the
+        # recorder's, the tools') is not inside the publisher's keys, and with only those
+        # the recorder got no sim/truth, task/status, predict/human nor diag/* that nothing
+        # else subscribed to.  Who receives what is still the egress ``put`` rules' say.
         rules += [_rule(f"{name}/put", ["put"], "ingress", puts),
-                  _rule(f"{name}/subscribers", ["declare_subscriber"], "egress", puts)]
+                  _rule(f"{name}/subscribers", ["declare_subscriber"], "egress", [every])]
     if role.subscribes:
         gets = _type_keys(role.subscribes, namespace)
         rules += [_rule(f"{name}/subscribe", ["declare_subscriber"], "ingress", gets),
                   _rule(f"{name}/receive", ["put"], "egress", gets)]
     if role.observes:
-        every = keys.with_namespace("**", namespace) if namespace else "**"
-        status = keys.with_namespace(keys.STATUS_PATTERN.format(service="*"), namespace)
+        # every token, whatever the namespace: ``pickassist topics`` asks for ``**`` (liveliness
+        # says who is up, never what they publish)
         rules += [_rule(f"{name}/liveliness", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",
-                        [every]),
-                  _rule(f"{name}/tokens", ["liveliness_token", "reply"], "egress", [every]),
-                  _rule(f"{name}/status", ["query"], "ingress", [status]),
-                  _rule(f"{name}/status-replies", ["reply"], "egress", [status])]
+                        ["**"]),
+                  _rule(f"{name}/tokens", ["liveliness_token", "reply"], "egress", ["**"]),
+                  _rule(f"{name}/status", ["query"], "ingress", [statuses]),
+                  _rule(f"{name}/status-replies", ["reply"], "egress", [statuses])]
     return rules
 
 
@@ -184,6 +190,7 @@ def check_subscribe(service: str, what: str) -> None:
 
 def _write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # (a file that was there keeps its mode through O_CREAT)
     with os.fdopen(fd, "w") as f:
         f.write(text)
 
@@ -191,13 +198,15 @@ def _write_private(path: Path, text: str) -> None:
 def write_credentials(directory: str | os.PathLike, roles=None) -> Path:
     """Make a password for each role and write them into ``directory`` (created, mode 0700):
     ``<role>.credentials`` (``user:password``, for the process of that role) and
-    :data:`DICTIONARY_FILE` (every line, for the router).  Roles whose file is there already
+    :data:`DICTIONARY_FILE` (every line, for the router); the directory and every file in
+    it readable by their owner only.  Roles whose file is there already
     keep their password, so several hosts can share one directory's files.  Passwords come
     from :mod:`secrets` (not seeded: they guard the bus, they steer nothing).  Returns the
     directory."""
     d = Path(directory)
     try:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        d.chmod(0o700)  # (one that was there: its passwords are for its processes alone)
     except OSError as exc:
         raise UserError(f"access control: cannot make the credentials directory {d}: {exc.strerror}") from None
     lines = []

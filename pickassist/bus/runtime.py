@@ -556,7 +556,10 @@ class Service:
         while self._queries:
             query = self._queries.popleft()
             try:
-                query.reply(query.key_expr, json.dumps(self.status()), encoding=zenoh.Encoding.APPLICATION_JSON)
+                # on its own key, not the query's: a query of every status (pickassist/status/*)
+                # then says who answered, and access control lets a service reply on its key only
+                query.reply(keys.status_key(self.name, self.namespace), json.dumps(self.status()),
+                            encoding=zenoh.Encoding.APPLICATION_JSON)
             except Exception:  # noqa: BLE001
                 self.log.exception("status reply failed")
             finally:

@@ -348,7 +348,8 @@ def credentials_hint() -> str:
     without valid credentials exactly as an absent one does."""
     given = os.environ.get(access.CREDENTIALS_ENV)
     if given:
-        return f"; or it refused the credentials of {access.CREDENTIALS_ENV}={given}"
+        return (f"; or it refused the credentials of {access.CREDENTIALS_ENV}={given}, or it runs without "
+                f"access control and refuses every credential: then unset {access.CREDENTIALS_ENV}")
     return (f"; or it runs with access control and wants credentials: set {access.CREDENTIALS_ENV} "
             "to a credentials file of its directory (observer.credentials for the tools)")
 

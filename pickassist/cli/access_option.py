@@ -37,7 +37,7 @@ def credentials_dir(value: str | None) -> Iterator[Path | None]:
         finally:
             shutil.rmtree(d, ignore_errors=True)
         return
-    d = Path(value)
+    d = Path(value).resolve()  # (the services run in the repository, not here)
     if d.exists() and not d.is_dir():
         raise UserError(f"--access-control {value}: not a directory")
     yield access.write_credentials(d)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -58,10 +59,12 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     stored hashes tell), so a changed generator never leaves a stale model behind.
 
     Nothing of the user's is lost on the way: a default-path model trained on other sets
-    (``pickassist train MY_DEMOS -o out/model.msgpack``) is used as it is; an unreadable
-    one is kept as ``.unreadable`` before the new one is trained; a set folder under
-    ``out_dir`` holding another set is moved to ``<folder>.replaced-<hash>`` before the
-    synthetic set is written there."""
+    (``pickassist train MY_DEMOS -o out/model.msgpack``) is used as it is; a model it
+    replaces is kept as ``model.msgpack.replaced`` (``.unreadable`` if it could not be read:
+    one the user trained from sets they wrote into the default folders is replaced too, as
+    those folders are the synthetic sets' own); a set folder under ``out_dir`` holding
+    another set is moved to ``<folder>.replaced-<hash>`` before the synthetic set is written
+    there.  None of these overwrites an earlier one (``-2``, ``-3``, ... after the name)."""
     p = Path(path)
     if path != DEFAULT_MODEL:
         if not p.exists():
@@ -84,7 +87,7 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
         try:
             _, header = load_model(p)
         except UserError as exc:  # unreadable, or of another format: kept, then trained again
-            kept = p.with_name(p.name + ".unreadable")
+            kept = _free_name(p.with_name(p.name + ".unreadable"))
             p.replace(kept)
             print(f"[launcher] {p} could not be read ({exc}); kept as {kept}, training a new one", flush=True)
         else:
@@ -98,9 +101,22 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
     for folder, ds in sets.items():
         _write_set(Path(folder), ds, hashes[folder], load_demo_set, save_demo_set, demo_set_hash)
     models = train(sets, ForecastConfig())
+    if p.exists():
+        kept = _free_name(p.with_name(p.name + ".replaced"))
+        shutil.copy2(p, kept)  # (a copy: the new one still replaces it atomically)
+        print(f"[launcher] {p} was trained on other versions of the synthetic sets; kept as {kept}", flush=True)
     save_model(p, models, ForecastConfig(), hashes)  # atomic: a starting cell reads old or new
     print(f"[launcher] trained {p} ({', '.join(sorted(models))}) from {', '.join(sets)}", flush=True)
     return path
+
+
+def _free_name(path: Path) -> Path:
+    """``path``, or ``path-2``, ``path-3``, ... whichever does not exist yet."""
+    k, out = 1, path
+    while out.exists():
+        k += 1
+        out = path.with_name(f"{path.name}-{k}")
+    return out
 
 
 def _write_set(folder: Path, ds, h: str, load_demo_set, save_demo_set, demo_set_hash) -> None:
@@ -113,10 +129,7 @@ def _write_set(folder: Path, ds, h: str, load_demo_set, save_demo_set, demo_set_
             old = "unreadable"
         if old == h:
             return
-        aside, k = folder.with_name(f"{folder.name}.replaced-{old[:12]}"), 1
-        while aside.exists():
-            k += 1
-            aside = folder.with_name(f"{folder.name}.replaced-{old[:12]}-{k}")
+        aside = _free_name(folder.with_name(f"{folder.name}.replaced-{old[:12]}"))
         folder.replace(aside)
         print(f"[launcher] {folder} held another demonstration set; moved to {aside}", flush=True)
     save_demo_set(ds, folder, force=True)
