@@ -93,13 +93,6 @@ ROLES: dict[str, Role] = {
     "replay": Role(publishes=(EVERY_KEY,), service=False),
 }
 
-def _role(name: str) -> Role:
-    try:
-        return ROLES[name]
-    except KeyError:
-        raise UserError(f"no access role {name!r}; the roles are {', '.join(ROLES)}") from None
-
-
 def _type_keys(types, namespace: str) -> list[str]:
     """Key expressions of every stream of each message type (or every key)."""
     if EVERY_KEY in types:
