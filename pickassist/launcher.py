@@ -33,9 +33,10 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping, Sequence, TextIO
+from typing import Callable, Iterator, Mapping, Sequence, TextIO
 
 import zenoh
 
@@ -52,6 +53,26 @@ __all__ = ["Launcher", "Child"]
 TRACEBACK_WAIT_S = 0.5
 """How long a child still running at the end of its grace gets to print its threads'
 tracebacks (:data:`~pickassist.bus.runtime.TRACEBACK_SIGNAL`) before its SIGKILL."""
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within: SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does, so a
+    command that runs a cell stops its services on the way out (SIGTERM's default would
+    end this process alone and leave them running until they notice).  The handler before
+    is back afterwards; off the main thread (no signals there) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @dataclass
@@ -170,10 +191,23 @@ class Launcher:
     # --- lifecycle ------------------------------------------------------------------------
 
     def start(self) -> "Launcher":
+        """Open the router and start every service.  Interrupted on the way (Ctrl-C, or
+        SIGTERM raised as KeyboardInterrupt by the caller), it stops what it started before
+        it lets the exception go: the services started so far ran on until they noticed
+        their launcher had gone (a scenario run stopped while its cell came up, cell
+        services still alive 10 s after it exited)."""
         try:
             self.router = open_router(self.port, access_dir=self.access_dir, namespace=self.namespace)
         except zenoh.ZError as exc:  # a taken port (a bad configuration is a UserError already)
             raise UserError(router_refused(self.port, exc)) from None
+        try:
+            self._start_services()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start_services(self) -> None:
         self.say("launcher", f"router listening on {self.endpoint}")
         if self.access_dir is not None:
             tools = Path(self.access_dir, "observer.credentials")
@@ -187,7 +221,6 @@ class Launcher:
         self._raise_router()
         for child in self.children:
             self._spawn(child)
-        return self
 
     def _spawn(self, child: Child) -> None:
         from pickassist.bus.runtime import LAUNCHER_PID_ENV

@@ -223,6 +223,7 @@ def test_the_whole_cell_does_a_covering_under_access_control(tmp_path, capsys):
     services, the predictor's plans the executor, and the recorder records it all."""
     out = tmp_path / "sc"
     assert main(["scenario", "OCWC", "--access-control", "--out", str(out)]) == 0, capsys.readouterr().out[-3000:]
+    assert "replacing the earlier run" not in capsys.readouterr().out  # (there was none)
     report = json.loads((out / "OCWC-s0" / "report.json").read_text())
     assert report["success"] and report["access_control"]
     assert report["recognised"] is not None and report["proactivity"] is not None

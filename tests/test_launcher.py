@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import sys
 import textwrap
@@ -426,3 +427,27 @@ def test_a_child_stuck_past_its_grace_prints_where_before_it_is_killed(tmp_path)
     # faulthandler's dump, through the child's pipe: the frame it is stuck in
     assert "in stuck_in_c" in text, text[-3000:]
     assert launcher.children[0].exit_codes[-1] == -signal.SIGKILL
+
+
+def test_interrupted_while_the_services_come_up_it_stops_those_it_started(tmp_path, monkeypatch):
+    """Ctrl-C (or SIGTERM, raised as KeyboardInterrupt) between two services' starts: the
+    one started is stopped and the router closed before the interrupt goes on (they used
+    to run on until they noticed their launcher had gone)."""
+    real, calls = Launcher._spawn, []
+
+    def spawn(self, child):
+        calls.append(child.name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real(self, child)
+
+    monkeypatch.setattr(Launcher, "_spawn", spawn)
+    out = io.StringIO()
+    launcher = Launcher(["recorder", "tracker"], CellOptions(runs_dir=str(tmp_path / "runs")), port=0,
+                        out=out, realtime={})
+    with pytest.raises(KeyboardInterrupt):
+        launcher.start()
+    first = launcher.children[0]
+    assert calls == ["recorder", "tracker"] and first.exit_codes, out.getvalue()
+    pid = int(re.search(r"started recorder \(pid (\d+)", out.getvalue())[1])
+    assert not _alive(pid) and launcher.router is None

@@ -153,7 +153,7 @@ def scenario_file(path: str) -> str:
 
 def up(args) -> int:
     from pickassist.cell import CELL_SERVICES, CellOptions
-    from pickassist.launcher import Launcher
+    from pickassist.launcher import Launcher, sigterm_as_interrupt
 
     names = [s.strip() for s in args.services.split(",") if s.strip()]
     unknown = [s for s in names if s not in CELL_SERVICES]
@@ -175,14 +175,19 @@ def up(args) -> int:
     # checked here, not by a recorder restarted over and over
     runs_dir = output_folder(args.runs, "--runs") if "recorder" in names else Path(args.runs)
     opts = CellOptions(scenario=scenario, model=model, runs_dir=str(runs_dir.resolve()))
-    with access_option.credentials_dir(args.access_control) as creds:
+    # (SIGTERM also while the cell comes up, before run() takes the signals over)
+    with sigterm_as_interrupt(), access_option.credentials_dir(args.access_control) as creds:
         launcher = Launcher(names, opts, port=args.port, namespace=args.namespace,
                             realtime={} if args.no_realtime else None, access_dir=creds).start()
         return _supervise(launcher, names, args.duration)
 
 
 def _supervise(launcher, names, duration) -> int:
-    ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)
+    try:  # (Ctrl-C or SIGTERM while the services come up stops them too; run() does after)
+        ok, seconds, seen = launcher.wait_alive(timeout_s=15.0)
+    except BaseException:
+        launcher.stop()
+        raise
     if ok:
         launcher.say("launcher", f"all {len(names)} services alive after {seconds:.1f} s")
     else:

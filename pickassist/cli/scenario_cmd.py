@@ -162,7 +162,7 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     scenario = run_dir / "scenario.json"
     scenario.write_text(json.dumps(_scenario_doc(name, seed, args.env, args.obstacle), indent=2) + "\n")
     recording = run_dir / "run.mcap"
-    earlier = recording_parts(recording)  # a run of this name and seed recorded before
+    earlier = [p for p in recording_parts(recording) if p.exists()]  # a run of this name and seed before
     if earlier:
         print(f"  (replacing the earlier run's recording in {run_dir})", flush=True)
     for old in earlier:
@@ -172,11 +172,12 @@ def run_once(name: str, seed: int, args, out_dir: Path) -> dict:
     log = open(run_dir / "cell.log", "w")
     launcher = Launcher(list(CELL_SERVICES), opts, port=args.port, out=log,
                         realtime={} if getattr(args, "no_realtime", False) else None,
-                        access_dir=getattr(args, "access_dir", None)).start()
+                        access_dir=getattr(args, "access_dir", None))
     subtasks = subtasks_of(name)
     t0 = time.monotonic()
     watch = None
     try:
+        launcher.start()  # (inside: a SIGTERM while the cell comes up stops it too)
         ok, alive_s, seen = launcher.wait_alive(timeout_s=30.0)
         watch = _Watch(launcher.router, name, subtasks[-1])
         while not watch.done.is_set():
@@ -250,17 +251,11 @@ def run(args) -> int:
 
     # a bad --model is refused before any run; the default one is checked (trained) once
     args.model = str(Path(ensure_model(args.model)).resolve())
-    # SIGTERM stops the run like Ctrl-C does: the running cell's services are stopped by
-    # the launcher on the way out (by default SIGTERM would end this process alone and
-    # leave its services running).
-    import signal
+    from pickassist.launcher import sigterm_as_interrupt
 
-    def _interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _interrupt)
     reports = []
-    with access_option.credentials_dir(args.access_control) as args.access_dir:
+    # (a SIGTERM stops the running cell's services on the way out, as Ctrl-C does)
+    with sigterm_as_interrupt(), access_option.credentials_dir(args.access_control) as args.access_dir:
         for name in names:
             for k in range(args.runs):
                 seed = args.seed + k
