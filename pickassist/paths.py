@@ -41,8 +41,12 @@ def input_file(path: str | os.PathLike, what: str | None = None, kind: str = "fi
 
 def output_file(path: str | os.PathLike, what: str | None = None) -> Path:
     """``path`` as a Path a file can be written to, its folder made; UserError if it is a
-    folder or its folder cannot be made (a file is in the way)."""
+    folder or its folder cannot be made (a file is in the way).  A symbolic link gives the
+    file it points to, as a shell's ``>`` does: outputs are written beside their file and
+    renamed onto it, which put a regular file in the link's place."""
     p = Path(path)
+    if p.is_symlink():
+        p = Path(os.path.realpath(p))
     if p.is_dir():
         raise UserError(f"{_named(p, what)}: is a folder; give a file name")
     _make_folder(p.parent, what, p)

@@ -29,6 +29,7 @@ started, it would bind a free port (not 7447) and end after a second, not hang."
     (["eval", "demos", "--ratios", "-0.1,0.5"], "argument --ratios: observation ratios must lie in (0, 1), "
                                                  "got '-0.1,0.5'"),
     (["eval", "demos", "--ratios", "-1e-3"], "argument --ratios: observation ratios must lie in (0, 1)"),
+    (["eval", "demos", "--ratios", "0.2,0.5,0.2"], "argument --ratios: ratio 0.2 given more than once in '0.2,0.5,0.2'"),
     # ran 0 trials, exit 0; ran demo 1 twice; --all took no notice of --test-demos
     (["eval", "demos", "--test-demos", ""], "argument --test-demos: no demo given, got ''"),
     (["eval", "demos", "--test-demos", "1,2,1"], "argument --test-demos: demo 1 given more than once in '1,2,1'"),

@@ -118,3 +118,17 @@ def test_a_device_is_not_replaced_by_an_export(tmp_path):
     assert Path("/dev/null").is_char_device()
     assert refuse_special(tmp_path / "missing") == tmp_path / "missing"
     assert refuse_special(Path(__file__)) == Path(__file__)
+
+
+def test_force_onto_a_symbolic_link_writes_the_file_it_points_to(tmp_path):
+    """As a shell's ``>``: the link stays, its file gets the new output (it was replaced by
+    a regular file, the link and the file it pointed to parted)."""
+    target = tmp_path / "kept" / "export.mcap"
+    target.parent.mkdir()
+    target.write_bytes(b"an earlier export")
+    link = tmp_path / "latest.mcap"
+    link.symlink_to(target)
+    assert output_file(link) == target
+    assert main(["export", str(RECORDING), str(link), "--force"]) == 0
+    assert link.is_symlink() and link.resolve() == target
+    assert target.read_bytes()[:8] == b"\x89MCAP0\r\n"  # the new export, in the linked file

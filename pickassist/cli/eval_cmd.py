@@ -40,6 +40,9 @@ def _float_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
     if not values or any(not 0 < v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"observation ratios must lie in (0, 1), got {text!r}")
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:  # (each ratio's trials would be run, and reported, twice)
+        raise argparse.ArgumentTypeError(f"ratio {', '.join(f'{v:g}' for v in twice)} given more than once in {text!r}")
     return values
 
 

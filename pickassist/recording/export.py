@@ -87,7 +87,7 @@ def export_json(src: str | os.PathLike, dst: str | os.PathLike, images: bool = T
     dst = Path(dst)
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise UserError(f"{dst}: that is the recording being exported; give another output file")
-    refuse_existing(output_file(dst), force)  # (a folder given for ``dst`` is named as such first)
+    dst = refuse_existing(output_file(dst), force)  # (a folder for ``dst`` named as such first; a link's file)
     tmp = dst.with_name(dst.name + ".exporting")
     try:
         out = _export_to(src, create_file(tmp, named=str(dst)), images)
