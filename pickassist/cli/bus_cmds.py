@@ -473,9 +473,7 @@ def _info(args) -> int:
 
 
 def _export(args) -> int:
-    from pickassist.recording.export import export_json
-
-    from pickassist.recording.export import describe_left_out
+    from pickassist.recording.export import describe_left_out, export_json
 
     _readable(args)
     res = export_json(args.file, args.out, images=not args.no_images, force=args.force)

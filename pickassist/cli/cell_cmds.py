@@ -74,7 +74,7 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
 
         load_model(p)  # a bad file is refused here, not by a predictor restarted over and over
         return path
-    from pickassist.demos.format import demo_set_hash, load_demo_set, save_demo_set
+    from pickassist.demos.format import demo_set_hash
     from pickassist.demos.synth import synth_assembly_all, synth_ocwc
     from pickassist.forecast import ForecastConfig
     from pickassist.models import load_model, save_model, train
@@ -99,7 +99,7 @@ def ensure_model(path: str, out_dir: str = "out") -> str:
                       "sets; using it as it is", flush=True)
                 return path
     for folder, ds in sets.items():
-        _write_set(Path(folder), ds, hashes[folder], load_demo_set, save_demo_set, demo_set_hash)
+        _write_set(Path(folder), ds, hashes[folder])
     models = train(sets, ForecastConfig())
     if p.exists():
         kept = _free_name(p.with_name(p.name + ".replaced"))
@@ -119,9 +119,11 @@ def _free_name(path: Path) -> Path:
     return out
 
 
-def _write_set(folder: Path, ds, h: str, load_demo_set, save_demo_set, demo_set_hash) -> None:
+def _write_set(folder: Path, ds, h: str) -> None:
     """The synthetic set ``ds`` (hash ``h``) into ``folder``, moving another set found there
     to ``<folder>.replaced-<its hash>`` first (a user's, or an older generator's)."""
+    from pickassist.demos.format import demo_set_hash, load_demo_set, save_demo_set
+
     if (folder / "demos.json").exists():
         try:
             old = demo_set_hash(load_demo_set(folder))
