@@ -15,9 +15,10 @@ import time
 import pytest
 import zenoh
 
-from pickassist.bus import access, keys
+from pickassist.bus import access, compose_access, keys
 from pickassist.bus.runtime import Service
-from pickassist.bus.session import client_config, free_port, open_router, open_session, router_config
+from pickassist.bus.session import (client_config, config_path, free_port, load_config, open_router, open_session,
+                                    router_config, to_zenoh)
 from pickassist.bus.testing import wait_until
 from pickassist.cell import CELL_SERVICES, CellOptions
 from pickassist.cli import main
@@ -91,13 +92,25 @@ def test_a_service_is_held_to_its_role_when_it_declares():
     Service("some-test-tool").publisher("robot_plan")  # no role: not checked
 
 
+COMPOSE_ROUTER = ("compose.access.yaml",)
+"""A ``secured`` parameter (not a namespace): the router of config/compose-router-access.json5."""
+
+
 @pytest.fixture(params=[None])
 def secured(request, tmp_path, monkeypatch):
     """A router with the cell's access control (for the namespace ``request.param``), and a
     maker of sessions by role."""
     port = free_port()
     creds = tmp_path / "creds"
-    router = open_router(port, access_dir=creds, namespace=request.param)
+    if request.param == COMPOSE_ROUTER:
+        # the committed file compose.access.yaml gives the router container, on 127.0.0.1 and
+        # with this test's dictionary in place of the secret
+        cfg = load_config(config_path(compose_access.ACCESS_CONFIG), listen=[f"tcp/127.0.0.1:{port}"])
+        dictionary = access.write_credentials(creds) / access.DICTIONARY_FILE
+        cfg["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(dictionary)
+        router = zenoh.open(to_zenoh(cfg))
+    else:
+        router = open_router(port, access_dir=creds, namespace=request.param)
     sessions = []
 
     def as_role(role, password=None):
@@ -125,6 +138,7 @@ def _received(session, key_expr):
     return got
 
 
+@pytest.mark.parametrize("secured", [None, pytest.param(COMPOSE_ROUTER, id="compose-router")], indirect=True)
 def test_each_role_puts_and_receives_only_its_keys(secured):
     _, as_role = secured
     tracker, world = as_role("tracker"), as_role("world")
@@ -238,3 +252,28 @@ def test_the_whole_cell_does_a_covering_under_access_control(tmp_path, capsys):
     assert "access control on" in log
     received = {m[2]: json.loads(m[3])["received"] for m in re.finditer(r"\[(\w+)\] .* \[(\w+)\] stopped: (\{.*\})", log)}
     assert set(received) == set(CELL_SERVICES) and all(received.values()), received  # each got its inputs
+
+
+def test_access_commands_write_the_credentials_and_the_compose_routers_configuration(tmp_path, capsys):
+    secrets_dir = tmp_path / "secrets"
+    assert main(["access", "credentials", str(secrets_dir)]) == 0
+    out = capsys.readouterr().out
+    user, password = access.read_credentials(secrets_dir / "tracker.credentials")
+    assert user == "tracker" and password not in out  # (the passwords stay in the files)
+    assert stat.S_IMODE(os.stat(secrets_dir).st_mode) == 0o700
+    assert {p.name for p in secrets_dir.iterdir()} == \
+        {f"{r}.credentials" for r in access.ROLES} | {access.DICTIONARY_FILE}
+    assert main(["access", "credentials", str(secrets_dir)]) == 0  # again: the same passwords
+    assert access.read_credentials(secrets_dir / "tracker.credentials") == (user, password)
+    (tmp_path / "a-file").write_text("x")
+    assert main(["access", "credentials", str(tmp_path / "a-file")]) == 2
+    assert "access credentials" in capsys.readouterr().err and (tmp_path / "a-file").read_text() == "x"
+
+    made = tmp_path / "router.json5"
+    assert main(["access", "compose-config", "-o", str(made)]) == 0
+    assert made.read_text() == config_path(compose_access.ACCESS_CONFIG).read_text()
+    assert main(["access", "compose-config", "-o", str(made), "--namespace", "cell1"]) == 0
+    rules = {r["id"]: r for r in load_config(made)["access_control"]["rules"]}
+    assert rules["predictor/receive"]["key_exprs"] == ["cell1/hands/*", "cell1/env/obstacle"]
+    assert main(["access", "compose-config", "-o", str(tmp_path)]) == 2  # a folder
+    assert "is a folder" in capsys.readouterr().err

@@ -412,7 +412,11 @@ def test_client_waiting_for_absent_router_says_so_and_keeps_waiting(zenoh_port, 
 
 
 def test_configs_are_local_and_never_scout():
-    for name in ("client", "router", "compose", "compose-router"):
+    from pickassist.bus.session import CONFIG_DIR
+
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.json5"))
+    assert {"client", "router", "compose", "compose-router", "compose-router-access"} <= set(names)
+    for name in names:  # every file in config/, so a new one cannot forget
         cfg = load_config(name)
         assert cfg["scouting"]["multicast"]["enabled"] is False
         # on by default: a session's first messages over ~3 KB came 8-16 ms late

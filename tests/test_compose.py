@@ -78,3 +78,61 @@ def test_the_hand_path_asks_for_the_launchers_real_time_priority(compose):
         else:
             assert svc["environment"][PRIORITY_ENV] == str(prio), name
             assert svc["cap_add"] == ["SYS_NICE"], name
+
+
+ACCESS = REPO / "compose.access.yaml"
+
+
+@pytest.fixture(scope="module")
+def compose_access() -> dict:
+    return yaml.safe_load(ACCESS.read_text())
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None,
+                    reason="Debian's docker-compose is installed by scripts/system-deps.sh")
+def test_docker_compose_accepts_the_access_control_override():
+    proc = subprocess.run(["docker-compose", "-f", str(COMPOSE), "-f", str(ACCESS), "config"],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    merged = yaml.safe_load(proc.stdout)
+    predictor = merged["services"]["predictor"]
+    # merged over the base file's: the command and real-time priority stay, the role is added
+    assert predictor["command"] == service_command("predictor", IN_CONTAINER, python="python")
+    assert predictor["environment"] == {"PICKASSIST_REALTIME_PRIORITY": "20",
+                                        "PICKASSIST_ZENOH_CREDENTIALS": "/run/secrets/predictor"}
+
+
+def test_access_control_override_gives_every_service_its_own_role(compose_access):
+    from pickassist.bus import access, compose_access as ca
+
+    assert set(compose_access["services"]) == {"zenoh", *CELL_SERVICES}
+    for name in CELL_SERVICES:
+        svc = compose_access["services"][name]
+        assert name in access.ROLES
+        assert svc["secrets"] == [name], name
+        assert svc["environment"] == {access.CREDENTIALS_ENV: ca.secret_path(name)}, name
+        assert set(svc) == {"secrets", "environment"}, name  # nothing of the base file replaced
+    router = compose_access["services"]["zenoh"]
+    assert router["command"] == ["-c", f"/config/{ca.ACCESS_CONFIG}.json5"]
+    assert router["secrets"] == [ca.ROUTER_SECRET]
+    assert {k: v["file"] for k, v in compose_access["secrets"].items()} == ca.credentials_secrets(CELL_SERVICES)
+    # where access.write_credentials puts them
+    assert ca.credentials_secrets(["tracker"])["tracker"] == f"./{ca.SECRETS_DIR}/tracker.credentials"
+    assert ca.credentials_secrets([])[ca.ROUTER_SECRET] == f"./{ca.SECRETS_DIR}/{access.DICTIONARY_FILE}"
+
+
+def test_the_access_control_router_config_is_up_to_date():
+    import json5
+
+    from pickassist.bus import compose_access as ca
+    from pickassist.bus.session import config_path
+
+    path = config_path(ca.ACCESS_CONFIG)
+    assert path.read_text() == ca.router_config_text(), \
+        f"{path.name} is out of date: run `pickassist access compose-config`"
+    cfg, base = json5.loads(path.read_text()), json5.loads(config_path(ca.BASE_CONFIG).read_text())
+    assert cfg["transport"]["auth"]["usrpwd"]["dictionary_file"] == ca.secret_path(ca.ROUTER_SECRET)
+    assert cfg["access_control"]["default_permission"] == "deny"
+    del cfg["access_control"], cfg["transport"]["auth"]
+    assert cfg == base  # the compose router's configuration otherwise
+    assert cfg["scouting"]["multicast"]["enabled"] is False

@@ -379,8 +379,18 @@ def router_config(port: int = DEFAULT_PORT, host: str = "127.0.0.1", connect: Se
             raise UserError("access control on a router linked to others (--connect) is not supported: "
                             "linked routers would have to authenticate each other with TLS certificates")
         d = access.write_credentials(access_dir)
-        _set(cfg, "transport/auth/usrpwd", {"dictionary_file": str((d / access.DICTIONARY_FILE).resolve())})
-        cfg["access_control"] = access.access_control(namespace)
+        cfg = with_access_control(cfg, (d / access.DICTIONARY_FILE).resolve(), namespace)
+    return cfg
+
+
+def with_access_control(cfg: dict, dictionary_file: str | os.PathLike, namespace: str | None = None) -> dict:
+    """A copy of the router configuration ``cfg`` with access control
+    (:mod:`pickassist.bus.access`): user-password authentication against
+    ``dictionary_file`` (the router's, :data:`~pickassist.bus.access.DICTIONARY_FILE`) and
+    the rules of every role for the keys of ``namespace``."""
+    cfg = copy.deepcopy(cfg)
+    _set(cfg, "transport/auth/usrpwd", {"dictionary_file": str(dictionary_file)})
+    cfg["access_control"] = access.access_control(namespace)
     return cfg
 
 

@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "pickassist.cli.scenario_cmd",
     "pickassist.cli.regress_cmd",
     "pickassist.cli.bus_cmds",
+    "pickassist.cli.access_cmd",
 ]
 
 
