@@ -148,7 +148,8 @@ def _require_inputs(recording: Path, keys: tuple[str, ...]) -> None:
         if m.message is not None:
             return
         left_out.setdefault(m.key, [m.key, m.error, 0])[2] += 1
-    inputs = "task/intent, plan/robot, grasp/pose, env/obstacle or hands"
+    names = [k.removesuffix("/*") for k in keys]  # (hands/*: every hand)
+    inputs = f"{', '.join(names[:-1])} or {names[-1]}"
     if not left_out:
         raise UserError(f"{recording}: no executor input in it (no {inputs} message): "
                         f"not a recording of a cell run")
