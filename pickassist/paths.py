@@ -16,7 +16,8 @@ from pathlib import Path
 
 from pickassist.errors import UserError
 
-__all__ = ["input_file", "os_reason", "output_file", "output_folder", "refuse_existing", "refuse_special"]
+__all__ = ["cache_dir", "input_file", "os_reason", "output_file", "output_folder", "refuse_existing",
+           "refuse_special", "write_atomic"]
 
 
 def _named(path: Path, what: str | None) -> str:
@@ -128,3 +129,49 @@ def refuse_existing(path: Path, force: bool, what: str | None = None) -> Path:
     if path.exists() and not force:
         raise UserError(f"{_named(path, what)} exists: give another file, or --force to overwrite it")
     return path
+
+
+_PRIVATE_CACHE: list[Path] = []
+
+
+def cache_dir() -> Path:
+    """This user's cache folder: ``$XDG_CACHE_HOME/pickassist`` (``~/.cache/pickassist``).
+
+    What is cached there steers the robot (the URDF the executor's IK and clearance checks
+    load, the self-filter's capsules, the grasp's gripper model), so the folder is made
+    private (0700) and used only if this user owns it and no one else may write in it;
+    otherwise (or where it cannot be made: a read-only home) a private temporary folder
+    for this process, removed at its exit.  (The cache was a predictable folder in /tmp
+    that another user could have made first and filled.)
+    """
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pickassist"
+    try:
+        root.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = root.lstat()
+        if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid():
+            if st.st_mode & 0o077:
+                root.chmod(0o700)
+            return root
+    except OSError:
+        pass
+    if not _PRIVATE_CACHE:
+        import atexit
+        import shutil
+
+        d = Path(tempfile.mkdtemp(prefix="pickassist-cache-"))
+        atexit.register(shutil.rmtree, d, ignore_errors=True)
+        _PRIVATE_CACHE.append(d)
+    return _PRIVATE_CACHE[0]
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``path`` through a temporary file of an unpredictable name beside it, renamed
+    onto it: a concurrent reader sees the old file or the new one, never half of one."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -132,3 +132,44 @@ def test_force_onto_a_symbolic_link_writes_the_file_it_points_to(tmp_path):
     assert main(["export", str(RECORDING), str(link), "--force"]) == 0
     assert link.is_symlink() and link.resolve() == target
     assert target.read_bytes()[:8] == b"\x89MCAP0\r\n"  # the new export, in the linked file
+
+
+def test_the_cache_is_a_private_folder_of_this_user_or_none(tmp_path, monkeypatch):
+    """What is cached steers the robot (its URDF, the self-filter's capsules): a folder
+    another user made or may write in is not used (it was a predictable one in /tmp)."""
+    import os
+    import stat
+
+    from pickassist import paths
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    d = paths.cache_dir()
+    assert d == tmp_path / "xdg" / "pickassist" and stat.S_IMODE(d.stat().st_mode) == 0o700
+    d.chmod(0o777)  # loosened: made private again
+    assert paths.cache_dir() == d and stat.S_IMODE(d.stat().st_mode) == 0o700
+
+    monkeypatch.setattr(paths, "_PRIVATE_CACHE", [])
+    uid = os.getuid()
+    monkeypatch.setattr(os, "getuid", lambda: uid + 1)  # as if another user had made it
+    other = paths.cache_dir()
+    assert other != d and stat.S_IMODE(other.stat().st_mode) == 0o700 and other.name.startswith("pickassist-cache-")
+    assert paths.cache_dir() == other  # one for the process
+    monkeypatch.undo()
+
+    monkeypatch.setattr(paths, "_PRIVATE_CACHE", [])
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "link"))
+    (tmp_path / "link").mkdir()
+    (tmp_path / "link" / "pickassist").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    assert paths.cache_dir().name.startswith("pickassist-cache-")  # a link is not followed
+
+
+def test_a_cached_urdf_that_is_not_the_models_is_written_again(tmp_path, monkeypatch):
+    from pickassist.robot import model
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    path = Path(model._cached_urdf("<robot name='a'/>", "test"))
+    assert path.read_text() == "<robot name='a'/>" and path.parent == tmp_path / "pickassist"
+    path.write_text("<robot name='planted'/>")  # same name, other text
+    assert model._cached_urdf("<robot name='a'/>", "test") == str(path)
+    assert path.read_text() == "<robot name='a'/>"
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left

@@ -9,12 +9,14 @@ table of openings, and cached on disk (:func:`gripper_model`), since building it
 from __future__ import annotations
 
 import hashlib
-import os
+import io
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
+
+from pickassist.paths import cache_dir, write_atomic
 
 __all__ = ["GripperModel", "gripper_model"]
 
@@ -222,19 +224,17 @@ def _gripper_cache_path(approach: float) -> Path:
         if f.is_file():
             h.update(f.name.encode())
             h.update(f.read_bytes())
-    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pickassist"
-    return root / f"gripper-2f85-{h.hexdigest()[:16]}.npz"
+    return cache_dir() / f"gripper-2f85-{h.hexdigest()[:16]}.npz"
 
 
 def _save_gripper(g: GripperModel, path: Path) -> None:
     planes = [eq for eqs in g.hulls for eq, _l, _h in eqs]
     lo, hi, _ul, _uh = g.boxes
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(tmp, openings=g.openings, planes=np.vstack(planes), n_planes=np.array([len(p) for p in planes]),
+    buf = io.BytesIO()
+    np.savez(buf, openings=g.openings, planes=np.vstack(planes), n_planes=np.array([len(p) for p in planes]),
              lo=lo, hi=hi, lowest=g.lowest, pad=np.array([g.pad_half_width, *g.pad_z]),
              scalars=np.array([g.max_opening, g.approach]))
-    os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
+    write_atomic(path, buf.getvalue())  # a concurrent reader sees the old file or the new one
 
 
 def _load_gripper(path: Path) -> GripperModel:

@@ -320,13 +320,12 @@ def link_capsules(urdf_path: str | None = None, fit_tol: float = 0.01, max_per_l
 def _cache_path(urdf_path: str, params: tuple):
     """JSON file of a fit, named by the digest of the URDF's text and the fit's parameters."""
     import hashlib
-    import os
-    import tempfile
     from pathlib import Path
 
+    from pickassist.paths import cache_dir
+
     text = Path(urdf_path).read_bytes() + repr(params).encode()
-    d = Path(tempfile.gettempdir()) / f"pickassist-urdf-{os.getuid()}"
-    return d / f"capsules_{hashlib.sha256(text).hexdigest()[:16]}.json"
+    return cache_dir() / f"capsules_{hashlib.sha256(text).hexdigest()[:16]}.json"
 
 
 def _read_cache(urdf_path: str, params: tuple):
@@ -345,16 +344,14 @@ def _read_cache(urdf_path: str, params: tuple):
 
 def _write_cache(urdf_path: str, params: tuple, caps: list, over: dict) -> None:
     import json
-    import os
+
+    from pickassist.paths import write_atomic
 
     path = _cache_path(urdf_path, params)
     doc = {"capsules": [{"link": c.link, "a": c.a.tolist(), "b": c.b.tolist(), "radius": c.radius,
                          "rounded": c.rounded} for c in caps], "overshoot": over}
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(doc))
-        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+        write_atomic(path, json.dumps(doc))
     except OSError:
         pass  # no cache: the next process fits again
 

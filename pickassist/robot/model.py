@@ -21,10 +21,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -232,20 +229,19 @@ def _gripper_kinematics(gripper_path: str, mimic: dict, finger: str) -> tuple[np
         pb.disconnect(cid)
 
 
-def _cache_dir() -> Path:
-    d = Path(tempfile.gettempdir()) / f"pickassist-urdf-{os.getuid()}"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
 def _cached_urdf(text: str, stem: str) -> str:
-    """Path of ``text`` written once to the URDF cache, under ``stem`` and its digest."""
+    """Path of ``text`` written once to the URDF cache (:func:`pickassist.paths.cache_dir`),
+    under ``stem`` and its digest; a file there that is not ``text`` is written again."""
+    from pickassist.paths import cache_dir, write_atomic
+
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = _cache_dir() / f"{stem}_{digest}.urdf"
-    if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)  # atomic: concurrent processes never read a half file
+    path = cache_dir() / f"{stem}_{digest}.urdf"
+    try:
+        same = path.read_text() == text
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if not same:
+        write_atomic(path, text)
     return str(path)
 
 
