@@ -385,3 +385,16 @@ def test_recover_in_place_always_keeps_the_original_and_leaves_a_whole_file_alon
         (att,) = list(reader.iter_attachments())
         assert (att.name, att.media_type, att.data) == ("calibration.yaml", "text/yaml", b"fx: 1\n")
         assert len(list(reader.iter_messages())) == 20
+
+
+def test_the_recorders_stamp_reading_keeps_the_bus_limits():
+    """The recorder unpacks whatever anyone puts on ``**`` for its stamp: within the bus
+    codec's limits (it had none), and a payload over them is recorded without a stamp."""
+    from pickassist.recording.writer import stamp_and_seq
+
+    assert stamp_and_seq(msgpack.packb({"stamp_ns": 5, "seq": 2})) == (5, 2)
+    huge_map = msgpack.packb({"stamp_ns": 5, "seq": 2, **{f"k{i}": i for i in range(5000)}})
+    assert stamp_and_seq(huge_map) == (None, None)
+    with_ext = msgpack.packb({"stamp_ns": 5, "seq": 2, "x": msgpack.ExtType(7, b"\x00")})
+    assert stamp_and_seq(with_ext) == (None, None)
+    assert stamp_and_seq(b"\xc1") == (None, None)  # not msgpack

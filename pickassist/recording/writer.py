@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import msgpack
 from mcap.writer import CompressionType, Writer
 
 from pickassist import __version__
@@ -72,9 +71,11 @@ def git_revision(repo: str | os.PathLike | None = None) -> str:
 
 def stamp_and_seq(payload: bytes) -> tuple[int | None, int | None]:
     """``stamp_ns`` and ``seq`` of a msgpack payload, or None where absent or unreadable."""
-    try:
-        msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception:  # noqa: BLE001 - recorded anyway, just without a stamp
+    from pickassist.bus.codec import DecodeError, unpack
+
+    try:  # with the bus's limits: the recorder unpacks whatever anyone puts on ``**``
+        msg = unpack(payload)
+    except DecodeError:  # recorded anyway, just without a stamp
         return None, None
     if not isinstance(msg, dict):
         return None, None
