@@ -289,7 +289,7 @@ class Launcher:
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:
         """Services whose liveliness token the router sees."""
-        from pickassist.cli.bus_cmds import parse_token
+        from pickassist.bus.keys import parse_token
 
         names = set()
         prefix = self.namespace or ""

@@ -259,3 +259,14 @@ def test_integer_fields_are_strict_ints(field):
     msg = example("hand_observation")
     assert "integer" in _reject("hand_observation", msgpack.packb({**msg, field: 2.0}))
     assert _reject("hand_observation", msgpack.packb({**msg, field: True}))
+
+
+@pytest.mark.parametrize("ns", [None, "c1", "site/cell1"])
+def test_liveliness_tokens_parse_back_to_what_made_them(ns):
+    from pickassist.bus.keys import alive_key, parse_token, publisher_token_key
+
+    assert parse_token(alive_key("tracker", ns)) == ("alive", ns or "", "tracker", None)
+    assert parse_token(publisher_token_key("tracker", "hands/right", ns)) == ("pub", ns or "", "tracker", "hands/right")
+    for other in ("hands/right", "pickassist/alive", "pickassist/alive/tracker/x", "pickassist/pub/tracker",
+                  "pickassist/status/tracker", "c1/pickassistx/alive/tracker"):
+        assert parse_token(other) is None, other

@@ -182,6 +182,26 @@ def publisher_token_key(service: str, key: str, namespace: str | None = None) ->
     )
 
 
+def parse_token(token: str) -> tuple[str, str, str, str | None] | None:
+    """A liveliness token (:func:`alive_key`, :func:`publisher_token_key`) -> (kind
+    ``"alive"`` or ``"pub"``, namespace, service, published key or None); None for any
+    other key."""
+    for kind, pattern in (("alive", ALIVE_PATTERN), ("pub", PUBLISHER_PATTERN)):
+        prefix = pattern.split("{", 1)[0]  # pickassist/alive/
+        if token.startswith(prefix):
+            ns, rest = "", token[len(prefix):]
+        elif f"/{prefix}" in token:
+            ns, _, rest = token.partition(f"/{prefix}")
+        else:
+            continue
+        service, _, key = rest.partition("/")
+        if service and kind == "alive" and not key:
+            return kind, ns, service, None
+        if service and kind == "pub" and key:
+            return kind, ns, service, key
+    return None
+
+
 @dataclass(frozen=True)
 class ParsedKey:
     """A concrete key split into namespace, message type and placeholder values."""

@@ -34,6 +34,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from pickassist.bus import keys as bus_keys
+from pickassist.bus.keys import parse_token
 from pickassist.bus.codec import DecodeError, decode
 from pickassist.bus.session import load_config, open_session
 from pickassist.cli.arg_types import key_expr, namespace, positive
@@ -371,19 +372,6 @@ def _hz(args) -> int:
     finally:
         session.close()
     return 0
-
-
-def parse_token(token: str) -> tuple[str, str, str, str | None] | None:
-    """A liveliness token -> (kind 'alive'|'pub', namespace, service, key or None)."""
-    parts = token.split("/")
-    for i in range(len(parts) - 2):
-        if parts[i] == "pickassist" and parts[i + 1] in ("alive", "pub"):
-            ns = "/".join(parts[:i])
-            if parts[i + 1] == "alive" and len(parts) == i + 3:
-                return "alive", ns, parts[i + 2], None
-            if parts[i + 1] == "pub" and len(parts) > i + 3:
-                return "pub", ns, parts[i + 2], "/".join(parts[i + 3:])
-    return None
 
 
 def topics(session, namespace: str | None = None, duration_s: float = 2.0) -> dict:
