@@ -37,6 +37,19 @@ def test_a_field_of_the_wrong_type_is_named_with_the_file(tmp_path, text, expect
     assert str(e.value).startswith(f"Zenoh configuration {path}: ") and expected in str(e.value)
 
 
+@pytest.mark.parametrize("text", ['{mode: "peer", connect: {endpoints: []}}', '{mode: "router"}', "{}"])
+def test_a_peer_or_router_must_name_where_it_listens(tmp_path, text):
+    """Without listen endpoints Zenoh's default listens on every interface (a standards
+    audit: nothing refused it; tests and local runs use 127.0.0.1 only)."""
+    path = tmp_path / "c.json5"
+    path.write_text(text)
+    with pytest.raises(UserError, match="must name its listen endpoints .* every network interface"):
+        load_config(path)
+    assert load_config(path, listen="tcp/127.0.0.1:7447")["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    path.write_text(text[:-1] + (", " if text != "{}" else "") + "listen: {endpoints: []}}")
+    assert load_config(path)["listen"]["endpoints"] == []  # none: it only connects
+
+
 def test_a_binary_file_is_not_a_configuration(tmp_path, capsys):
     """A recording given as --config ended in a UnicodeDecodeError traceback."""
     path = tmp_path / "run.mcap"

@@ -205,6 +205,12 @@ def load_config(name: str | os.PathLike | dict | None = None, *, connect: list[s
         _set(cfg, "connect/endpoints", _endpoint_list(connect, connect_from))
     if listen is not None:
         _set(cfg, "listen/endpoints", _endpoint_list(listen, "listen endpoint", listen=True))
+    mode = cfg.get("mode", "peer")  # (Zenoh's default)
+    if mode in ("peer", "router") and "endpoints" not in cfg.get("listen", {}):
+        # Zenoh's default would listen on every interface (tcp/[::]:7447 for a router)
+        raise UserError(f'{where}: a {mode} must name its listen endpoints (listen: {{endpoints: '
+                        f'["tcp/127.0.0.1:{DEFAULT_PORT}"]}}, or [] for none); without them Zenoh '
+                        f"listens on every network interface")
     if cfg.get("mode", "peer") != "router" and os.environ.get(access.CREDENTIALS_ENV):
         path = os.environ[access.CREDENTIALS_ENV]
         user, password = access.read_credentials(path, f"{access.CREDENTIALS_ENV} {path}")
