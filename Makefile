@@ -29,7 +29,7 @@ run: $(STAMP)
 eval: $(STAMP)
 	$(BIN)/pickassist demos synth ocwc $(OUT)/ocwc --seed 0 --force
 	$(BIN)/pickassist demos synth ocwc-unseen $(OUT)/ocwc-unseen --seed 0 --force
-	$(BIN)/pickassist eval $(OUT)/ocwc -o $(OUT)/eval-ocwc --all --unseen $(OUT)/ocwc-unseen
+	$(BIN)/pickassist eval $(OUT)/ocwc -o $(OUT)/eval-ocwc --all --unseen $(OUT)/ocwc-unseen --force
 	@echo "report: $(OUT)/eval-ocwc/report.md"
 	@cat $(OUT)/eval-ocwc/report.md
 
