@@ -53,7 +53,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: DEMOS-eval, beside the set folder)")
     held_out = p.add_mutually_exclusive_group()  # (--all took no notice of --test-demos)
     held_out.add_argument("--test-demos", type=_demo_numbers, default=None,
-                          help="1-based held-out demos (default: the paper's 10,40,70,90)")
+                          help="1-based held-out demos (default: the paper's 10,40,70,90 for a set of 90 "
+                               "demos or more, else the demos at 10, 40, 70 and 100 %% of the set)")
     held_out.add_argument("--all", action="store_true", help="leave-one-out over every demo")
     p.add_argument("--ratios", type=_float_list, default=None, help="observation ratios (default 0.1..0.9)")
     p.add_argument("--trials", type=positive(int), default=10, help="random held-out demos for env_trials (Fig. 15)")
