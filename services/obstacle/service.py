@@ -8,10 +8,16 @@ on frame stamps).  Bad frames are reported on ``diag/obstacle`` and skipped.
 
 It also subscribes ``robot/state`` (50-100 Hz) into a short history
 (:class:`~pickassist.perception.self_filter.RobotStateHistory`, by message stamps): each
-frame is measured with the robot's points left out, at the state nearest the frame's
-stamp (robot self-filter).  The state used is named in the message's ``inputs``; before
-any robot state arrives the box is measured without the filter and ``inputs`` names the
-frame alone.
+frame is measured with the robot's points left out (robot self-filter), at the state the
+frame shows (:meth:`~pickassist.perception.self_filter.RobotStateHistory.for_frame`): the
+``robot/state`` the frame's ``inputs`` name (a simulated camera names the state it
+rendered), and only for a frame that names none (a real camera) the state nearest its
+stamp.  A frame whose named state has not arrived (or has left the history) is not
+measured, since the arm in it would be taken for an obstacle: it is counted and reported
+on ``diag/obstacle`` as ``frame_state_unknown`` (at the 1st, 10th and every 100th).  The
+state used is named in the published message's ``inputs``; a frame that names no state,
+with no state in the history within 0.5 s of its stamp (none arrived yet), is measured
+without the filter and ``inputs`` names the frame alone.
 """
 
 from __future__ import annotations
@@ -43,7 +49,9 @@ class ObstacleService:
     seed : int
         RANSAC seed.
     self_filter : bool
-        Leave the robot's points out (at the ``robot/state`` nearest each frame's stamp).
+        Leave the robot's points out, at the ``robot/state`` each frame's ``inputs`` name
+        (the nearest to its stamp for a frame naming none); a frame whose named state has
+        not arrived is skipped (``frame_state_unknown``).
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "scene",
