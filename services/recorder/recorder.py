@@ -149,7 +149,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra run metadata (repeatable)")
     ap.add_argument("--run-config", default=None, metavar="FILE", help="JSON/JSON5 run configuration to store")
     ap.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                    help="close a chunk at least this often (default %(default)s s)")
+                    help="close a chunk at least this often, in (0, 1] s (default %(default)s s)")
 
 
 def from_args(args: argparse.Namespace) -> Recorder:
