@@ -10,9 +10,9 @@ File layout (see ``docs/bus.md``):
 - message ``log_time`` = receive time, ``publish_time`` = the message's ``stamp_ns``
   (receive time when the payload has none), ``sequence`` = the message's ``seq`` mod 2**32;
 - zstd-compressed chunks, closed and flushed to the OS at least every ``flush_interval_s``
-  (default 0.5 s; by :meth:`RecordingWriter.maybe_flush`, which the recorder calls every 0.1 s, or every
-  half interval if shorter) so a SIGKILL loses the messages of about the last interval
-  (0.5-0.6 s by default);
+  (default 0.5 s; by :meth:`RecordingWriter.maybe_flush`, which the recorder calls every
+  0.1 s, or every half interval if shorter) so a SIGKILL loses the messages of about the
+  last interval (0.5-0.6 s by default);
 - a metadata record ``pickassist.run`` written first (configuration, seeds, git revision,
   anything the caller adds) and ``pickassist.run_end`` on a clean close (counts).
 """
