@@ -14,11 +14,15 @@
 A damaged recording (cut off, or a chunk that fails its CRC check) is replayed, shown and
 exported with the messages of its whole chunks, and a warning on stderr says what is
 missing and where; one with no readable message (an empty file, one cut off in its first
-chunk) is an error, and so is one with nothing of PickAssist in it (a ROS recording, a
-json copy made by ``export``): channels that are not are left out and named.
+chunk) is an error.  ``replay`` and ``export`` also refuse one with nothing of PickAssist
+in it (a ROS recording, a json copy made by ``export``), and leave out and name the
+channels that are not PickAssist's; ``info`` shows such a file (a json copy's channels,
+counts and schemas) and exits 0.
 
 Live commands connect as Zenoh clients (``config/client.json5``, ``--connect`` to
-override) and give up with an error if no router answers within ``--wait`` seconds.
+override).  ``replay``, ``topics``, ``echo`` and ``hz`` give up with an error if no router
+answers within ``--wait`` seconds; ``record`` has no ``--wait``: like every service, it
+waits for its router for as long as it takes (saying so while it waits).
 """
 
 from __future__ import annotations
