@@ -1,4 +1,5 @@
-"""``pickassist regress check|regenerate``: the replay regression recordings in tests/recordings."""
+"""``pickassist regress check|regenerate|executor``: the replay regression recordings in
+tests/recordings, and any recording's executor inputs through today's executor core."""
 
 from __future__ import annotations
 
@@ -15,14 +16,18 @@ RECORDINGS = Path(__file__).resolve().parents[2] / "tests" / "recordings"
 
 
 def register(sub) -> None:
-    p = sub.add_parser("regress", help="replay regression recordings: check them, or record them anew",
+    p = sub.add_parser("regress", help="replay regression recordings: check them, record them anew, "
+                                       "or replay a recording's executor inputs",
                        description="check: feed each kept recording's inputs to the predictor's core (its "
                                    "first hand-camera frames to the tracker's, its kept scene frames to the "
                                    "obstacle's) and compare with what they published. regenerate: run the "
                                    "scenarios again, keep their recordings (camera frames left out but the hand "
-                                   "camera's first 12 and 6 scene ones) and say what changed.")
+                                   "camera's first 12 and 6 scene ones) and say what changed. executor "
+                                   "RECORDING: feed a recording's executor inputs to a fresh executor core "
+                                   "on simulated control ticks and report its subtasks, its diagnostics "
+                                   "and the TCP's least distance to the true box.")
     a = p.add_subparsers(dest="regress_command", metavar="ACTION")
-    c = a.add_parser("check", help="replay every kept recording through the predictor's core")
+    c = a.add_parser("check", help="replay every kept recording through the predictor's, tracker's and obstacle's cores")
     c.add_argument("--dir", type=Path, default=RECORDINGS)
     c.set_defaults(func=check)
     r = a.add_parser("regenerate", help="record the scenarios anew into --dir")
