@@ -42,11 +42,17 @@ def register(sub) -> None:
     r = sub.add_parser("run", help="run one service alone against a running cell (for debugging)",
                        description="Run `python -m services.SERVICE` in the foreground with the cell's "
                                    "arguments, connected to a running cell's router.")
-    r.add_argument("service", choices=CELL_SERVICES)
-    r.add_argument("--scenario", default="scenarios/ocwc_env5.json")
-    r.add_argument("--model", default=DEFAULT_MODEL)
-    r.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    r.add_argument("--namespace", type=namespace, default=None)
+    r.add_argument("service", choices=CELL_SERVICES, help="the service to run")
+    r.add_argument("--scenario", default="scenarios/ocwc_env5.json",
+                   help="world scenario file, for world (what it plays) and executor (what it prepares) "
+                        "(default %(default)s)")
+    r.add_argument("--model", default=DEFAULT_MODEL,
+                   help=f"predictor model, for predictor (default {DEFAULT_MODEL}; trained from the "
+                        "synthetic sets if it does not exist)")
+    r.add_argument("--connect", default="tcp/127.0.0.1:7447",
+                   help="the running cell's router endpoint (default %(default)s)")
+    r.add_argument("--namespace", type=namespace, default=None,
+                   help="the running cell's key prefix, if it has one")
     r.add_argument("--access-control", default=None, metavar="DIR",
                    help="the running cell's credentials directory (its up --access-control DIR): "
                         "the service connects as its own role")

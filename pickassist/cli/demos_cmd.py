@@ -20,10 +20,16 @@ from pickassist.errors import UserError
 
 SYNTH_KINDS = ("ocwc", "ocwc-unseen", "handover_screwdriver", "handover_screw", "fetch_screwdriver", "assembly")
 
+HELP = """Write seeded synthetic demonstration sets and check demonstration folders. synth KIND
+OUT writes a pickassist-demos/1 folder (assembly: the three assembly tasks in one set;
+ocwc-unseen: the covering task under Table 2's three obstacle sizes that no ocwc demo saw).
+check DIR validates a folder and prints a summary (demos, tasks, durations, environment
+ranges, and the phase distribution's KL figures for a covering-like set)."""
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("demos", help="synthesise or check demonstration sets",
-                              description=__doc__.split("\n\n")[0])
+                              description=HELP)
     sub = p.add_subparsers(dest="demos_command", metavar="ACTION")
     s = sub.add_parser("synth", help="write a seeded synthetic demonstration set")
     s.add_argument("kind", choices=SYNTH_KINDS)

@@ -1,7 +1,8 @@
 """``pickassist scenario NAME``: bring the cell up, play a held-out person, report.
 
-Each run writes ``OUT/<task>-s<seed>/``: the scenario file it played, the recording
-(``run.mcap``) and ``report.json`` / ``report.md``; ``OUT/summary.json`` and
+Each run writes ``OUT/<task>-s<seed>/``: the scenario file it played (``scenario.json``),
+the cell's output (``cell.log``), the recording (``run.mcap``) and ``report.json`` /
+``report.md``; ``OUT/summary.json`` and
 ``OUT/summary.md`` aggregate the runs.  The person's motion is a demonstration the
 predictor never saw: the model is trained on the synthetic sets of seed 0, the scenario
 plays one generated with seed ``1000 + seed``.  The exit status is 0 only if every run
@@ -30,6 +31,11 @@ SCENARIO_FILES = {
     "OCWC": "scenarios/ocwc_env5.json",
 }
 HELD_OUT_SEED_OFFSET = 1000
+HELP = """Bring the whole cell up, play a held-out person (the synthetic generator at seed 1000 +
+seed, which the model never saw), wait for the robot's subtasks, stop the cell and report.
+Each run writes OUT/<task>-s<seed>/: scenario.json, cell.log, the recording run.mcap,
+report.json and report.md; OUT/summary.json and OUT/summary.md gather the runs. Exit status
+0 only if every run succeeded (1 otherwise; 2 for bad arguments)."""
 READY_DELAY_S = 16.0
 """The person starts moving at least this long after the world's first frame.  The whole
 cell starts at once on a small machine: the world's frames stall for seconds while the
@@ -65,7 +71,7 @@ def _env(text: str) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("scenario", help="run a task end to end in the simulated cell and report",
-                       description=__doc__.split("\n\n")[0])
+                       description=HELP)
     p.add_argument("name", choices=[*SCENARIO_FILES, "all"])
     p.add_argument("--seed", type=non_negative_int, default=0, help="first seed (held-out person = 1000 + seed)")
     p.add_argument("--runs", type=int, default=1, help="seeded runs per scenario")
@@ -73,8 +79,11 @@ def register(sub) -> None:
     box.add_argument("--env", type=_env, default=None, help="OCWC: Table 1 obstacle env1..env9 (or 1..9)")
     box.add_argument("--obstacle", type=_obstacle, default=None,
                      help="OCWC: WIDTH,HEIGHT (m), e.g. an unseen 0.175,0.222")
-    p.add_argument("--model", default="out/model.msgpack")
-    p.add_argument("--out", type=Path, default=Path("out/scenarios"))
+    p.add_argument("--model", default="out/model.msgpack",
+                   help="predictor model (default out/model.msgpack; trained from the synthetic sets "
+                        "if it does not exist)")
+    p.add_argument("--out", type=Path, default=Path("out/scenarios"),
+                   help="folder for the runs' folders and the summary (default out/scenarios)")
     p.add_argument("--timeout", type=positive(float), default=40.0,
                    help="seconds after the person's motion to wait for the robot")
     p.add_argument("--port", type=int, default=0, help="router port (0: a free one)")

@@ -135,7 +135,8 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("-o", "--out", help="output file (default runs/<namespace>-<UTC time>.mcap)")
+    ap.add_argument("-o", "--out", help="output file (default DIR/<namespace or all>-<UTC time>.mcap, DIR from "
+                                        "--dir, a / in the namespace written _; -2, -3, ... if taken)")
     keep = ap.add_mutually_exclusive_group()
     keep.add_argument("--force", action="store_true", help="overwrite --out if it exists (else refused)")
     keep.add_argument("--next-free", action="store_true",
