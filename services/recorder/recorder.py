@@ -135,7 +135,8 @@ def _pairs(items: list[str], what: str, as_int: bool = False) -> dict:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("-o", "--out", help="output file (default runs/<namespace>-<UTC time>.mcap)")
+    ap.add_argument("-o", "--out", help="output file (default DIR/<namespace or all>-<UTC time>.mcap, DIR from "
+                                        "--dir, a / in the namespace written _; -2, -3, ... if taken)")
     keep = ap.add_mutually_exclusive_group()
     keep.add_argument("--force", action="store_true", help="overwrite --out if it exists (else refused)")
     keep.add_argument("--next-free", action="store_true",
@@ -149,7 +150,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra run metadata (repeatable)")
     ap.add_argument("--run-config", default=None, metavar="FILE", help="JSON/JSON5 run configuration to store")
     ap.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                    help="close a chunk at least this often (default %(default)s s)")
+                    help="close a chunk at least this often, in (0, 1] s (default %(default)s s)")
 
 
 def from_args(args: argparse.Namespace) -> Recorder:
