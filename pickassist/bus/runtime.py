@@ -19,6 +19,9 @@ What the runtime guarantees:
 - A payload that fails to decode or validate is dropped, counted, logged and reported on
   ``diag/<service>`` (once per key, then at most once per ``diag_interval_s`` with the
   running count); an exception in a user callback likewise.  The service keeps running.
+  So is a message stamped more than ``max_future_s`` after its arrival by this host's
+  clock (:data:`MAX_FUTURE_S`): the cores order their inputs by stamp, and one such stamp
+  would make every later, correctly stamped message look stale to them.
 - Liveliness: ``<ns>/pickassist/alive/<service>`` while the service runs, plus one
   ``<ns>/pickassist/pub/<service>/<key>`` token per publisher (``pickassist topics``).
 - A status queryable ``<ns>/pickassist/status/<service>`` answers JSON: uptime and
@@ -55,6 +58,16 @@ from pickassist.signal_flag import SignalFlag
 
 #: FIFO depth of streams that are not latest-value streams.
 DEFAULT_FIFO_DEPTH = 1024
+
+MAX_FUTURE_S = 2.0
+"""A received message stamped further than this (s) after its arrival, by this host's
+wall clock, is bad input: dropped and reported, never handed to a callback.  The cores
+order their inputs by ``stamp_ns`` (DESIGN section 3), so one stamp an hour ahead froze
+them: the predictor took every later hand sample for a stale one and published nothing;
+the executor kept the far-future hand sample as the fresh hand (its watchdog fed) while
+dropping every real one; the obstacle's robot-state history dropped every real state as
+older than its horizon.  Stamps are capture times, so a correct one is never later than
+its arrival, beyond the clock offset between hosts (milliseconds under NTP)."""
 LOG_FORMAT = "%(asctime)s %(levelname)s [%(service)s] %(message)s"
 
 
@@ -276,10 +289,14 @@ class Service:
         Override the configuration's connect endpoints.
     diag_interval_s : float
         Minimum spacing of repeated diagnostics about one key.
+    max_future_s : float or None
+        Received messages stamped more than this after their arrival are dropped as bad
+        input (:data:`MAX_FUTURE_S`); None takes every stamp.
     """
 
     def __init__(self, name: str, config: Any = None, namespace: str | None = None, *,
-                 connect: list[str] | str | None = None, diag_interval_s: float = 1.0):
+                 connect: list[str] | str | None = None, diag_interval_s: float = 1.0,
+                 max_future_s: float | None = MAX_FUTURE_S):
         self.name = keys.check_segment(name, "service name")
         self.namespace = keys.check_namespace(namespace if namespace is not None
                                               else os.environ.get("PICKASSIST_NAMESPACE"))
@@ -287,6 +304,7 @@ class Service:
         self.log = service_logger(self.name)
         self.counters = Counters()
         self.diag_interval_s = diag_interval_s
+        self.max_future_ns = None if max_future_s is None else int(round(max_future_s * 1e9))
         self.session: zenoh.Session | None = None
         self._publishers: list[Publisher] = []
         self._subs: list[Subscription] = []
@@ -540,6 +558,14 @@ class Service:
                 except DecodeError as exc:
                     c.rejected += 1
                     self._problem(key, "bad_input", exc.reason)
+                    continue
+                ahead = msg["stamp_ns"] - recv_ns  # (every schema requires an integer stamp_ns)
+                if self.max_future_ns is not None and ahead > self.max_future_ns:
+                    c.rejected += 1
+                    self._problem(key, "bad_input",
+                                  f"seq {msg['seq']}: stamp_ns {msg['stamp_ns']} is {ahead / 1e9:.3f} s after the "
+                                  f"message arrived (this host's clock; at most {self.max_future_ns / 1e9:g} s "
+                                  "allowed): dropped")
                     continue
                 arg = (msg, key)
             c.accepted += 1

@@ -1,0 +1,179 @@
+"""Bad messages on the services' bus inputs: dropped and reported, the service's state kept.
+
+The project's standard: bad input gets a clear error naming what was wrong and where, and
+the process keeps its data and keeps running.  These tests drive the bus layer's receive
+path (:meth:`pickassist.bus.runtime.Service._dispatch`, what the service thread runs for
+every sample Zenoh hands over) and the services' cores directly, without a router: the
+payload goes into the subscription's buffer exactly as the Zenoh callback puts it there.
+"""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from pickassist.bus import keys
+from pickassist.bus.examples import example
+from pickassist.bus.runtime import MAX_FUTURE_S, Service
+
+HOUR_NS = 3600 * 10**9
+
+
+def _capture_reports(svc: Service) -> list[dict]:
+    """What ``svc`` reports on diag/<service> (no session here: collected instead)."""
+    got: list[dict] = []
+
+    def report(level, code, message, key=None, count=None, stamp_ns=None):
+        got.append({"level": level, "code": code, "message": message, "key": key, "count": count})
+        return True
+
+    svc.report = report
+    return got
+
+
+def feed(svc: Service, key: str, msg, recv_ns: int | None = None) -> bool:
+    """Hand one sample received on ``key`` to ``svc`` as its Zenoh callback and service
+    thread would; False if none of its subscriptions matches the key (Zenoh would not
+    deliver it)."""
+    payload = msg if isinstance(msg, (bytes, bytearray)) else msgpack.packb(msg, use_bin_type=True)
+    for sub in svc._subs:
+        if keys.key_matches(sub.key_expr, key):
+            sub.buffer.append((time.time_ns() if recv_ns is None else recv_ns, key, bytes(payload)))
+            svc._dispatch(sub)
+            return True
+    return False
+
+
+def _hand(stamp_ns: int, seq: int = 0, position=(0.1, 0.2, 0.9), **kw) -> dict:
+    m = example("hand_observation", seq=seq, stamp_ns=stamp_ns)
+    m.update(detected=True, position=[float(v) for v in position], confidence=0.9, **kw)
+    return m
+
+
+# ----------------------------------------------------------------- the bus layer
+def test_a_message_stamped_far_in_the_future_is_dropped_and_reported():
+    """One hand sample stamped an hour ahead of its arrival is bad input: counted as
+    rejected, reported once naming the key and the stamp, never handed to the callback;
+    the correctly stamped samples before and after it are."""
+    svc = Service("victim")
+    diags = _capture_reports(svc)
+    got: list = []
+    svc.subscribe("hand_observation", lambda m, k: got.append(m["seq"]))
+    now = time.time_ns()
+    assert feed(svc, "hands/right", _hand(now, seq=1), recv_ns=now)
+    assert feed(svc, "hands/right", _hand(now + HOUR_NS, seq=2), recv_ns=now + 10**6)
+    assert feed(svc, "hands/right", _hand(now + 2 * 10**6, seq=3), recv_ns=now + 3 * 10**6)
+    assert got == [1, 3]
+    c = svc.counters.per_key["hands/right"]
+    assert (c.received, c.accepted, c.rejected) == (3, 2, 1)
+    assert len(diags) == 1
+    d = diags[0]
+    assert d["code"] == "bad_input" and d["key"] == "hands/right" and d["level"] == "warning"
+    assert "seq 2" in d["message"] and "3599.999 s after" in d["message"] and "stamp_ns" in d["message"]
+
+
+def test_stamps_within_the_clock_skew_allowance_and_past_stamps_are_taken():
+    svc = Service("victim")
+    diags = _capture_reports(svc)
+    got: list = []
+    svc.subscribe("hand_observation", lambda m, k: got.append(m["seq"]))
+    now = time.time_ns()
+    skew = int(MAX_FUTURE_S * 1e9) - 10**6
+    for seq, stamp in enumerate((now + skew, now - HOUR_NS, 0, now)):  # ahead by less; old; epoch 0
+        assert feed(svc, "hands/right", _hand(stamp, seq=seq), recv_ns=now)
+    assert got == [0, 1, 2, 3] and not diags
+    off = Service("victim2", max_future_s=None)  # the check can be turned off
+    seen: list = []
+    off.subscribe("hand_observation", lambda m, k: seen.append(m["seq"]))
+    assert feed(off, "hands/right", _hand(now + HOUR_NS, seq=7), recv_ns=now) and seen == [7]
+
+
+# ----------------------------------------------------------------- predictor
+class _Outputs:
+    """Stands in for a publisher: keeps what would have been published."""
+
+    def __init__(self):
+        self.sent: list[dict] = []
+
+    def publish(self, msg: dict) -> bool:
+        self.sent.append(dict(msg))
+        return True
+
+
+@pytest.fixture(scope="module")
+def covering():
+    from pickassist.demos.synth import synth_ocwc
+    from pickassist.models import train
+
+    models = train({"ocwc": synth_ocwc(seed=8, n_per_env=3)})
+    demo = synth_ocwc(seed=9, n_per_env=1).demos[4]
+    t0 = time.time_ns() - 60 * 10**9  # a minute ago: each sample arrives 5 ms after its stamp
+    rate = 30.0
+    samples = [(t0 + int(i / rate * 1e9), demo.human[0]) for i in range(15)]
+    start = samples[-1][0] + int(1e9 / rate)
+    samples += [(start + int(t * 1e9), h) for t, h in zip(demo.t - demo.t[0], demo.human)]
+    hands = [_hand(s, seq=k, position=p) for k, (s, p) in enumerate(samples)]
+    obstacle = example("obstacle", stamp_ns=t0)
+    obstacle.update(detected=True, center=[0.1, 0.0, 0.8], size=[0.3, float(demo.env[0]), float(demo.env[1])])
+    return models, hands, obstacle
+
+
+def _predictor(models):
+    from services.predictor.service import PredictorService
+
+    p = PredictorService(models)
+    p.pubs = {t: _Outputs() for t in p.pubs}
+    return p, _capture_reports(p.service)
+
+
+def _plans(p) -> list[dict]:
+    return [{k: v for k, v in m.items() if k not in ("seq", "schema_version")} for m in p.pubs["robot_plan"].sent]
+
+
+def test_predictor_mid_motion_keeps_its_observation_through_a_far_future_hand_sample(covering):
+    """A hand sample stamped an hour ahead, halfway through a covering motion: dropped at
+    the bus, and the predictor goes on publishing exactly the plans it publishes without
+    it (the core took it as the newest sample before, and every later sample as stale:
+    no plan after it)."""
+    models, hands, obstacle = covering
+    ref, _ = _predictor(models)
+    bad, diags = _predictor(models)
+    for p in (ref, bad):
+        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    half = len(hands) // 2
+    for k, m in enumerate(hands):
+        for p in (ref, bad):
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        if k == half:
+            wild = dict(m, seq=10_000, stamp_ns=m["stamp_ns"] + HOUR_NS, position=[0.9, 0.9, 1.5])
+            feed(bad.service, "hands/right", wild, recv_ns=m["stamp_ns"] + 6_000_000)
+    assert bad.core.moving == ref.core.moving
+    assert len(_plans(ref)) > 10 and _plans(bad) == _plans(ref)
+    assert [d["code"] for d in diags] == ["bad_input"] and "seq 10000" in diags[0]["message"]
+    assert bad.service.counters.per_key["hands/right"].rejected == 1
+
+
+# ----------------------------------------------------------------- executor
+@pytest.fixture(scope="module")
+def executor():
+    from services.executor.service import ExecutorService
+
+    ex = ExecutorService()
+    return ex, _capture_reports(ex.service)
+
+
+def test_executor_does_not_take_a_far_future_hand_sample_for_the_fresh_hand(executor):
+    """The executor kept a hand sample stamped an hour ahead as its hand, fresh for that
+    hour (the watchdog fed), and dropped every real sample after it as older."""
+    ex, diags = executor
+    del diags[:]
+    now = time.time_ns()
+    feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
+    feed(ex.service, "hands/right", _hand(now + HOUR_NS, seq=2, position=(0.3, 0.3, 0.9)), recv_ns=now + 10**6)
+    feed(ex.service, "hands/right", _hand(now + 10**7, seq=3, position=(0.2, 0.1, 0.95)), recv_ns=now + 10**7)
+    assert ex.core.hand.tolist() == [0.2, 0.1, 0.95] and ex.core.hand_stamp == now + 10**7
+    assert ex.core.fresh_hand(now + 60 * 10**9) is None  # a minute later the hand is stale
+    assert [d["code"] for d in diags] == ["bad_input"]
