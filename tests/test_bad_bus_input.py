@@ -157,7 +157,7 @@ def test_predictor_mid_motion_keeps_its_observation_through_a_far_future_hand_sa
 
 
 # ----------------------------------------------------------------- executor
-@pytest.fixture(scope="module")
+@pytest.fixture
 def executor():
     from services.executor.service import ExecutorService
 
@@ -169,7 +169,6 @@ def test_executor_does_not_take_a_far_future_hand_sample_for_the_fresh_hand(exec
     """The executor kept a hand sample stamped an hour ahead as its hand, fresh for that
     hour (the watchdog fed), and dropped every real sample after it as older."""
     ex, diags = executor
-    del diags[:]
     now = time.time_ns()
     feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
     feed(ex.service, "hands/right", _hand(now + HOUR_NS, seq=2, position=(0.3, 0.3, 0.9)), recv_ns=now + 10**6)
@@ -177,3 +176,18 @@ def test_executor_does_not_take_a_far_future_hand_sample_for_the_fresh_hand(exec
     assert ex.core.hand.tolist() == [0.2, 0.1, 0.95] and ex.core.hand_stamp == now + 10**7
     assert ex.core.fresh_hand(now + 60 * 10**9) is None  # a minute later the hand is stale
     assert [d["code"] for d in diags] == ["bad_input"]
+
+
+def test_executor_hand_is_never_nan_from_a_detected_hand_without_a_position(executor):
+    """``detected: true`` with ``position: null`` passed the schema, and the executor's
+    ``np.asarray(None, float)`` made its hand NaN.  The schema now requires a position of
+    a detected hand: the sample is rejected at the bus, naming the field."""
+    ex, diags = executor
+    now = time.time_ns()
+    feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
+    feed(ex.service, "hands/right", dict(_hand(now + 10**7, seq=2), position=None), recv_ns=now + 10**7)
+    assert ex.core.hand.tolist() == [0.1, 0.2, 0.9] and ex.core.hand_stamp == now
+    assert [d["code"] for d in diags] == ["bad_input"] and "position must be array" in diags[0]["message"]
+    undetected = dict(_hand(now + 2 * 10**7, seq=3), detected=False, position=None, confidence=0.0)
+    feed(ex.service, "hands/right", undetected, recv_ns=now + 2 * 10**7)  # a lost hand: fine
+    assert ex.service.counters.per_key["hands/right"].rejected == 1
