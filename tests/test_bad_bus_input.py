@@ -191,3 +191,41 @@ def test_executor_hand_is_never_nan_from_a_detected_hand_without_a_position(exec
     undetected = dict(_hand(now + 2 * 10**7, seq=3), detected=False, position=None, confidence=0.0)
     feed(ex.service, "hands/right", undetected, recv_ns=now + 2 * 10**7)  # a lost hand: fine
     assert ex.service.counters.per_key["hands/right"].rejected == 1
+
+
+def _grasps(orientation) -> dict:
+    from pickassist.geometry import CELL
+
+    m = example("grasp_set", stamp_ns=time.time_ns())
+    m["objects"] = [{"object": "screwdriver", "candidates": [
+        {"pose": {"position": [float(v) for v in CELL.on_table(CELL.screwdriver_xy, 0.055)],
+                  "orientation": [float(v) for v in orientation]}, "width": 0.03, "score": 0.9}]}]
+    return m
+
+
+def test_executor_pick_up_survives_a_grasp_with_a_zero_quaternion(executor):
+    """A grasp/pose candidate whose orientation is (0, 0, 0, 0) passed the schema (each
+    component in [-1, 1]); the executor latched it for the pick-up and every control tick
+    raised in scipy ("zero norm quaternions"): no robot/state, a traceback 100 times a
+    second.  The schema's quaternions are now checked to be unit: the message is rejected
+    at the bus and the executor picks up with the grasp it had."""
+    from pickassist.geometry import obstacle_box
+    from pickassist.robot import down_quat
+
+    ex, diags = executor
+    feed(ex.service, "grasp/pose", _grasps(down_quat()))
+    feed(ex.service, "grasp/pose", _grasps([0.0, 0.0, 0.0, 0.0]))
+    assert [d["code"] for d in diags] == ["bad_input"] and "unit quaternion" in diags[0]["message"]
+    assert "pose.orientation" in diags[0]["message"] and diags[0]["key"] == "grasp/pose"
+    assert np.allclose(ex.core.grasps["screwdriver"]["pose"]["orientation"], down_quat())
+    box = obstacle_box(0.14, 0.185)
+    obstacle = example("obstacle", stamp_ns=time.time_ns())
+    obstacle.update(detected=True, center=[float(v) for v in box.center], size=[float(v) for v in box.size])
+    feed(ex.service, "env/obstacle", obstacle)
+    intent = example("task_intent", stamp_ns=time.time_ns())
+    intent.update(probabilities={"OHTH_screwdriver": 0.95}, decided="OHTH_screwdriver")
+    feed(ex.service, "task/intent", intent)
+    for _ in range(20):
+        ex.tick()
+    assert ex.core.task == "OHTH_screwdriver" and ex.core.subtask == "PUO"
+    assert ex.service.counters.callback_errors == 0 and ex.ticks == 20

@@ -8,7 +8,8 @@ readers need no second file).
 Validators are compiled with fastjsonschema (the schema becomes Python source, ``exec``-ed
 once), so a check on the hot path is a few microseconds.  The compiled validator checks
 the *wire* form of a message (what msgpack decodes to), which differs from plain JSON in
-four ways, all enforced here and documented in ``docs/bus.md``:
+four ways, all enforced here and documented in ``docs/bus.md``, and checks one more
+extension keyword:
 
 - a field declared ``{"type": "string", "contentEncoding": "base64"}`` is raw ``bytes``
   on the wire (msgpack ``bin``); ``maxLength`` counts bytes.  In the JSON export it is
@@ -19,6 +20,10 @@ four ways, all enforced here and documented in ``docs/bus.md``:
 - ``x-ndarray`` (an extension keyword, ignored by other validators) checks a raw array
   ``{dtype, shape, data}``: ``len(data) == prod(shape) * itemsize``, the shape pattern
   (``None`` = any length), the dtype kind, and that float data are finite.
+- ``x-unit-quaternion`` (an extension keyword, its value the tolerance) checks that an
+  array of numbers has Euclidean norm 1 within the tolerance: the schemas' quaternions
+  say "unit", and a zero one (x, y, z, w all 0) passed every other check, then raised in
+  the consumer's rotation code on every use (the executor's pick-up, at its control rate).
 """
 
 from __future__ import annotations
@@ -136,6 +141,7 @@ class _WireCodeGenerator(CodeGeneratorDraft07):
     def __init__(self, definition, resolver):
         super().__init__(definition, resolver=resolver, detailed_exceptions=True, fast_fail=True)
         self._json_keywords_to_function["x-ndarray"] = self.generate_x_ndarray
+        self._json_keywords_to_function["x-unit-quaternion"] = self.generate_x_unit_quaternion
 
     @property
     def global_state(self):
@@ -193,6 +199,12 @@ class _WireCodeGenerator(CodeGeneratorDraft07):
     def generate_x_ndarray(self):
         spec = self._definition["x-ndarray"]
         self.l('_check_ndarray({variable}, "{name}", {spec})', spec=repr(spec))
+
+    def generate_x_unit_quaternion(self):
+        # (after the type and items checks: a list of finite numbers by now)
+        tol = float(self._definition["x-unit-quaternion"])
+        with self.l("if abs(sum(v * v for v in {variable}) ** 0.5 - 1.0) > {tol}:", tol=repr(tol)):
+            self.exc("{name} must be a unit quaternion (norm 1 within %g)" % tol, rule="x-unit-quaternion")
 
 
 @lru_cache(maxsize=None)
