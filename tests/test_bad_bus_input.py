@@ -229,3 +229,54 @@ def test_executor_pick_up_survives_a_grasp_with_a_zero_quaternion(executor):
         ex.tick()
     assert ex.core.task == "OHTH_screwdriver" and ex.core.subtask == "PUO"
     assert ex.service.counters.callback_errors == 0 and ex.ticks == 20
+
+
+# ----------------------------------------------------------------- world and obstacle (robot/state in)
+def _robot_state(stamp_ns: int, seq: int, n_joints: int = 6) -> dict:
+    m = example("robot_state", seq=seq, stamp_ns=stamp_ns)
+    m["joints"] = {"positions": [0.0, -1.57, 1.57, -1.57, -1.57, 0.0][:n_joints] + [0.0] * max(n_joints - 6, 0)}
+    return m
+
+
+def test_world_keeps_running_on_a_robot_state_with_too_few_joints():
+    """robot/state allowed 1 joint position; the world posed its UR5e with the message's
+    first six (``reshape(6, 1)``) and raised on every step after a 3-joint state: no
+    camera frame, no truth, a traceback every 2 ms (its poll timer) until a good state
+    came.  The schema now asks for the six arm joints: rejected at the bus, the world
+    keeps the last good state."""
+    from services.world.service import WorldService
+
+    world = WorldService(renderer="tiny", workers=False)
+    diags = _capture_reports(world.service)
+    try:
+        now = time.time_ns()
+        good = _robot_state(now, seq=1)
+        feed(world.service, "robot/state", good, recv_ns=now)
+        feed(world.service, "robot/state", _robot_state(now + 10**7, seq=2, n_joints=3), recv_ns=now + 10**7)
+        assert world._state["seq"] == 1
+        assert [d["code"] for d in diags] == ["bad_input"] and "joints.positions" in diags[0]["message"]
+        world.tick(now + 2 * 10**7, [])  # steps the simulation with the state it has
+        assert world.sim.now_ns == now + 2 * 10**7
+    finally:
+        world.close()
+
+
+def test_obstacle_robot_history_keeps_its_states_through_bad_ones():
+    """The self filter's robot-state history: a state with 3 joints (it raised in the
+    filter's forward kinematics on every frame) and one stamped an hour ahead (every real
+    state was then cut as older than the history's 2 s horizon, and each frame naming one
+    went unmeasured) are both rejected at the bus; the real states stay."""
+    from services.obstacle.service import ObstacleService
+
+    obstacle = ObstacleService(period_s=0.0)
+    diags = _capture_reports(obstacle.service)
+    now = time.time_ns()
+    for k in range(5):
+        feed(obstacle.service, "robot/state", _robot_state(now + k * 10**7, seq=k), recv_ns=now + k * 10**7)
+    feed(obstacle.service, "robot/state", _robot_state(now + 6 * 10**7, seq=6, n_joints=3), recv_ns=now + 6 * 10**7)
+    feed(obstacle.service, "robot/state", _robot_state(now + HOUR_NS, seq=7), recv_ns=now + 7 * 10**7)
+    feed(obstacle.service, "robot/state", _robot_state(now + 8 * 10**7, seq=8), recv_ns=now + 8 * 10**7)
+    assert [p.seq for p in obstacle.robots._poses] == [0, 1, 2, 3, 4, 8]
+    assert obstacle.robots.for_frame({"stamp_ns": now, "inputs": [{"key": "robot/state", "seq": 3}]}).seq == 3
+    assert [d["code"] for d in diags] == ["bad_input"]  # (once per key and interval)
+    assert obstacle.service.counters.per_key["robot/state"].rejected == 2
