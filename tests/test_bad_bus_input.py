@@ -280,3 +280,30 @@ def test_obstacle_robot_history_keeps_its_states_through_bad_ones():
     assert obstacle.robots.for_frame({"stamp_ns": now, "inputs": [{"key": "robot/state", "seq": 3}]}).seq == 3
     assert [d["code"] for d in diags] == ["bad_input"]  # (once per key and interval)
     assert obstacle.service.counters.per_key["robot/state"].rejected == 2
+
+
+# ----------------------------------------------------------------- the other hand
+def test_predictor_and_executor_follow_one_hand_not_every_hands_key(covering, executor):
+    """Both subscribed ``hands/*``: a second tracker's left hand, resting 40 cm away,
+    interleaved with the right hand's covering motion went into the predictor's one
+    observation (and the executor's one hand), a hand jumping between the two.  They
+    subscribe ``hands/right`` now; a ``hands/left`` sample never reaches them."""
+    models, hands, obstacle = covering
+    ref, _ = _predictor(models)
+    two, _ = _predictor(models)
+    assert [s.key_expr for s in two.service._subs if s.msg_type == "hand_observation"] == ["hands/right"]
+    for p in (ref, two):
+        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    for m in hands:
+        for p in (ref, two):
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        left = dict(m, side="left", stamp_ns=m["stamp_ns"] + 1_000_000,
+                    position=[m["position"][0], m["position"][1] + 0.4, m["position"][2]])
+        assert not feed(two.service, "hands/left", left, recv_ns=left["stamp_ns"] + 5_000_000)
+    assert len(_plans(ref)) > 10 and _plans(two) == _plans(ref)
+    ex, _ = executor
+    assert [s.key_expr for s in ex.service._subs if s.msg_type == "hand_observation"] == ["hands/right"]
+    now = time.time_ns()
+    feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
+    assert not feed(ex.service, "hands/left", _hand(now + 10**6, seq=1, position=(0.1, 0.6, 0.9), side="left"))
+    assert ex.core.hand.tolist() == [0.1, 0.2, 0.9]

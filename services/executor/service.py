@@ -1,7 +1,7 @@
 """``python -m services.executor``: the robot controller, wiring ExecutorCore to the bus.
 
 Subscribes ``task/intent``, ``plan/robot``, ``grasp/pose``, ``env/obstacle`` and
-``hands/*``; every control period (default 10 ms, 100 Hz) steps
+``hands/<side>`` (default ``hands/right``: the person's tracked hand, one side only); every control period (default 10 ms, 100 Hz) steps
 :class:`~pickassist.executor_core.core.ExecutorCore` at the wall clock and publishes
 ``robot/state``; status events go to ``task/status``, rejected plans, watchdog stops and
 protective stops to ``diag/executor``.
@@ -44,10 +44,13 @@ class ExecutorService:
         Control and ``robot/state`` rate (>= 50 Hz per issue 4).
     clock : callable, optional
         Returns the current time in ns (default ``time.time_ns``).
+    side : {"right", "left"}
+        The person's hand the core follows (``hands/<side>``): one side only, or the
+        samples of two hands, interleaved, would make one hand that jumps between them.
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, rate_hz: float = 100.0,
-                 core_config: ExecutorConfig | None = None, clock=time.time_ns):
+                 core_config: ExecutorConfig | None = None, clock=time.time_ns, side: str = "right"):
         if not 50.0 <= rate_hz <= 1000.0:
             raise UserError(f"--rate-hz {rate_hz} outside 50..1000")
         self.clock = clock
@@ -63,7 +66,7 @@ class ExecutorService:
         svc.subscribe("robot_plan", self._cb(self.core.on_plan, "robot_plan"))
         svc.subscribe("grasp_set", self._cb(self.core.on_grasp, "grasp_set"))
         svc.subscribe("obstacle", self._cb(self.core.on_obstacle, "obstacle"))
-        svc.subscribe("hand_observation", self._cb(self.core.on_hand, "hand_observation"))
+        svc.subscribe("hand_observation", self._cb(self.core.on_hand, "hand_observation"), side=side)
         svc.every(1.0 / rate_hz, self.tick)
         self._reset_requested = SignalFlag()  # raised by SIGUSR1: its handler must take no lock
         self.ticks = 0

@@ -1,7 +1,8 @@
 """``python -m services.predictor``: :class:`~pickassist.predictor_core.PredictorCore` on the bus.
 
-Subscribes ``hands/*`` (every sample, in order: a FIFO, not a latest-value ring, so a
-recording fed to the core reproduces what was published) and ``env/obstacle``;
+Subscribes ``hands/<side>`` (default ``hands/right``, the tracked hand of DESIGN section 1;
+every sample, in order: a FIFO, not a latest-value ring, so a recording fed to the core
+reproduces what was published) and ``env/obstacle``;
 publishes ``task/intent``, ``predict/human`` and ``plan/robot`` for each hand sample of
 a motion under way.  Before it declares itself alive it runs one synthetic motion per
 task through throwaway cores (:mod:`pickassist.predictor_warmup`).  A motion that starts
@@ -25,17 +26,22 @@ __all__ = ["PredictorService", "main"]
 
 
 class PredictorService:
-    """Wires the pure core to a :class:`~pickassist.bus.runtime.Service`."""
+    """Wires the pure core to a :class:`~pickassist.bus.runtime.Service`.
+
+    ``side`` is the hand followed (``hands/<side>``).  One side only: the core segments a
+    single hand's motion by its samples' stamps, and another hand's samples in between
+    (a second tracker on ``hands/left``) were taken for that hand's, jumping between them.
+    """
 
     def __init__(self, models, config=None, namespace: str | None = None, connect=None,
-                 core_config: PredictorConfig = PredictorConfig()):
+                 core_config: PredictorConfig = PredictorConfig(), side: str = "right"):
         self.core = PredictorCore(models, core_config)
         self.service = Service("predictor", config, namespace, connect=connect)
         svc = self.service
         self.pubs = {"task_intent": svc.publisher("task_intent"),
                      "human_prediction": svc.publisher("human_prediction"),
                      "robot_plan": svc.publisher("robot_plan")}
-        svc.subscribe("hand_observation", self._on_hand, latest=False, depth=256)
+        svc.subscribe("hand_observation", self._on_hand, latest=False, depth=256, side=side)
         svc.subscribe("obstacle", self._on_obstacle)
 
     def _on_obstacle(self, msg: dict, key: str) -> None:
