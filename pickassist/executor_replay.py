@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pickassist.bus.keys import key_for, subscription_key
+from pickassist.bus.runtime import as_received
 from pickassist.bus.schemas import SCHEMA_VERSION
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
 from pickassist.executor_core.core import ExecutorCore
@@ -69,7 +70,7 @@ def repredicted_inputs(recording: str | Path, predictor) -> list[RecordedMessage
     from a hand sample to its plan (the predictor's compute and the bus).  With the
     predictor the run had, the outputs are the recorded ones, field for field.
     """
-    everything = list(iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True))
+    everything = as_received(iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True))
     hand_log = {(m.key, m.message["seq"]): m.log_time_ns for m in everything if m.msg_type == "hand_observation"}
     made_for = ((m, hand_log.get((m.message["inputs"][0]["key"], m.message["inputs"][0]["seq"])))
                 for m in everything if m.msg_type == "robot_plan")  # the hand sample it was made for
@@ -108,7 +109,7 @@ def replay_executor(recording: str | Path, acceleration_scale: float = DEFAULT_A
     handlers = {"task_intent": core.on_intent, "robot_plan": core.on_plan, "grasp_set": core.on_grasp,
                 "obstacle": core.on_obstacle, "hand_observation": core.on_hand}
     given = repredicted_inputs(recording, predictor) if predictor is not None else \
-        iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True)
+        as_received(iter_messages(recording, keys=INPUT_KEYS, skip_invalid=True))
     inputs = [m for m in given if m.msg_type in handlers]
     truths = [m.message for m in iter_messages(recording, keys=(key_for("sim_truth"),), skip_invalid=True)]
     box = None

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pickassist.bus.keys import key_for, subscription_key
+from pickassist.bus.runtime import as_received
 from pickassist.models import load_model
 from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
@@ -84,12 +85,14 @@ def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: i
     hands, obstacles = [], {}
     recorded: dict[str, list[dict]] = {t: [] for t in PREDICTOR_OUTPUTS}
     for m in iter_messages(recording, skip_invalid=True):
-        if m.msg_type == "hand_observation":
+        if m.msg_type in recorded:
+            recorded[m.msg_type].append(m.message)
+        elif not as_received([m]):  # (what the live predictor never took in)
+            continue
+        elif m.msg_type == "hand_observation":
             hands.append((m.key, m.message))
         elif m.msg_type == "obstacle":
             obstacles[m.message["seq"]] = (m.key, m.message)
-        elif m.msg_type in recorded:
-            recorded[m.msg_type].append(m.message)
     for t in recorded:
         recorded[t].sort(key=lambda msg: msg["seq"])
     # Which obstacle the predictor had when it handled each hand sample.

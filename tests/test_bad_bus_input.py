@@ -307,3 +307,27 @@ def test_predictor_and_executor_follow_one_hand_not_every_hands_key(covering, ex
     feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
     assert not feed(ex.service, "hands/left", _hand(now + 10**6, seq=1, position=(0.1, 0.6, 0.9), side="left"))
     assert ex.core.hand.tolist() == [0.1, 0.2, 0.9]
+
+
+def test_a_replay_feeds_a_core_what_the_live_service_took_in():
+    """The replays (regress check, regress executor) go through the cores, not the bus:
+    they drop what the runtime drops (a stamp too far ahead of its arrival) and the hands
+    the services do not follow, or a recording holding such a message would replay to
+    other outputs than the run had."""
+    from pickassist.bus.runtime import as_received, stamped_too_far_ahead
+    from pickassist.recording.reader import RecordedMessage
+
+    def rec(key, msg_type, stamp_ns, log_ns):
+        msg = dict(example(msg_type), stamp_ns=stamp_ns)
+        return RecordedMessage(key, msg_type, log_ns, stamp_ns, 0, b"", msg)
+
+    t = 10**18
+    right, left = keys.key_for("hand_observation", side="right"), keys.key_for("hand_observation", side="left")
+    kept = [rec(right, "hand_observation", t - 10**6, t),  # an ordinary one
+            rec("c1/" + right, "hand_observation", t, t),  # in a namespace
+            rec(keys.key_for("obstacle"), "obstacle", t + int(MAX_FUTURE_S * 1e9), t)]  # at the allowance
+    dropped = [rec(left, "hand_observation", t, t),  # the other hand
+               rec(right, "hand_observation", t + HOUR_NS, t),  # an hour ahead
+               rec(keys.key_for("obstacle"), "obstacle", t + int(MAX_FUTURE_S * 1e9) + 1, t)]
+    assert as_received(kept + dropped) == kept
+    assert not stamped_too_far_ahead(t + HOUR_NS, t, None)  # a service built to take every stamp

@@ -85,6 +85,11 @@ MESSAGE_TYPES: dict[str, MessageType] = {
     )
 }
 
+TRACKED_SIDE = "right"
+"""The person's hand the cell tracks (``hands/<side>``): the tracker publishes it; the
+grasp, predictor and executor follow it, one side only (two hands' samples interleaved
+would make one hand that jumps between them), and the replays feed it."""
+
 #: Liveliness token of a running service (DESIGN.md section 7).
 ALIVE_PATTERN = "pickassist/alive/{service}"
 #: Liveliness token a service declares for every key it publishes (``pickassist topics``).

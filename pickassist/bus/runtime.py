@@ -46,7 +46,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import zenoh
 
@@ -69,6 +69,25 @@ dropping every real one; the obstacle's robot-state history dropped every real s
 older than its horizon.  Stamps are capture times, so a correct one is never later than
 its arrival, beyond the clock offset between hosts (milliseconds under NTP)."""
 LOG_FORMAT = "%(asctime)s %(levelname)s [%(service)s] %(message)s"
+
+
+def stamped_too_far_ahead(stamp_ns: int, received_ns: int, max_future_s: float | None = MAX_FUTURE_S) -> bool:
+    """Whether a message stamped ``stamp_ns`` that arrived at ``received_ns`` is dropped as
+    stamped in the future (:data:`MAX_FUTURE_S`; None: never)."""
+    return max_future_s is not None and stamp_ns - received_ns > int(round(max_future_s * 1e9))
+
+
+def as_received(messages: Iterable) -> list:
+    """Of recorded messages (:class:`~pickassist.recording.reader.RecordedMessage`, their
+    log time the arrival), those a cell service took in: hand samples of the tracked hand
+    only (:data:`~pickassist.bus.keys.TRACKED_SIDE`), and none the runtime drops as stamped
+    too far ahead.  What a replay through a core feeds it, so that it gets what the live
+    service got."""
+    tracked = keys.key_for("hand_observation", side=keys.TRACKED_SIDE)
+    return [m for m in messages
+            if not (m.msg_type == "hand_observation" and not m.key.endswith(tracked))
+            and not (m.message is not None and isinstance(m.message.get("stamp_ns"), int)
+                     and stamped_too_far_ahead(m.message["stamp_ns"], m.log_time_ns))]
 
 
 class _ServiceTag(logging.Filter):
@@ -304,7 +323,7 @@ class Service:
         self.log = service_logger(self.name)
         self.counters = Counters()
         self.diag_interval_s = diag_interval_s
-        self.max_future_ns = None if max_future_s is None else int(round(max_future_s * 1e9))
+        self.max_future_s = max_future_s
         self.session: zenoh.Session | None = None
         self._publishers: list[Publisher] = []
         self._subs: list[Subscription] = []
@@ -560,11 +579,11 @@ class Service:
                     self._problem(key, "bad_input", exc.reason)
                     continue
                 ahead = msg["stamp_ns"] - recv_ns  # (every schema requires an integer stamp_ns)
-                if self.max_future_ns is not None and ahead > self.max_future_ns:
+                if stamped_too_far_ahead(msg["stamp_ns"], recv_ns, self.max_future_s):
                     c.rejected += 1
                     self._problem(key, "bad_input",
                                   f"seq {msg['seq']}: stamp_ns {msg['stamp_ns']} is {ahead / 1e9:.3f} s after the "
-                                  f"message arrived (this host's clock; at most {self.max_future_ns / 1e9:g} s "
+                                  f"message arrived (this host's clock; at most {self.max_future_s:g} s "
                                   "allowed): dropped")
                     continue
                 arg = (msg, key)

@@ -21,6 +21,7 @@ import threading
 import time
 from dataclasses import replace
 
+from pickassist.bus import keys
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
@@ -50,7 +51,7 @@ class ExecutorService:
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, rate_hz: float = 100.0,
-                 core_config: ExecutorConfig | None = None, clock=time.time_ns, side: str = "right"):
+                 core_config: ExecutorConfig | None = None, clock=time.time_ns, side: str = keys.TRACKED_SIDE):
         if not 50.0 <= rate_hz <= 1000.0:
             raise UserError(f"--rate-hz {rate_hz} outside 50..1000")
         self.clock = clock

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 
+from pickassist.bus import keys
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.cli.arg_types import camera_name
@@ -60,7 +61,7 @@ class GraspService:
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "scene",
-                 period_s: float = 0.2, seed: int = 0, side: str = "right", min_interval_s: float = 0.5,
+                 period_s: float = 0.2, seed: int = 0, side: str = keys.TRACKED_SIDE, min_interval_s: float = 0.5,
                  refresh_s: float = 5.0):
         for name, v, hi in (("--period-s", period_s, 10.0), ("--min-interval-s", min_interval_s, 10.0),
                             ("--refresh-s", refresh_s, 3600.0)):

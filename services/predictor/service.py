@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import gc
 
+from pickassist.bus import keys
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.models import load_model
@@ -34,7 +35,7 @@ class PredictorService:
     """
 
     def __init__(self, models, config=None, namespace: str | None = None, connect=None,
-                 core_config: PredictorConfig = PredictorConfig(), side: str = "right"):
+                 core_config: PredictorConfig = PredictorConfig(), side: str = keys.TRACKED_SIDE):
         self.core = PredictorCore(models, core_config)
         self.service = Service("predictor", config, namespace, connect=connect)
         svc = self.service

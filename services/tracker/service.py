@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 
+from pickassist.bus import keys
 from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.cli.arg_types import camera_name
@@ -40,7 +41,7 @@ class TrackerService:
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "hand",
-                 side: str = "right", expect_size: tuple[int, int] | None = None,
+                 side: str = keys.TRACKED_SIDE, expect_size: tuple[int, int] | None = None,
                  core_config: TrackerConfig | None = None):
         if side not in ("left", "right"):
             raise UserError(f"--side must be left or right, got {side!r}")
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.tracker", description=__doc__.splitlines()[0])
     ap.add_argument("--camera", type=camera_name, default="hand",
                     help="camera name (camera/<name>/rgbd), default hand")
-    ap.add_argument("--side", default="right", help="hand side published (hands/<side>), default right")
+    ap.add_argument("--side", default=keys.TRACKED_SIDE, help="hand side published (hands/<side>), default right")
     ap.add_argument("--expect-size", default=None, help="reject frames of any other size, e.g. 320x240")
     add_bus_arguments(ap)
     args = ap.parse_args(argv)
