@@ -261,8 +261,9 @@ def test_clean_stop_on_signal(zenoh_router, sig):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_router.port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s = open_session(zenoh_router.client_config(), wait_s=5)
+    s = None
     try:
+        s = open_session(zenoh_router.client_config(), wait_s=5)
         alive = lambda: "pickassist/alive/sigsvc" in {  # noqa: E731
             str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}
         assert wait_until(alive, 15)
@@ -276,7 +277,8 @@ def test_clean_stop_on_signal(zenoh_router, sig):
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
-        s.close()
+        if s is not None:
+            s.close()
 
 
 HANGING_STOP_SCRIPT = textwrap.dedent("""
@@ -300,8 +302,9 @@ def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIP
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", script, str(router.port)], env=env,
                             stdout=stdout, stderr=subprocess.PIPE, text=True)
-    s = open_session(router.client_config(), wait_s=5)
+    s = None
     try:
+        s = open_session(router.client_config(), wait_s=5)
         assert wait_until(lambda: f"pickassist/alive/{name}" in {
             str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
         yield proc
@@ -309,7 +312,8 @@ def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIP
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
-        s.close()
+        if s is not None:
+            s.close()
 
 
 def test_a_stop_that_hangs_ends_the_process_and_says_where(zenoh_router):

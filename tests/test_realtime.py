@@ -111,8 +111,10 @@ def test_a_service_raises_itself_once_its_session_is_open(zenoh_router, asked):
     env = dict(os.environ, PYTHONPATH=str(REPO), **{rt.PRIORITY_ENV: asked})
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_router.port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s = open_session(zenoh_router.client_config(), wait_s=5)
+    s = None
     try:
+        s = open_session(zenoh_router.client_config(), wait_s=5)
+
         def status():
             replies = [r for r in s.get(keys.status_key("sigsvc"), timeout=2) if r.ok]
             return json.loads(replies[0].ok.payload.to_bytes()) if replies else None
@@ -131,8 +133,13 @@ def test_a_service_raises_itself_once_its_session_is_open(zenoh_router, asked):
             assert {os.sched_getscheduler(t) for t in ours} == {os.SCHED_OTHER}
     finally:
         proc.terminate()
-        _, err = proc.communicate(timeout=10)
-        s.close()
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()  # (by its PID: the Popen object's own process)
+            _, err = proc.communicate(timeout=5)
+        if s is not None:
+            s.close()
     if asked == "fast":
         assert f"{rt.PRIORITY_ENV}: 'fast' is not a real-time priority (an integer 1..99); " \
                "running at normal priority" in err

@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from pickassist.bus import keys
 from pickassist.bus.codec import encode
 from pickassist.bus.examples import example
 from pickassist.bus.runtime import Service
@@ -41,13 +42,13 @@ def _wait_subscribed(pub, probe_key_counter, timeout_s=10.0):
 def test_recorder_records_every_message_with_times_and_metadata(zenoh_router, tmp_path):
     cfg = zenoh_router.client_config()
     rec = Recorder(tmp_path / "run.mcap", cfg, metadata={"seeds": {"world": 1}})
-    rec.start()
     pub_svc = Service("src", cfg, namespace="cellA")
     hands = pub_svc.publisher("hand_observation", side="right")
     plan = pub_svc.publisher("robot_plan")
     probe = pub_svc.publisher("diagnostic", service="probe")
-    pub_svc.start()
     try:
+        rec.start()
+        pub_svc.start()
         _wait_subscribed(probe, lambda: rec.writer.counts.get("cellA/diag/probe", 0))
         stamps = []
         for i in range(200):
@@ -79,13 +80,13 @@ def test_the_recording_is_complete_before_the_session_closes(zenoh_router, tmp_p
 
     cfg = zenoh_router.client_config()
     rec = Recorder(tmp_path / "run.mcap", cfg)
-    rec.start()
     pub_svc = Service("src", cfg)
     hands = pub_svc.publisher("hand_observation", side="right")
     probe = pub_svc.publisher("diagnostic", service="probe")
-    pub_svc.start()
     release = threading.Event()
     try:
+        rec.start()
+        pub_svc.start()
         _wait_subscribed(probe, lambda: rec.writer.counts.get("diag/probe", 0))
         for i in range(300):
             assert hands.publish(example("hand_observation", seq=i))
@@ -125,17 +126,14 @@ def test_recorder_sigkill_loses_at_most_the_last_flush(zenoh_router, tmp_path):
     were received well before the last flush, so all of them must read back."""
     path = tmp_path / "killed.mcap"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen(RECORDER_CMD + ["--connect", zenoh_router.endpoint, "-o", str(path)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     cfg = zenoh_router.client_config()
     pub_svc = Service("src", cfg)
     hands = pub_svc.publisher("hand_observation", side="right")
     probe = pub_svc.publisher("hand_observation", side="left")
-    pub_svc.start()
-    s = open_session(cfg, wait_s=5)
+    s = None
 
     def status():
-        replies = list(s.get("pickassist/status/recorder", timeout=2))
+        replies = list(s.get(keys.status_key("recorder"), timeout=2))
         return json.loads(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok else {}
 
     def publish_for(seconds, start):
@@ -146,7 +144,11 @@ def test_recorder_sigkill_loses_at_most_the_last_flush(zenoh_router, tmp_path):
             time.sleep(0.003)
         return i
 
+    proc = subprocess.Popen(RECORDER_CMD + ["--connect", zenoh_router.endpoint, "-o", str(path)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
+        pub_svc.start()
+        s = open_session(cfg, wait_s=5)
         assert json.loads(proc.stdout.readline())["recording"] == str(path)
         assert wait_until(lambda: probe.publish(example("hand_observation")) and status().get("in", 0) > 0, 15, 0.1)
         i = publish_for(1.0, 0)
@@ -160,7 +162,8 @@ def test_recorder_sigkill_loses_at_most_the_last_flush(zenoh_router, tmp_path):
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
         pub_svc.stop()
-        s.close()
+        if s is not None:
+            s.close()
     res = scan(path)
     assert not res.complete, "a killed recorder leaves no footer"
     got = {m.message["seq"] for m in iter_messages(path, keys=["hands/right"]) if m.message}
