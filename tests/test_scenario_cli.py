@@ -1,5 +1,6 @@
 """``pickassist scenario``: stopping it stops every service it started; bad arguments are usage errors."""
 
+import contextlib
 import os
 import re
 import signal
@@ -12,63 +13,89 @@ from pickassist.bus.testing import REPO, wait_until
 from pickassist.cli import main
 
 
-def _alive(pid: int) -> bool:
+def _stat(pid: int) -> tuple[str, int] | None:
+    """(state, start time) of a process from /proc/<pid>/stat (fields 3 and 22), or None."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ")[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
+            stat = f.read()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # (the name, in parentheses, may hold spaces)
+    return fields[0], int(fields[19])
 
 
-def _start(tmp_path):
+class _Cell:
+    """The service PIDs a cell's launcher wrote to its cell.log, each with the start time
+    its process had when the test first read it: a PID counts as one of ours only while
+    the process that holds it started then (a PID can be reused once its service is gone)."""
+
+    def __init__(self):
+        self.started: dict[int, int | None] = {}
+
+    def saw(self, pid: int) -> None:
+        if pid not in self.started:
+            st = _stat(pid)
+            self.started[pid] = st[1] if st else None
+
+    def alive(self, pid: int) -> bool:
+        st = _stat(pid)
+        return st is not None and st[0] != "Z" and st[1] == self.started.get(pid)
+
+    def running(self) -> list[int]:
+        return [p for p in self.started if self.alive(p)]
+
+    def kill(self) -> None:
+        for p in self.running():
+            os.kill(p, signal.SIGKILL)
+
+
+@contextlib.contextmanager
+def _scenario(tmp_path):
+    """``pickassist scenario`` once its launcher has started all 7 services: yields the
+    launcher's Popen and the services' :class:`_Cell`.  On the way out (also when the cell
+    never came up) the launcher and every service still running are killed, by PID."""
     out = tmp_path / "sc"
-    proc = subprocess.Popen([sys.executable, "-m", "pickassist.cli", "scenario", "OHTR_screwdriver",
-                             "--out", str(out)], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
     log = out / "OHTR_screwdriver-s0" / "cell.log"
-    pids: list[int] = []
+    cell = _Cell()
+    proc = None
 
     def started_all():
         if not log.exists():
             return False
-        pids[:] = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", log.read_text())]
+        pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", log.read_text())]
+        for p in pids:
+            cell.saw(p)
         return len(pids) == 7
 
-    assert wait_until(started_all, 60), log.read_text() if log.exists() else "no cell.log"
-    assert all(_alive(p) for p in pids)
-    return proc, pids
-
-
-def _cleanup(proc, pids):
-    if proc.poll() is None:
-        proc.kill()
-    for p in pids:
-        if _alive(p):
-            os.kill(p, signal.SIGKILL)
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "pickassist.cli", "scenario", "OHTR_screwdriver",
+                                 "--out", str(out)], cwd=REPO, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        assert wait_until(started_all, 60), log.read_text() if log.exists() else "no cell.log"
+        assert all(cell.alive(p) for p in cell.started)
+        yield proc, cell
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        cell.kill()
 
 
 def test_sigterm_stops_the_cell_it_started(tmp_path):
-    proc, pids = _start(tmp_path)
-    try:
+    with _scenario(tmp_path) as (proc, cell):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
-        assert wait_until(lambda: not any(_alive(p) for p in pids), 10), [p for p in pids if _alive(p)]
-    finally:
-        _cleanup(proc, pids)
+        assert wait_until(lambda: not cell.running(), 10), cell.running()
 
 
 def test_services_stop_when_their_launcher_is_killed(tmp_path):
     """SIGKILL leaves the launcher no chance to stop anything: each service notices its
     parent is gone (within about a second of its service loop; a service still starting up,
     e.g. grasp warming up open3d at a low priority, notices once it gets there) and stops."""
-    proc, pids = _start(tmp_path)
-    try:
+    with _scenario(tmp_path) as (proc, cell):
         proc.kill()
         proc.wait(timeout=10)
-        assert wait_until(lambda: not any(_alive(p) for p in pids), 45), [p for p in pids if _alive(p)]
-    finally:
-        _cleanup(proc, pids)
-
+        assert wait_until(lambda: not cell.running(), 45), cell.running()
 
 
 @pytest.mark.parametrize("value,says", [("1,2,3", "expected WIDTH,HEIGHT"), ("wide,0.2", "expected WIDTH,HEIGHT"),
