@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pickassist.bus import keys
 from pickassist.bus.images import decode_jpeg, decode_png16
 from pickassist.bus.runtime import Service
 from pickassist.bus.testing import wait_until
@@ -41,19 +42,20 @@ class Collector:
 
 
 def test_world_publishes_frames_and_truth(zenoh_router):
-    world = WorldService(ROOT / "scenarios" / "ocwc_env5.json", zenoh_router.client_config(),
-                         namespace="t_w", fps=20.0, camera_fps={"scene": 2.0})
     tester = Service("tester", zenoh_router.client_config(), namespace="t_w")
     c = Collector()
     tester.subscribe("camera_frame", c.cb("hand"), name="hand", latest=False)
     tester.subscribe("camera_frame", c.cb("scene"), name="scene", latest=False)
     tester.subscribe("sim_truth", c.cb("truth"))
     state_pub = tester.publisher("robot_state")
-    # the simulated world never waits for a slow subscriber (it stands in for reality)
-    assert not world.pub_truth._block and not any(p._block for p in world.pubs.values())
-    world.service.start()
-    tester.start()
+    # (the world's render worker processes start here: closed in the finally)
+    world = WorldService(ROOT / "scenarios" / "ocwc_env5.json", zenoh_router.client_config(),
+                         namespace="t_w", fps=20.0, camera_fps={"scene": 2.0})
     try:
+        # the simulated world never waits for a slow subscriber (it stands in for reality)
+        assert not world.pub_truth._block and not any(p._block for p in world.pubs.values())
+        world.service.start()
+        tester.start()
         assert wait_until(lambda: len(c.get("hand")) > 3, 15.0)
         assert wait_until(lambda: len(c.get("scene")) >= 7, 15.0)
 
@@ -101,7 +103,6 @@ def test_world_publishes_frames_and_truth(zenoh_router):
 @pytest.mark.slow
 def test_end_to_end_handover_in_simulation(zenoh_router):
     cfg = zenoh_router.client_config()
-    world = WorldService(ROOT / "scenarios" / "ohth_screwdriver.json", cfg, namespace="t_e2e", fps=15.0)
     ex = ExecutorService(cfg, namespace="t_e2e")
     st = Service("stand_in", cfg, namespace="t_e2e")  # scripted tracker + grasp + predictor
     c = Collector()
@@ -113,8 +114,7 @@ def test_end_to_end_handover_in_simulation(zenoh_router):
     grasp_pub = st.publisher("grasp_set")
     intent_pub = st.publisher("task_intent")
     plan_pub = st.publisher("robot_plan")
-    src = [{"key": "t_e2e/camera/hand/rgbd", "seq": 0}]
-    goal = world.scenario.hand.positions[-1]
+    src = [{"key": keys.key_for("camera_frame", "t_e2e", name="hand"), "seq": 0}]
     plan0 = {}
 
     def feed():
@@ -144,9 +144,12 @@ def test_end_to_end_handover_in_simulation(zenoh_router):
                                               task="OHTH_screwdriver", inputs=src))
 
     st.every(0.05, feed)
-    for s in (world.service, ex.service, st):
-        s.start()
+    # (the world's render worker processes start here: closed in the finally)
+    world = WorldService(ROOT / "scenarios" / "ohth_screwdriver.json", cfg, namespace="t_e2e", fps=15.0)
     try:
+        goal = world.scenario.hand.positions[-1]  # (feed's, once the services run)
+        for s in (world.service, ex.service, st):
+            s.start()
         done = lambda: any(m["subtask"] == "CO-R" and m["state"] == "done" for _, m in c.get("status"))  # noqa: E731
         assert wait_until(done, 40.0), ([(m["subtask"], m["event"]) for _, m in c.get("status")],
                                         [m["message"] for _, m in c.get("diag")][:8])
