@@ -32,9 +32,9 @@ def test_state_rate_and_rejected_plan(zenoh_router):
     tester.subscribe("diagnostic", on_diag, service="executor")
     plan_pub = tester.publisher("robot_plan")
     intent_pub = tester.publisher("task_intent")
-    ex.service.start()
-    tester.start()
     try:
+        ex.service.start()
+        tester.start()
         assert wait_until(lambda: len(states) > 20, 10.0)
         n0 = len(states)
         assert wait_until(lambda: len(states) >= n0 + 100, 10.0)

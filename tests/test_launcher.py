@@ -80,11 +80,8 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
     out = io.StringIO()
     run = tmp_path / "run.mcap"
     launcher = Launcher(["recorder"], CellOptions(record_file=str(run)), port=0, out=out, stable_s=60.0)
-    launcher.start()
-    src = Service("src", load_config("client", connect=[launcher.endpoint]))
-    diag = src.publisher("diagnostic", service="probe")
-    src.start()
-    recorder = launcher.children[0]
+    launcher.start()  # (stops what it started if it fails)
+    src = None
     seq = [0]
 
     def publish_until(cond, timeout_s=15.0):
@@ -99,6 +96,10 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
         return {m.message["seq"] for m in iter_messages(path, skip_invalid=True)} if path.exists() else set()
 
     try:
+        src = Service("src", load_config("client", connect=[launcher.endpoint]))
+        diag = src.publisher("diagnostic", service="probe")
+        src.start()
+        recorder = launcher.children[0]
         assert launcher.wait_alive(timeout_s=15.0)[0], out.getvalue()[-2000:]
         assert publish_until(lambda: len(recorded(run)) >= 3), out.getvalue()[-2000:]  # flushed at 0.5 s
         before = recorded(run)
@@ -108,7 +109,8 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
         assert publish_until(lambda: recorder.proc is not None and recorder.proc.pid != first_pid
                              and len(recorded(second)) >= 3), out.getvalue()[-2000:]
     finally:
-        src.stop()
+        if src is not None:
+            src.stop()
         launcher.stop()
     assert recorded(run) >= before, "the first part lost what it had recorded"
     assert recording_parts(run) == [run, second]
