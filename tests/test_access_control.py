@@ -228,7 +228,7 @@ def test_access_control_options_refuse_what_is_not_a_credentials_directory(tmp_p
     assert main(["up", "--services", "recorder", "--port", "0", "--duration", "1",
                  "--access-control", str(tmp_path / "file")]) == 2
     assert "--access-control" in capsys.readouterr().err
-    assert main(["run", "recorder", "--access-control", str(tmp_path)]) == 2
+    assert main(["run", "recorder", "--connect", "tcp/127.0.0.1:9", "--access-control", str(tmp_path)]) == 2
     assert "recorder.credentials: no such file" in capsys.readouterr().err
 
 

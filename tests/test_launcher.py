@@ -154,23 +154,23 @@ def test_service_commands_are_the_cell_services():
 
 
 def test_up_refuses_bad_arguments(tmp_path, capsys):
-    assert main(["up", "--services", "world,warp"]) == 2
+    assert main(["up", "--port", "0", "--services", "world,warp"]) == 2
     assert "unknown ['warp']" in capsys.readouterr().err
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "no.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "no.json")]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert main(["up", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
+    assert main(["up", "--port", "0", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
     assert "pickassist train" in capsys.readouterr().err
     # read at launch: refused with the file's own fault, not by a service restarted for good
     (tmp_path / "bad.json").write_text("{not json")
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "bad.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "bad.json")]) == 2
     assert "bad.json: line 1, column 2: not valid JSON" in capsys.readouterr().err
     (tmp_path / "nope.json").write_text('{"task": "NOPE"}')
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
     assert "task 'NOPE' is not one of" in capsys.readouterr().err
     (tmp_path / "bad.msgpack").write_bytes(b"garbage")
-    assert main(["up", "--services", "predictor", "--model", str(tmp_path / "bad.msgpack")]) == 2
+    assert main(["up", "--port", "0", "--services", "predictor", "--model", str(tmp_path / "bad.msgpack")]) == 2
     assert "bad.msgpack: not a PickAssist model file" in capsys.readouterr().err
-    assert main(["run", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert main(["run", "world", "--connect", "tcp/127.0.0.1:9", "--scenario", str(tmp_path / "nope.json")]) == 2
     assert "task 'NOPE' is not one of" in capsys.readouterr().err
 
 
@@ -207,11 +207,11 @@ def test_up_from_another_directory_gives_the_services_absolute_paths(tmp_path, m
 
     monkeypatch.setattr(pickassist.launcher, "Launcher", Stop)
     monkeypatch.chdir(tmp_path)
-    assert main(["up", "--services", "world,recorder"]) == 2
+    assert main(["up", "--port", "0", "--services", "world,recorder"]) == 2
     assert seen[-1].scenario == str(REPO / "scenarios" / "ocwc_env5.json")
     assert seen[-1].runs_dir == str(tmp_path / "runs")
     shutil.copy(REPO / "scenarios" / "ocwc_env5.json", tmp_path / "mine.json")
-    assert main(["up", "--services", "world", "--scenario", "mine.json", "--runs", "rec"]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", "mine.json", "--runs", "rec"]) == 2
     assert seen[-1].scenario == str(tmp_path / "mine.json") and seen[-1].runs_dir == str(tmp_path / "rec")
     assert "stopped before starting" in capsys.readouterr().err
 
