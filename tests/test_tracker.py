@@ -83,8 +83,31 @@ def _run(msgs, cfg=TrackerConfig()):
     return tr, [tr.step(decode_frame(m)) for m in msgs]
 
 
-def test_kcf_is_available():
-    assert make_kcf() is not None
+def _patch_frame(x, y, size=24, shape=(120, 160)):
+    """A grey frame with a textured patch (the same random blocks every time: nothing
+    periodic for the tracker to slip along) whose top-left corner is at (x, y)."""
+    frame = np.full((*shape, 3), 90, np.uint8)
+    blocks = np.random.default_rng(0).integers(0, 256, (size // 4, size // 4, 3), dtype=np.uint8)
+    frame[y:y + size, x:x + size] = np.kron(blocks, np.ones((4, 4, 1), np.uint8))
+    return frame
+
+
+def test_kcf_follows_a_moved_patch():
+    """make_kcf gives a working KCF tracker: started on a patch, it follows the patch as
+    it moves a few pixels a frame, and its box stays the patch's size."""
+    kcf = make_kcf()
+    x, y = 40, 30
+    kcf.init(_patch_frame(x, y), (x, y, 24, 24))
+    # OpenCV 5.1's KCF learns its model from the first update's frame (at the init box),
+    # not from init's: that frame is the one init saw, the patch not moved yet.
+    assert kcf.update(_patch_frame(x, y)) == (True, (x, y, 24, 24))
+    for _ in range(8):
+        x, y = x + 4, y + 2
+        ok, (bx, by, bw, bh) = kcf.update(_patch_frame(x, y))
+        assert ok
+        assert abs(bx - x) <= 1 and abs(by - y) <= 1, ((bx, by), (x, y))
+        assert (bw, bh) == (24, 24)
+    assert (x, y) == (72, 46)  # (the patch did move: 32 and 16 pixels from where it started)
 
 
 def test_tracks_the_hand_along_a_demonstration(handover):
