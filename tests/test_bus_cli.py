@@ -110,13 +110,17 @@ def test_echo_hz_topics_live(zenoh_router, capsys):
         # in its 1000-interval window.
         t0 = time.monotonic()
         assert main(["hz", "c1/hands/right", "--count", "2", "--json"] + ep) == 0
-        n_sent, talker_hz = _sent_between(sent, t0, time.monotonic())
+        t1 = time.monotonic()
+        n_sent, talker_hz = _sent_between(sent, t0, t1)
         reports = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
         assert len(reports) == 2, reports
         last = reports[-1]
         assert 10 < last["window"] + 1 <= n_sent, (last, n_sent)
         assert abs(last["rate_hz"] / talker_hz - 1) < 0.25, (last, talker_hz)
-        assert last["min_s"] <= 1 / last["rate_hz"] <= last["max_s"], last
+        # min_s and max_s are receive intervals in seconds: the talker's own mean send
+        # interval lies between them, and no interval is longer than hz ran
+        assert last["min_s"] <= 1 / talker_hz <= last["max_s"], (last, talker_hz)
+        assert last["max_s"] < t1 - t0, (last, t1 - t0)
         # topics counts what it got over --duration (and while it asked for the tokens)
         t0 = time.monotonic()
         assert main(["topics", "--json", "--duration", "1"] + ep) == 0
