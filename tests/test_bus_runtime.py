@@ -416,11 +416,24 @@ def test_client_waiting_for_absent_router_says_so_and_keeps_waiting(zenoh_port, 
 
 
 def test_configs_are_local_and_never_scout():
+    import json5
+
     from pickassist.bus.session import CONFIG_DIR
 
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.json5"))
     assert {"client", "router", "compose", "compose-router", "compose-router-access"} <= set(names)
     for name in names:  # every file in config/, so a new one cannot forget
+        # the file itself, as zenohd (compose) reads it: load_config turns multicast off
+        # whatever the file says, so its result alone would not show the file's own setting
+        raw = json5.loads((CONFIG_DIR / f"{name}.json5").read_text())
+        assert raw["scouting"]["multicast"]["enabled"] is False, name
+        gossip = raw["scouting"]["gossip"]
+        if raw["mode"] == "router":  # routers learn of the routers they connect to, one hop
+            assert gossip == {"enabled": True, "multihop": False}, (name, gossip)
+        else:
+            assert raw["mode"] == "client" and gossip == {"enabled": False}, (name, raw["mode"], gossip)
+        if name.startswith("compose-router"):  # in its container; compose publishes it on 127.0.0.1 only
+            assert raw["listen"]["endpoints"] == ["tcp/[::]:7447"], (name, raw["listen"])
         cfg = load_config(name)
         assert cfg["scouting"]["multicast"]["enabled"] is False
         # on by default: a session's first messages over ~3 KB came 8-16 ms late
