@@ -33,7 +33,7 @@ sys.path.insert(0, str(REPO))
 
 from pickassist.bus.codec import decode, encode  # noqa: E402
 from pickassist.bus.examples import example  # noqa: E402
-from pickassist.bus.keys import MESSAGE_TYPES  # noqa: E402
+from pickassist.bus.keys import MESSAGE_TYPES, key_for  # noqa: E402
 from pickassist.bus.session import client_config, free_port, open_session  # noqa: E402
 from pickassist.bus.testing import RouterProcess  # noqa: E402
 
@@ -45,6 +45,7 @@ SUB_SCRIPT = r"""
 import json, sys, time, threading
 from pickassist.bus.runtime import Service
 from pickassist.bus.codec import decode
+from pickassist.bus.keys import key_for
 from pickassist.bus.session import client_config, open_session
 port, mode, n = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 lat = []
@@ -60,7 +61,7 @@ if mode == "runtime":
     svc.start()
 else:
     s = open_session(client_config(port), wait_s=10)
-    sub = s.declare_subscriber("hands/right", lambda smp: record(decode("hand_observation", smp.payload.to_bytes())))
+    sub = s.declare_subscriber(key_for("hand_observation", side="right"), lambda smp: record(decode("hand_observation", smp.payload.to_bytes())))
 print("ready", flush=True)
 done.wait(120)
 print(json.dumps(lat), flush=True)
@@ -110,6 +111,7 @@ def bench_latency(port: int, mode: str, creds: Path | None = None) -> dict:
         env[CREDENTIALS_ENV] = str(creds / "predictor.credentials")
         os.environ[CREDENTIALS_ENV] = str(creds / "tracker.credentials")
     warm = 200
+    svc = s = None
     proc = subprocess.Popen([sys.executable, "-c", SUB_SCRIPT, str(port), mode, str(N_LAT + warm)],
                             stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
     try:
@@ -122,7 +124,7 @@ def bench_latency(port: int, mode: str, creds: Path | None = None) -> dict:
             put = pub.publish
         else:
             s = open_session(client_config(port), wait_s=10)
-            zpub = s.declare_publisher("hands/right", express=True)
+            zpub = s.declare_publisher(key_for("hand_observation", side="right"), express=True)
             put = lambda m: zpub.put(encode("hand_observation", m))  # noqa: E731
         time.sleep(1.0)  # let the subscription reach the publisher's session
         msg = example("hand_observation")
@@ -145,9 +147,9 @@ def bench_latency(port: int, mode: str, creds: Path | None = None) -> dict:
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
-        if mode == "runtime":
+        if svc is not None:
             svc.stop()
-        else:
+        if s is not None:
             s.close()
     ms = [x / 1e6 for x in lat]
     return {"n": len(ms), "published": seq, "p50_ms": round(percentile(ms, 0.5), 4),

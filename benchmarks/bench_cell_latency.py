@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pickassist.bus.keys import key_for, parse_key, subscription_key
 from pickassist.recording.reader import iter_messages
 
 TARGET_P99_MS = 5.0
@@ -72,12 +73,22 @@ def stats(values_ms) -> dict:
 
 # --------------------------------------------------------------------------- measurements
 
+HANDS = subscription_key("hand_observation")  # every hand's key (hands/*)
+PLAN = key_for("robot_plan")
+
+
+def _msg_type(key: str) -> str | None:
+    """The message type of a concrete key (whatever its namespace), None for another key."""
+    parsed = parse_key(key)
+    return parsed.msg_type if parsed else None
+
+
 def recorder_latencies(recording: str) -> dict[tuple[str, int], float]:
     """(hand key, hand seq) → plan/robot receive time minus that hand sample's receive
     time, both as the recorder logged them (ms)."""
     hands: dict[tuple[str, int], int] = {}
     out = {}
-    for m in iter_messages(recording, keys=["hands/*", "plan/robot"], skip_invalid=True):
+    for m in iter_messages(recording, keys=[HANDS, PLAN], skip_invalid=True):
         if m.msg_type == "hand_observation":
             hands[(m.key, m.message["seq"])] = m.log_time_ns
         else:
@@ -92,14 +103,15 @@ def _replay_inputs(recording: str):
     """The run's hand samples in the order the predictor handled them, each with the
     obstacle message it had (as :func:`pickassist.regression.replay_predictor` orders them)."""
     hands, obstacles, obstacle_for = [], {}, {}
-    for m in iter_messages(recording, keys=["hands/*", "env/obstacle", "predict/human"], skip_invalid=True):
+    for m in iter_messages(recording, keys=[HANDS, key_for("obstacle"), key_for("human_prediction")],
+                           skip_invalid=True):
         if m.msg_type == "hand_observation":
             hands.append((m.key, m.message, m.payload))
         elif m.msg_type == "obstacle":
             obstacles[m.message["seq"]] = (m.key, m.message)
         else:
             ins = m.message["inputs"]
-            obs = [i["seq"] for i in ins if i["key"].endswith("env/obstacle")]
+            obs = [i["seq"] for i in ins if _msg_type(i["key"]) == "obstacle"]
             if obs:
                 obstacle_for[(ins[0]["key"], ins[0]["seq"])] = obs[0]
     hands.sort(key=lambda h: (h[0], h[1]["seq"]))
@@ -201,9 +213,9 @@ def probe_main(port: int, out_path: str) -> int:
             return False
         return m.get("phase") is not None and m["phase"] >= 1.0
 
-    subs = [session.declare_subscriber("hands/*", on_sample),
-            session.declare_subscriber("plan/robot", on_sample),
-            session.declare_subscriber("sim/truth", on_truth)]
+    subs = [session.declare_subscriber(HANDS, on_sample),
+            session.declare_subscriber(PLAN, on_sample),
+            session.declare_subscriber(key_for("sim_truth"), on_truth)]
     try:
         raise_threads(PROBE_PRIORITY)
         print(f"scheduling SCHED_FIFO {PROBE_PRIORITY}", flush=True)
@@ -284,7 +296,7 @@ def match_latencies(samples: list[tuple[int, str, bytes]]) -> dict[tuple[str, in
 
     hands, out = {}, {}
     for t, key, payload in samples:
-        if key.startswith("hands/"):
+        if _msg_type(key) == "hand_observation":
             hands[(key, decode("hand_observation", payload)["seq"])] = t
         else:
             src = decode("robot_plan", payload)["inputs"][0]
@@ -378,9 +390,9 @@ def run_cell(task: str, seed: int, niceness: bool, out_dir: Path, model: str, ta
         samples.append({"seq": k[1], "latency_ms": ms, "recorder_latency_ms": rec.get(k),
                         "compute_ms": None if c is None else c["compute_ms"],
                         "codec_ms": None if c is None else c["codec_ms"]})
-    n_plans = sum(1 for _ in iter_messages(str(recording), keys=["plan/robot"], decode=False))
+    n_plans = sum(1 for _ in iter_messages(str(recording), keys=[PLAN], decode=False))
     # The camera → hands/right rate the cell kept up (a starved world renders fewer frames).
-    hand_arrivals = [t for t, key, _ in probe.samples if key.startswith("hands/")]
+    hand_arrivals = [t for t, key, _ in probe.samples if _msg_type(key) == "hand_observation"]
     return {"task": task, "seed": seed, "niceness": "on" if niceness else "off",
             "realtime": "on" if realtime else "off", "setting": setting_label(niceness, realtime),
             "plans_recorded": n_plans, "plans_paired": len(lat),

@@ -140,10 +140,12 @@ def _frames_scene_stream(duration_s: float = 12.0, fps: float = 5.0) -> list[dic
 def _bench_grasp_service(msgs: list[dict], detector) -> dict:
     """CPU of the grasp service's frame path on ``msgs``: gated, and detecting every 0.5 s."""
     import pickassist.perception.grasp as grasp_mod
+    from pickassist.bus.keys import key_for
     from services.grasp.service import GraspService
 
     span = (msgs[-1]["stamp_ns"] - msgs[0]["stamp_ns"]) / 1e9
     out = {"stream_s": round(span, 1), "frames": len(msgs)}
+    scene_key = key_for("camera_frame", name="scene")
     post_init = grasp_mod.GraspDetector.__post_init__
     grasp_mod.GraspDetector.__post_init__ = lambda self: setattr(self, "gripper", detector.gripper)
     try:
@@ -152,11 +154,11 @@ def _bench_grasp_service(msgs: list[dict], detector) -> dict:
             svc = GraspService(period_s=0.2, min_interval_s=0.5, refresh_s=refresh)
             sent = []
             svc.pub.publish = sent.append
-            svc._on_intent({"seq": 0, "decided": "OHTH_screwdriver"}, "task/intent")
+            svc._on_intent({"seq": 0, "decided": "OHTH_screwdriver"}, key_for("task_intent"))
             first = None
             c0 = time.process_time()
             for m in msgs:
-                svc._on_frame(m, "camera/scene/rgbd")
+                svc._on_frame(m, scene_key)
                 if first is None and sent:
                     first = time.process_time() - c0
             cpu = time.process_time() - c0

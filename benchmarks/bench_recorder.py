@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 from pickassist.bus.codec import encode  # noqa: E402
 from pickassist.bus.examples import example  # noqa: E402
 from pickassist.bus.images import encode_jpeg, encode_png16  # noqa: E402
+from pickassist.bus.keys import key_for, status_key  # noqa: E402
 from pickassist.bus.runtime import Service  # noqa: E402
 from pickassist.bus.session import client_config, free_port, open_session  # noqa: E402
 from pickassist.bus.testing import RouterProcess  # noqa: E402
@@ -42,6 +43,7 @@ from pickassist.recording import summary  # noqa: E402
 RATE = float(os.environ.get("BENCH_REC_RATE", "25000"))
 SECONDS = float(os.environ.get("BENCH_REC_SECONDS", "4"))
 RGBD_SECONDS = float(os.environ.get("BENCH_REC_RGBD_SECONDS", "10"))
+HAND_KEY = key_for("hand_observation", side="right")
 
 
 class RecorderProcess:
@@ -54,7 +56,7 @@ class RecorderProcess:
         self.path = path
 
     def status(self, session) -> dict | None:
-        replies = list(session.get("pickassist/status/recorder", timeout=1))
+        replies = list(session.get(status_key("recorder"), timeout=1))
         return json.loads(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok else None
 
     def stop(self) -> None:
@@ -96,9 +98,10 @@ def bench_small(port: int, tmp: Path, rate: float | None = RATE) -> dict:
     """``rate=None``: publish as fast as possible (the recorder's ceiling, drops allowed)."""
     path = tmp / f"small-{rate or 'max'}.mcap"
     rec = RecorderProcess(port, path)
-    s = open_session(client_config(port), wait_s=10)
+    s = None
     try:
-        pub = s.declare_publisher("hands/right")
+        s = open_session(client_config(port), wait_s=10)
+        pub = s.declare_publisher(HAND_KEY)
         _wait_recording(rec, s, lambda: s.put("probe/start", b"\x80"))
         n = int((rate or RATE) * SECONDS)
         base = example("hand_observation")
@@ -113,13 +116,14 @@ def bench_small(port: int, tmp: Path, rate: float | None = RATE) -> dict:
                 if d > 0:
                     time.sleep(d)
         pub_s = time.monotonic() - t0
-        st = _wait_quiet(rec, s, ["hands/right"], n)
+        st = _wait_quiet(rec, s, [HAND_KEY], n)
         t_rec = time.monotonic() - t0
     finally:
         rec.stop()
-        s.close()
+        if s is not None:
+            s.close()
     info = summary(path)
-    ch = [c for c in info["channels"] if c["key"] == "hands/right"]
+    ch = [c for c in info["channels"] if c["key"] == HAND_KEY]
     on_disk = ch[0]["count"] if ch else 0
     # Recorded rate from the file: messages over the span of their receive (log) times.
     return {"paced_rate_hz": rate, "published": n, "publish_rate_hz": round(n / pub_s, 1), "on_disk": on_disk,
@@ -146,12 +150,13 @@ def bench_rgbd(port: int, tmp: Path) -> dict:
     rec = RecorderProcess(port, path)
     svc = Service("bench_world", client_config(port))
     pubs = {name: svc.publisher("camera_frame", name=name) for name in ("hand", "scene")}
-    svc.start()
-    s = open_session(client_config(port), wait_s=10)
     frames = _frames(30)
-    sent = {"camera/hand/rgbd": 0, "camera/scene/rgbd": 0}
+    sent = {pub.key: 0 for pub in pubs.values()}
     sizes = []
+    s = None
     try:
+        svc.start()
+        s = open_session(client_config(port), wait_s=10)
         _wait_recording(rec, s, lambda: s.put("probe/start", b"\x80"))
         base = example("camera_frame", width=320, height=240)
         t0 = time.monotonic()
@@ -174,7 +179,8 @@ def bench_rgbd(port: int, tmp: Path) -> dict:
     finally:
         rec.stop()
         svc.stop()
-        s.close()
+        if s is not None:
+            s.close()
     info = summary(path)
     disk = {c["key"]: c["count"] for c in info["channels"]}
     per = {k: {"published": v, "on_disk": disk.get(k, 0)} for k, v in sent.items()}

@@ -34,9 +34,10 @@ sys.path.insert(0, str(REPO))
 
 import zenoh  # noqa: E402
 
-from pickassist.bus.session import client_config, free_port, open_session, router_config, to_zenoh  # noqa: E402
+from pickassist.bus.keys import key_for  # noqa: E402
+from pickassist.bus.session import client_config, free_port, open_session, router_config  # noqa: E402
 
-KEYS_SIZES = (("plan/robot", 4700), ("task/intent", 180), ("predict/human", 6700))
+KEYS_SIZES = ((key_for("robot_plan"), 4700), (key_for("task_intent"), 180), (key_for("human_prediction"), 6700))
 
 ROUTER_SCRIPT = r"""
 import json, signal, sys
@@ -53,11 +54,11 @@ s.close()
 SUB_SCRIPT = r"""
 import json, sys, time
 from pickassist.bus.session import open_session
-cfg = json.loads(sys.argv[1])
+cfg, keys = json.loads(sys.argv[1]), json.loads(sys.argv[2])
 s = open_session(cfg, wait_s=10)
 got = []
 subs = [s.declare_subscriber(k, lambda smp: got.append((time.monotonic_ns(), str(smp.key_expr))))
-        for k in ("plan/robot", "task/intent", "predict/human")]
+        for k in keys]
 print("ready", flush=True)
 sys.stdin.readline()
 for x in subs:
@@ -87,7 +88,8 @@ def one_run(shm: bool, rounds: int, n_subs: int) -> dict:
         subs = []
         for _ in range(n_subs):
             p = subprocess.Popen([sys.executable, "-c", SUB_SCRIPT,
-                                  json.dumps(with_shared_memory(client_config(port), shm))],
+                                  json.dumps(with_shared_memory(client_config(port), shm)),
+                                  json.dumps([k for k, _ in KEYS_SIZES])],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=REPO, env=env)
             procs.append(p)
             assert p.stdout.readline().strip() == "ready"

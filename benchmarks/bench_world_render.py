@@ -103,21 +103,24 @@ def _bench_service(scenario: str, seconds: float, fps: float, renderer: str) -> 
     from pickassist.bus.session import free_port
     from pickassist.bus.testing import RouterProcess, wait_until
 
-    router = RouterProcess(free_port()).start()
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    world = subprocess.Popen([sys.executable, "-m", "services.world", "--connect", router.endpoint,
-                              "--scenario", scenario, "--fps", str(fps), "--renderer", renderer],
-                             env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    from pickassist.bus.keys import parse_key
+
     counts: dict[str, int] = {}
 
     def on_frame(payload, key, recv_ns):
-        name = key.split("/")[-2]
+        name = parse_key(key).fields["name"]
         counts[name] = counts.get(name, 0) + 1
 
+    router = RouterProcess(free_port()).start()
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     sub = Service("bench_world", router.client_config())
-    sub.subscribe("camera/*/rgbd", on_frame, raw=True, depth=64)
-    sub.start()
+    sub.subscribe("camera_frame", on_frame, raw=True, depth=64)  # (every camera)
+    world = None
     try:
+        world = subprocess.Popen([sys.executable, "-m", "services.world", "--connect", router.endpoint,
+                                  "--scenario", scenario, "--fps", str(fps), "--renderer", renderer],
+                                 env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        sub.start()
         wait_until(lambda: sum(counts.values()) > 20, 60.0)
         c0, t0 = dict(counts), time.monotonic()
         time.sleep(seconds)
@@ -125,8 +128,13 @@ def _bench_service(scenario: str, seconds: float, fps: float, renderer: str) -> 
         return {f"{k}_hz": round((v - c0.get(k, 0)) / dt, 1) for k, v in sorted(counts.items())}
     finally:
         sub.stop()
-        world.terminate()  # our own child, by its handle
-        world.wait(10)
+        if world is not None:
+            world.terminate()  # our own child, by its handle
+            try:
+                world.wait(10)
+            except subprocess.TimeoutExpired:
+                world.kill()
+                world.wait(10)
         router.stop()
 
 
