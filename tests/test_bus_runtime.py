@@ -261,8 +261,9 @@ def test_clean_stop_on_signal(zenoh_router, sig):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", SERVICE_SCRIPT, str(zenoh_router.port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s = open_session(zenoh_router.client_config(), wait_s=5)
+    s = None
     try:
+        s = open_session(zenoh_router.client_config(), wait_s=5)
         alive = lambda: "pickassist/alive/sigsvc" in {  # noqa: E731
             str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}
         assert wait_until(alive, 15)
@@ -276,7 +277,8 @@ def test_clean_stop_on_signal(zenoh_router, sig):
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
-        s.close()
+        if s is not None:
+            s.close()
 
 
 HANGING_STOP_SCRIPT = textwrap.dedent("""
@@ -300,8 +302,9 @@ def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIP
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-c", script, str(router.port)], env=env,
                             stdout=stdout, stderr=subprocess.PIPE, text=True)
-    s = open_session(router.client_config(), wait_s=5)
+    s = None
     try:
+        s = open_session(router.client_config(), wait_s=5)
         assert wait_until(lambda: f"pickassist/alive/{name}" in {
             str(r.ok.key_expr) for r in s.liveliness().get("pickassist/alive/*", timeout=2)}, 15)
         yield proc
@@ -309,7 +312,8 @@ def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIP
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
-        s.close()
+        if s is not None:
+            s.close()
 
 
 def test_a_stop_that_hangs_ends_the_process_and_says_where(zenoh_router):
@@ -412,11 +416,24 @@ def test_client_waiting_for_absent_router_says_so_and_keeps_waiting(zenoh_port, 
 
 
 def test_configs_are_local_and_never_scout():
+    import json5
+
     from pickassist.bus.session import CONFIG_DIR
 
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.json5"))
     assert {"client", "router", "compose", "compose-router", "compose-router-access"} <= set(names)
     for name in names:  # every file in config/, so a new one cannot forget
+        # the file itself, as zenohd (compose) reads it: load_config turns multicast off
+        # whatever the file says, so its result alone would not show the file's own setting
+        raw = json5.loads((CONFIG_DIR / f"{name}.json5").read_text())
+        assert raw["scouting"]["multicast"]["enabled"] is False, name
+        gossip = raw["scouting"]["gossip"]
+        if raw["mode"] == "router":  # routers learn of the routers they connect to, one hop
+            assert gossip == {"enabled": True, "multihop": False}, (name, gossip)
+        else:
+            assert raw["mode"] == "client" and gossip == {"enabled": False}, (name, raw["mode"], gossip)
+        if name.startswith("compose-router"):  # in its container; compose publishes it on 127.0.0.1 only
+            assert raw["listen"]["endpoints"] == ["tcp/[::]:7447"], (name, raw["listen"])
         cfg = load_config(name)
         assert cfg["scouting"]["multicast"]["enabled"] is False
         # on by default: a session's first messages over ~3 KB came 8-16 ms late

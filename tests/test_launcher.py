@@ -80,11 +80,8 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
     out = io.StringIO()
     run = tmp_path / "run.mcap"
     launcher = Launcher(["recorder"], CellOptions(record_file=str(run)), port=0, out=out, stable_s=60.0)
-    launcher.start()
-    src = Service("src", load_config("client", connect=[launcher.endpoint]))
-    diag = src.publisher("diagnostic", service="probe")
-    src.start()
-    recorder = launcher.children[0]
+    launcher.start()  # (stops what it started if it fails)
+    src = None
     seq = [0]
 
     def publish_until(cond, timeout_s=15.0):
@@ -99,6 +96,10 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
         return {m.message["seq"] for m in iter_messages(path, skip_invalid=True)} if path.exists() else set()
 
     try:
+        src = Service("src", load_config("client", connect=[launcher.endpoint]))
+        diag = src.publisher("diagnostic", service="probe")
+        src.start()
+        recorder = launcher.children[0]
         assert launcher.wait_alive(timeout_s=15.0)[0], out.getvalue()[-2000:]
         assert publish_until(lambda: len(recorded(run)) >= 3), out.getvalue()[-2000:]  # flushed at 0.5 s
         before = recorded(run)
@@ -108,7 +109,8 @@ def test_a_recorder_killed_mid_run_goes_on_in_a_second_part_and_the_first_is_kep
         assert publish_until(lambda: recorder.proc is not None and recorder.proc.pid != first_pid
                              and len(recorded(second)) >= 3), out.getvalue()[-2000:]
     finally:
-        src.stop()
+        if src is not None:
+            src.stop()
         launcher.stop()
     assert recorded(run) >= before, "the first part lost what it had recorded"
     assert recording_parts(run) == [run, second]
@@ -152,23 +154,23 @@ def test_service_commands_are_the_cell_services():
 
 
 def test_up_refuses_bad_arguments(tmp_path, capsys):
-    assert main(["up", "--services", "world,warp"]) == 2
+    assert main(["up", "--port", "0", "--services", "world,warp"]) == 2
     assert "unknown ['warp']" in capsys.readouterr().err
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "no.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "no.json")]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert main(["up", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
+    assert main(["up", "--port", "0", "--services", "predictor", "--model", str(tmp_path / "no.msgpack")]) == 2
     assert "pickassist train" in capsys.readouterr().err
     # read at launch: refused with the file's own fault, not by a service restarted for good
     (tmp_path / "bad.json").write_text("{not json")
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "bad.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "bad.json")]) == 2
     assert "bad.json: line 1, column 2: not valid JSON" in capsys.readouterr().err
     (tmp_path / "nope.json").write_text('{"task": "NOPE"}')
-    assert main(["up", "--services", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
     assert "task 'NOPE' is not one of" in capsys.readouterr().err
     (tmp_path / "bad.msgpack").write_bytes(b"garbage")
-    assert main(["up", "--services", "predictor", "--model", str(tmp_path / "bad.msgpack")]) == 2
+    assert main(["up", "--port", "0", "--services", "predictor", "--model", str(tmp_path / "bad.msgpack")]) == 2
     assert "bad.msgpack: not a PickAssist model file" in capsys.readouterr().err
-    assert main(["run", "world", "--scenario", str(tmp_path / "nope.json")]) == 2
+    assert main(["run", "world", "--connect", "tcp/127.0.0.1:9", "--scenario", str(tmp_path / "nope.json")]) == 2
     assert "task 'NOPE' is not one of" in capsys.readouterr().err
 
 
@@ -205,11 +207,11 @@ def test_up_from_another_directory_gives_the_services_absolute_paths(tmp_path, m
 
     monkeypatch.setattr(pickassist.launcher, "Launcher", Stop)
     monkeypatch.chdir(tmp_path)
-    assert main(["up", "--services", "world,recorder"]) == 2
+    assert main(["up", "--port", "0", "--services", "world,recorder"]) == 2
     assert seen[-1].scenario == str(REPO / "scenarios" / "ocwc_env5.json")
     assert seen[-1].runs_dir == str(tmp_path / "runs")
     shutil.copy(REPO / "scenarios" / "ocwc_env5.json", tmp_path / "mine.json")
-    assert main(["up", "--services", "world", "--scenario", "mine.json", "--runs", "rec"]) == 2
+    assert main(["up", "--port", "0", "--services", "world", "--scenario", "mine.json", "--runs", "rec"]) == 2
     assert seen[-1].scenario == str(tmp_path / "mine.json") and seen[-1].runs_dir == str(tmp_path / "rec")
     assert "stopped before starting" in capsys.readouterr().err
 
