@@ -429,7 +429,9 @@ def test_configs_are_local_and_never_scout():
         assert raw["scouting"]["multicast"]["enabled"] is False, name
         gossip = raw["scouting"]["gossip"]
         if raw["mode"] == "router":  # routers learn of the routers they connect to, one hop
-            assert gossip == {"enabled": True, "multihop": False}, (name, gossip)
+            # (and connect to none they learn of)
+            assert gossip == {"enabled": True, "multihop": False,
+                              "autoconnect": {"router": [], "peer": []}}, (name, gossip)
         else:
             assert raw["mode"] == "client" and gossip == {"enabled": False}, (name, raw["mode"], gossip)
         if name.startswith("compose-router"):  # in its container; compose publishes it on 127.0.0.1 only
