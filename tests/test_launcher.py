@@ -453,3 +453,32 @@ def test_interrupted_while_the_services_come_up_it_stops_those_it_started(tmp_pa
     assert calls == ["recorder", "tracker"] and first.exit_codes, out.getvalue()
     pid = int(re.search(r"started recorder \(pid (\d+)", out.getvalue())[1])
     assert not _alive(pid) and launcher.router is None
+
+
+def test_a_service_waiting_for_its_router_stops_once_its_launcher_is_gone():
+    """The launcher is the router: killed (SIGKILL, OOM) while a service still waited for
+    it, the service waited for good (the launcher-gone check was only in the run loop,
+    once connected).  Here the launcher PID it is given is not its parent: gone."""
+    import subprocess
+
+    from pickassist.bus.runtime import LAUNCHER_PID_ENV
+    from pickassist.bus.session import free_port
+
+    child = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(REPO)!r})
+        from pickassist.bus.runtime import Service
+        Service("tracker", connect=["tcp/127.0.0.1:{free_port()}"]).run()
+        print("run returned", flush=True)
+    """)
+    env = dict(os.environ, **{LAUNCHER_PID_ENV: str(os.getpid() + 1_000_000)})  # (no such parent)
+    proc = subprocess.Popen([sys.executable, "-c", child], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "run returned" in out, out
+    assert "is gone: stopping before its router came" in out, out

@@ -90,6 +90,17 @@ def as_received(messages: Iterable) -> list:
                      and stamped_too_far_ahead(m.message["stamp_ns"], m.log_time_ns))]
 
 
+class _StopOrOrphaned:
+    """``is_set()`` of a stop flag, or of the launcher being gone (what
+    :func:`~pickassist.bus.session.open_session` polls while it waits for the router)."""
+
+    def __init__(self, stop, launcher_gone: Callable[[], bool]):
+        self._stop, self._launcher_gone = stop, launcher_gone
+
+    def is_set(self) -> bool:
+        return self._stop.is_set() or self._launcher_gone()
+
+
 class _ServiceTag(logging.Filter):
     def __init__(self, service: str):
         super().__init__()
@@ -324,6 +335,8 @@ class Service:
         self.counters = Counters()
         self.diag_interval_s = diag_interval_s
         self.max_future_s = max_future_s
+        launcher = os.environ.get(LAUNCHER_PID_ENV)
+        self._launcher_pid = int(launcher) if launcher and launcher.isdigit() else None
         self.session: zenoh.Session | None = None
         self._publishers: list[Publisher] = []
         self._subs: list[Subscription] = []
@@ -522,8 +535,11 @@ class Service:
     def _open(self) -> bool:
         self.log.info("opening Zenoh session (%s, connect %s)", self.config.get("mode"),
                       self.config.get("connect", {}).get("endpoints"))
-        session = open_session(self.config, stop=self._stop, on_wait=self._waiting_for_router)
+        session = open_session(self.config, stop=_StopOrOrphaned(self._stop, self._launcher_gone),
+                               on_wait=self._waiting_for_router)
         if session is None:
+            if self._launcher_gone():
+                self.log.warning("launcher (pid %d) is gone: stopping before its router came", self._launcher_pid)
             return False
         self.session = session
         for pub in self._publishers:
@@ -537,6 +553,13 @@ class Service:
         self._declared.append(session.liveliness().declare_token(keys.alive_key(self.name, self.namespace)))
         self.log.info("running (namespace %r)", self.namespace)
         return True
+
+    def _launcher_gone(self) -> bool:
+        """Whether this service's launcher (:data:`LAUNCHER_PID_ENV`) is gone, killed without
+        a chance to stop it: a service of a cell nobody supervises any more stops too,
+        also while it still waits for the router (which was the launcher: it waited for
+        good)."""
+        return self._launcher_pid is not None and os.getppid() != self._launcher_pid
 
     def _waiting_for_router(self, waited_s: float) -> None:
         # a cell's services may start before its router: keep waiting, but say so
@@ -641,16 +664,12 @@ class Service:
                 return 0
             self._raise_priority()
             self._ready.set()
-            launcher = os.environ.get(LAUNCHER_PID_ENV)
-            launcher_pid = int(launcher) if launcher and launcher.isdigit() else None
             next_parent_check = 0.0
             while not self._stop.is_set():
-                if launcher_pid is not None and time.monotonic() >= next_parent_check:
+                if time.monotonic() >= next_parent_check:
                     next_parent_check = time.monotonic() + 1.0
-                    if os.getppid() != launcher_pid:
-                        # the launcher is gone (killed without a chance to stop us): a service
-                        # of a cell nobody supervises any more stops too
-                        self.log.warning("launcher (pid %d) is gone: stopping", launcher_pid)
+                    if self._launcher_gone():
+                        self.log.warning("launcher (pid %d) is gone: stopping", self._launcher_pid)
                         break
                 wait = self._run_timers()
                 self._wake.wait(wait)
