@@ -75,6 +75,25 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+@contextmanager
+def _signals_noted(flag: SignalFlag) -> Iterator[None]:
+    """Within (main thread only): SIGINT and SIGTERM raise ``flag`` instead of
+    KeyboardInterrupt, so a second Ctrl-C (or a CI job's second SIGTERM) during
+    :meth:`Launcher.stop` cannot cut it short: it aborted the stop in a child's grace, that
+    child was never killed, the later ones were not waited for and the router stayed open.
+    The handlers before are back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, lambda signum, frame: flag.raise_from_signal())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 @dataclass
 class Child:
     """One supervised service process."""
@@ -184,9 +203,17 @@ class Launcher:
             print(f"[{name}] {line}", file=self.out, flush=True)
 
     def _pump(self, child: Child, stream) -> None:
-        for line in iter(stream.readline, ""):
-            self.say(child.name, line.rstrip("\n"))
-        stream.close()
+        # Drains the child's pipe to its end whatever happens to a line: a pump that died
+        # left the pipe unread, and the child blocked in its next write once it was full
+        # (~64 KiB; an executor blocked in a log line publishes no robot/state).
+        try:
+            for line in iter(stream.readline, ""):
+                try:
+                    self.say(child.name, line.rstrip("\n"))
+                except (ValueError, OSError):  # our output closed (a scenario's cell.log after its run)
+                    pass
+        finally:
+            stream.close()
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -236,7 +263,10 @@ class Launcher:
         if child.niceness:
             env[rt.NICENESS_ENV] = str(child.niceness)  # applied once its session is open
         child.proc = subprocess.Popen(child.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, text=True, bufsize=1, cwd=REPO, env=env)
+                                      stdin=subprocess.DEVNULL, text=True, errors="backslashreplace",
+                                      bufsize=1, cwd=REPO, env=env)
+        # (a byte that is not UTF-8, from a C library's output, killed the pump with
+        # UnicodeDecodeError: shown as \xe8 instead)
         child.started_mono = time.monotonic()
         niced = f", nice {child.niceness}" if child.niceness else ""
         if rt.PRIORITY_ENV in env:
@@ -315,7 +345,16 @@ class Launcher:
         return False, time.monotonic() - t0, seen
 
     def stop(self) -> None:
-        """SIGTERM every child (reverse start order) by PID, SIGKILL after the grace period."""
+        """SIGTERM every child (reverse start order) by PID, SIGKILL after the grace period.
+        SIGINT and SIGTERM while it runs are noted, not raised (:func:`_signals_noted`):
+        stopping is what they ask for, and it goes on to the end."""
+        again = SignalFlag()
+        with _signals_noted(again):
+            self._stop_children()
+        if again.is_set():
+            self.say("launcher", "stopped (the signal that came while stopping asked for nothing more)")
+
+    def _stop_children(self) -> None:
         self._stopping.set()
         running = [c for c in reversed(self.children) if c.proc is not None and c.proc.poll() is None]
         for child in running:

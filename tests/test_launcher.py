@@ -482,3 +482,69 @@ def test_a_service_waiting_for_its_router_stops_once_its_launcher_is_gone():
             proc.wait()
     assert proc.returncode == 0 and "run returned" in out, out
     assert "is gone: stopping before its router came" in out, out
+
+
+def _launcher_with(script: str, **kw) -> Launcher:
+    """A launcher whose one child runs ``script`` (no router: ``_spawn`` alone)."""
+    launcher = Launcher(["recorder"], port=0, out=io.StringIO(), restart=False, **kw)
+    launcher.children[0].cmd = [sys.executable, "-c", textwrap.dedent(script)]
+    return launcher
+
+
+def test_a_childs_output_that_is_not_utf8_is_shown_and_its_pipe_kept_draining():
+    """One byte that is not UTF-8 (a C library's output) killed the output pump with
+    UnicodeDecodeError; the pipe, unread, filled and the child blocked in its next write."""
+    launcher = _launcher_with("""
+        import sys
+        sys.stdout.buffer.write(b"caf\\xe8\\n")
+        sys.stdout.flush()
+        for i in range(2000):  # ~200 KB: more than a pipe holds
+            print("x" * 100, flush=True)
+        print("done", flush=True)
+    """)
+    child = launcher.children[0]
+    launcher._spawn(child)
+    try:
+        assert child.proc.wait(timeout=20) == 0  # (blocked in a write: never)
+        launcher._threads[0].join(timeout=5)
+    finally:
+        if child.proc.poll() is None:
+            child.proc.kill()
+            child.proc.wait()
+    out = launcher.out.getvalue()
+    assert "[recorder] caf\\xe8" in out and out.rstrip().endswith("[recorder] done")
+
+
+def test_a_second_signal_while_stopping_does_not_cut_the_stop_short():
+    """Under sigterm_as_interrupt (scenario runs, up's start), a second SIGTERM or Ctrl-C
+    while stop() waited out a child's grace raised KeyboardInterrupt there: the child that
+    ignored SIGTERM was never killed."""
+    import threading
+
+    from pickassist.launcher import sigterm_as_interrupt
+
+    launcher = _launcher_with("""
+        import signal, time
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # (a service stuck in a C call)
+        print("ready", flush=True)
+        time.sleep(60)
+    """, grace_s=2.0)
+    child = launcher.children[0]
+    before = signal.signal(signal.SIGTERM, lambda s, f: None)  # a signal after the stop: harmless here
+    try:
+        launcher._spawn(child)
+        proc = child.proc
+        assert wait_until(lambda: "ready" in launcher.out.getvalue(), timeout_s=10.0)
+        threading.Timer(0.7, os.kill, (os.getpid(), signal.SIGTERM)).start()  # while it waits
+        with sigterm_as_interrupt():
+            launcher.stop()  # (raised KeyboardInterrupt)
+        # ended after its grace, as without the second signal (by the traceback request's
+        # SIGUSR2 here, which a plain Python child does not handle, or the SIGKILL after it)
+        assert proc.poll() in (-signal.SIGUSR2, -signal.SIGKILL)
+        out = launcher.out.getvalue()
+        assert "did not stop in 2 s: killing it" in out and "asked for nothing more" in out
+    finally:
+        signal.signal(signal.SIGTERM, before)
+        if child.proc is not None and child.proc.poll() is None:
+            child.proc.kill()
+            child.proc.wait()
