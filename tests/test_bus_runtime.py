@@ -516,3 +516,38 @@ def test_stop_ends_the_pump_threads_of_channel_subscriptions(zenoh_router, servi
     assert pumps and all(t.is_alive() for t in pumps)
     sub.stop()
     assert not any(t.is_alive() for t in pumps)
+
+
+class _FakeSample:  # what Subscription._on_sample reads of a zenoh.Sample
+    def __init__(self, key, payload):
+        self.key_expr = key
+        self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_a_timer_or_callback_raising_on_every_call_logs_one_traceback_then_counts(caplog):
+    """A world timer raising on every 2 ms call logged a full traceback each time: the
+    first is logged with its traceback, the next ones as one line with a count, at most
+    once per diag interval.  (No session: nothing is sent.)"""
+    svc = Service("flaky", namespace="t_flaky", diag_interval_s=0.2)
+
+    def broken_timer():
+        raise ValueError("timer always fails")
+
+    def broken_callback(payload, key, recv_ns):
+        raise KeyError("callback always fails")
+
+    svc.every(0.002, broken_timer)
+    sub = svc.subscribe("hands/right", broken_callback, raw=True)
+    with caplog.at_level("ERROR", logger="pickassist.service.flaky"):
+        t_end = time.monotonic() + 0.9
+        while time.monotonic() < t_end:
+            sub._on_sample(_FakeSample("t_flaky/hands/right", b"x"))
+            svc._dispatch(sub)
+            time.sleep(svc._run_timers())
+    for what, exc_type in ((f"timer {broken_timer!r}", "ValueError"), ("callback for t_flaky/hands/right", "KeyError")):
+        lines = [r for r in caplog.records if r.getMessage().startswith(what)]
+        assert lines and lines[0].exc_info and lines[0].exc_info[0].__name__ == exc_type, what
+        assert not any(r.exc_info for r in lines[1:]), what
+        assert 2 <= len(lines) - 1 <= 6, (what, [r.getMessage() for r in lines])  # one per 0.2 s
+        assert all(exc_type in r.getMessage() and "time(s) since" in r.getMessage() for r in lines[1:])
+    assert svc.counters.callback_errors > 100

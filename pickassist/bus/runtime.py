@@ -337,6 +337,7 @@ class Service:
         self._stopped = threading.Event()
         self._declared: list[Any] = []
         self._last_diag: dict[tuple[str, str], float] = {}
+        self._last_failure_log: dict[tuple[str, str], list] = {}  # (what, exception type) -> [when, unlogged]
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
         self.scheduling = "normal"  # or "nice <n>" (_lower_priority), "SCHED_FIFO <priority>" (_raise_priority)
@@ -460,6 +461,23 @@ class Service:
             self.report("warning" if code == "bad_input" else "error", code, reason, key=key, count=count)
         except Exception:  # noqa: BLE001 - reporting must never take the service down
             self.log.exception("could not report %s on %s", code, key)
+
+    def _log_failure(self, what: str, exc: Exception) -> None:
+        """Log that a callback or timer raised ``exc``: with its traceback the first time
+        (per callback or timer and exception type), then at most once per diag interval one
+        line with how many times since.  A timer of the world raising on every 2 ms call
+        logged a full traceback each time."""
+        now = time.monotonic()
+        entry = self._last_failure_log.get((what, type(exc).__name__))
+        if entry is None:
+            self._last_failure_log[(what, type(exc).__name__)] = [now, 0]
+            self.log.error("%s failed", what, exc_info=exc)
+            return
+        entry[1] += 1
+        if now - entry[0] >= self.diag_interval_s:
+            self.log.error("%s failed again, %d time(s) since its last report (%s: %s; traceback logged once)",
+                           what, entry[1], type(exc).__name__, exc)
+            entry[0], entry[1] = now, 0
 
     def status(self) -> dict:
         """Uptime and message counters (what the status queryable answers)."""
@@ -592,7 +610,7 @@ class Service:
                 sub.callback(*arg)
             except Exception as exc:  # noqa: BLE001 - a bug in a callback must not stop the service
                 self.counters.callback_errors += 1
-                self.log.exception("callback for %s failed", key)
+                self._log_failure(f"callback for {key}", exc)
                 self._problem(key, "callback_error", f"{type(exc).__name__}: {exc}")
             if self._timers and self._timers[0][0] <= time.monotonic():
                 self._run_timers()  # a due control tick goes before the next message
@@ -619,7 +637,7 @@ class Service:
                 fn()
             except Exception as exc:  # noqa: BLE001
                 self.counters.callback_errors += 1
-                self.log.exception("timer %r failed", fn)
+                self._log_failure(f"timer {fn!r}", exc)
                 self._problem(self._diag_pub.key, "callback_error", f"timer: {type(exc).__name__}: {exc}")
             nxt = due + period
             now = time.monotonic()
