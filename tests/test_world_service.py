@@ -163,3 +163,74 @@ def test_end_to_end_handover_in_simulation(zenoh_router):
         for s in (st, ex.service, world.service):
             s.stop()
         world.close()
+
+
+def _run_timers_until(svc, pred, limit_s):
+    t_end = time.monotonic() + limit_s
+    while not pred():
+        assert time.monotonic() < t_end, "timed out"
+        time.sleep(svc._run_timers())
+
+
+@pytest.mark.parametrize("when", ["mid-frame", "idle"])
+def test_a_dead_render_worker_stops_the_world_with_exit_status_1(when, caplog):
+    """A render worker that died (with a frame in flight, or between frames) froze the
+    world in a process still up: every 2 ms poll raised, no step, no truth, no frame of
+    either camera, a traceback per call.  The world cannot go on without the camera: it
+    says so once on diag/world and stops, exit status 1, for the launcher to restart it.
+    (No session here: the diagnostic is counted as dropped; the next test has a router.)"""
+    world = WorldService(ROOT / "scenarios" / "ohth_screwdriver.json", namespace="t_wdie", renderer="tiny")
+    svc = world.service
+    diag_key = svc._diag_pub.key
+    try:
+        _run_timers_until(svc, lambda: world.frames >= 4, 30.0)
+        if when == "mid-frame":
+            _run_timers_until(svc, lambda: world.pool.busy("scene"), 10.0)
+        else:
+            _run_timers_until(svc, lambda: not world.pool.busy("scene"), 10.0)
+        worker = world.pool._procs["scene"]  # the pool's own child, by its handle
+        worker.kill()
+        worker.join(5.0)
+        with caplog.at_level("ERROR", logger="pickassist.service.world"):
+            _run_timers_until(svc, svc._stop.is_set, 10.0)
+            for _ in range(200):  # the world does nothing more, and says nothing more
+                svc._run_timers()
+            frames = world.frames
+            time.sleep(0.05)
+            svc._run_timers()
+        assert world.failed and svc.exit_status == 1 and world.frames == frames
+        assert svc.counters.per_key[diag_key].dropped == 1  # one diagnostic
+        assert svc.counters.callback_errors == 0
+        errors = [r.getMessage() for r in caplog.records]
+        assert len(errors) == 1 and "render_worker_died: render worker scene" in errors[0], errors
+    finally:
+        world.close()
+
+
+def test_the_world_whose_render_worker_died_reports_it_and_its_run_returns_1(zenoh_router):
+    cfg = zenoh_router.client_config()
+    tester = Service("tester", cfg, namespace="t_wdie2")
+    diags: list = []
+    tester.subscribe("diagnostic", lambda msg, key: diags.append(msg), service="world")
+    c = Collector()
+    tester.subscribe("camera_frame", c.cb("scene"), name="scene", latest=False)
+    world = WorldService(ROOT / "scenarios" / "ohth_screwdriver.json", cfg, namespace="t_wdie2", renderer="tiny")
+    procs = list(world.pool._procs.values())
+    rc: list = []
+    runner = threading.Thread(target=lambda: rc.append(world.run()), daemon=True)
+    try:
+        tester.start()
+        runner.start()
+        assert wait_until(lambda: len(c.get("scene")) >= 2, 30.0)
+        world.pool._procs["scene"].kill()  # the pool's own child, by its handle
+        runner.join(15.0)
+        assert rc == [1]
+        assert wait_until(lambda: diags, 5.0)
+        assert [(d["level"], d["code"]) for d in diags] == [("error", "render_worker_died")]
+        assert "render worker scene" in diags[0]["message"] and "exit status 1" in diags[0]["message"]
+        assert world.pool is None and not any(p.is_alive() for p in procs)  # (closed by run())
+    finally:
+        world.service.stop()
+        runner.join(10.0)
+        world.close()
+        tester.stop()

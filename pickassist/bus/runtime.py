@@ -340,6 +340,7 @@ class Service:
         self._last_failure_log: dict[tuple[str, str], list] = {}  # (what, exception type) -> [when, unlogged]
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
+        self.exit_status = 0  # what run() returns: set by fail()
         self.scheduling = "normal"  # or "nice <n>" (_lower_priority), "SCHED_FIFO <priority>" (_raise_priority)
         self._diag_pub = self.publisher("diagnostic", service=self.name)
         compile_all()
@@ -648,7 +649,8 @@ class Service:
         return wait
 
     def run(self, install_signals: bool = True) -> int:
-        """Open the session, serve until :meth:`stop` (or SIGINT / SIGTERM), clean up; returns 0."""
+        """Open the session, serve until :meth:`stop` (or SIGINT / SIGTERM), clean up;
+        returns 0, or the exit status given to :meth:`fail`."""
         old = {}
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -678,7 +680,7 @@ class Service:
                         self._dispatch(sub)
                 if self._queries:
                     self._answer_queries()
-            return 0
+            return self.exit_status
         finally:
             self._close()
             for sig, handler in old.items():
@@ -711,6 +713,19 @@ class Service:
         if not self._stop.is_set():
             faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True, file=sys.stderr)
         self._stop.raise_from_signal()
+
+    def fail(self, code: str, message: str, exit_status: int = 1) -> None:
+        """Stop the service because it cannot go on (a render worker of the world died):
+        reported once on ``diag/<service>`` (level error), and :meth:`run` returns
+        ``exit_status`` instead of 0, so the launcher restarts the process.  Call it on the
+        service thread (a timer or callback); later calls only stop."""
+        if not self.exit_status:
+            self.exit_status = int(exit_status) or 1
+            try:
+                self.report("error", code, f"{message}; stopping (exit status {self.exit_status})")
+            except Exception:  # noqa: BLE001 - the stop must still happen
+                self.log.exception("could not report %s", code)
+        self.stop()
 
     def stop(self, join_s: float = 5.0) -> None:
         """Ask the service to stop; from another thread, also wait for it (up to ``join_s``)."""

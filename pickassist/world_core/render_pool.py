@@ -15,7 +15,11 @@ import time
 
 from pickassist.world_core.camera import Camera
 
-__all__ = ["RenderPool"]
+__all__ = ["RenderPool", "RenderWorkerError"]
+
+
+class RenderWorkerError(RuntimeError):
+    """A render worker has died or holds a frame over its time-out."""
 
 
 def _worker(conn, obstacle_size, camera: Camera, renderer: str, jpeg_quality: int) -> None:
@@ -74,13 +78,17 @@ class RenderPool:
         """Start rendering camera ``name`` at the scene state ``snapshot`` (it must be idle)."""
         if name in self._sent:
             raise RuntimeError(f"render worker {name} is still busy")
-        self._conns[name].send(snapshot)
+        try:
+            self._conns[name].send(snapshot)
+        except OSError as e:  # (BrokenPipeError: it died while idle)
+            raise RenderWorkerError(f"render worker {name} has died ({e or type(e).__name__})") from None
         self._sent[name] = time.monotonic()
 
     def poll(self, name: str, timeout_s: float = 0.0):
         """Camera ``name``'s encoded ``(jpeg, png16)`` if its frame is done, else None.
 
-        Raises RuntimeError when the worker has died or held a frame over ``self.timeout_s``.
+        Raises :class:`RenderWorkerError` when the worker has died or held a frame over
+        ``self.timeout_s`` (so does :meth:`submit` to a worker that has died).
         """
         if name not in self._sent:
             return None
@@ -88,11 +96,11 @@ class RenderPool:
         try:
             if not conn.poll(timeout_s):
                 if time.monotonic() - self._sent[name] > self.timeout_s:
-                    raise RuntimeError(f"render worker {name} did not answer within {self.timeout_s} s")
+                    raise RenderWorkerError(f"render worker {name} did not answer within {self.timeout_s} s")
                 return None
             out = conn.recv()
         except (EOFError, OSError) as e:
-            raise RuntimeError(f"render worker {name} has died ({e or type(e).__name__})") from None
+            raise RenderWorkerError(f"render worker {name} has died ({e or type(e).__name__})") from None
         del self._sent[name]
         return out
 

@@ -19,6 +19,7 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.world_core.frame_clock import FrameClock
+from pickassist.world_core.render_pool import RenderWorkerError
 from pickassist.world_core.scenario import load_scenario
 from pickassist.world_core.sim import WorldSim
 
@@ -95,6 +96,7 @@ class WorldService:
         svc.every(0.002, self._poll)
         self.frames = 0
         self._last_event = 0
+        self.failed = False  # a render worker died: the service stops (exit status 1)
 
     def _on_state(self, msg: dict, key: str) -> None:
         self._state = msg
@@ -102,6 +104,19 @@ class WorldService:
             self.sim.on_robot_state(msg)
 
     def _poll(self) -> None:
+        if self.failed:
+            return
+        try:
+            self._poll_cameras()
+        except RenderWorkerError as exc:
+            # The world cannot go on without a camera it is configured for, and its frame
+            # never comes: stop with exit status 1, and the launcher restarts the process
+            # (workers and all).  (Raising on here stopped the simulation, its truth and
+            # every camera, the process still up, a traceback logged every 2 ms.)
+            self.failed = True
+            self.service.fail("render_worker_died", f"{exc}: the world cannot go on without that camera")
+
+    def _poll_cameras(self) -> None:
         if self.pool is not None:
             for name in list(self._pending):
                 encoded = self.pool.poll(name)
