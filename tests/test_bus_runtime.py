@@ -551,3 +551,56 @@ def test_a_timer_or_callback_raising_on_every_call_logs_one_traceback_then_count
         assert 2 <= len(lines) - 1 <= 6, (what, [r.getMessage() for r in lines])  # one per 0.2 s
         assert all(exc_type in r.getMessage() and "time(s) since" in r.getMessage() for r in lines[1:])
     assert svc.counters.callback_errors > 100
+
+
+def test_a_diagnostic_from_a_close_hook_goes_out_without_a_traceback(zenoh_router, services, caplog):
+    """The recorder's close hook hands its last samples to its callback; one failing there
+    is reported on diag/<service>.  The publishers were undeclared before the hooks ran:
+    the put raised zenoh.ZError ("Undeclared publisher") and "could not report" logged a
+    traceback.  Now the publishers are undeclared after the hooks and the report goes out."""
+    cfg = zenoh_router.client_config()
+    diags: list = []
+    watcher = Service("watcher", cfg, namespace="t_hook")
+    watcher.subscribe("diagnostic", lambda msg, key: diags.append(msg), service="closer")
+    svc = Service("closer", cfg, namespace="t_hook")
+    services += [watcher, svc]
+
+    def failing(payload, key, recv_ns):
+        raise RuntimeError("cannot write this one")
+
+    sub = svc.subscribe("hands/right", failing, raw=True)
+
+    def drain():  # like the recorder's _finish: a sample still queued at the stop
+        sub._on_sample(_FakeSample("t_hook/hands/right", b"x"))
+        svc.dispatch_pending(sub)
+
+    svc.on_close(drain)
+    watcher.start()
+    svc.start()
+    time.sleep(0.5)  # (the watcher's subscription reaches the router)
+    with caplog.at_level("ERROR", logger="pickassist.service.closer"):
+        svc.stop()
+    assert not [r.getMessage() for r in caplog.records if "could not report" in r.getMessage()
+                or "close hook" in r.getMessage()]
+    assert svc.counters.per_key[svc._diag_pub.key].published == 1
+    assert wait_until(lambda: diags, 5.0)
+    assert diags[0]["code"] == "callback_error" and "cannot write this one" in diags[0]["message"]
+
+
+def test_a_publish_racing_the_close_is_a_counted_drop():
+    """A publish on another thread whose put comes just after the close undeclared the
+    publisher (Zenoh raises ZError "Undeclared publisher") is dropped and counted."""
+    svc = Service("racer", namespace="t_race")
+    pub = svc.publisher("hand_observation", side="right")
+
+    class ClosedMeanwhile:
+        def put(self, payload):
+            pub._zpub = None  # the close, between the publish's read and its put
+            raise zenoh.ZError("Undeclared publisher")
+
+    pub._zpub = ClosedMeanwhile()
+    assert pub.publish(_hand(1)) is False
+    assert svc.counters.per_key[pub.key].dropped == 1 and svc.counters.per_key[pub.key].published == 0
+    pub._zpub = type("Broken", (), {"put": lambda self, payload: (_ for _ in ()).throw(zenoh.ZError("other"))})()
+    with pytest.raises(zenoh.ZError):  # a declared publisher's error is not hidden
+        pub.publish(_hand(2))

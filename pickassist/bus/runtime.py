@@ -207,7 +207,13 @@ class Publisher:
         if zpub is None:
             counters.dropped += 1
             return False
-        zpub.put(payload)
+        try:
+            zpub.put(payload)
+        except zenoh.ZError:
+            if self._zpub is zpub:
+                raise
+            counters.dropped += 1  # undeclared meanwhile: the service is closing
+            return False
         counters.published += 1
         return True
 
@@ -336,6 +342,7 @@ class Service:
         self._ready = threading.Event()
         self._stopped = threading.Event()
         self._declared: list[Any] = []
+        self._declared_outputs: list[Any] = []  # publishers and their tokens: undeclared after the close hooks
         self._last_diag: dict[tuple[str, str], float] = {}
         self._last_failure_log: dict[tuple[str, str], list] = {}  # (what, exception type) -> [when, unlogged]
         self._start_mono = time.monotonic()
@@ -415,9 +422,10 @@ class Service:
 
     def on_close(self, fn: Callable[[], Any]) -> None:
         """Call ``fn()`` when the service stops, once its subscriptions are undeclared and
-        before its Zenoh session closes (the recorder writes what it still holds and
-        closes its file there: a session close that hangs until the launcher's SIGKILL
-        then costs the recording nothing)."""
+        before its publishers are (what ``fn`` publishes goes out) and its Zenoh session
+        closes (the recorder writes what it still holds and closes its file there: a
+        session close that hangs until the launcher's SIGKILL then costs the recording
+        nothing)."""
         self._on_close.append(fn)
 
     def dispatch_pending(self, sub: "Subscription") -> None:
@@ -534,8 +542,8 @@ class Service:
     # --- lifecycle -------------------------------------------------------------------
     def _declare_publisher(self, pub: Publisher) -> None:
         pub._declare(self.session)
-        self._declared.append(pub._zpub)
-        self._declared.append(self.session.liveliness().declare_token(
+        self._declared_outputs.append(pub._zpub)
+        self._declared_outputs.append(self.session.liveliness().declare_token(
             keys.publisher_token_key(self.name, pub.local_key, self.namespace)))
 
     def _open(self) -> bool:
@@ -739,13 +747,22 @@ class Service:
     def running(self) -> bool:
         return self._ready.is_set() and not self._stopped.is_set()
 
-    def _close(self) -> None:
-        for obj in reversed(self._declared):
+    @staticmethod
+    def _undeclare(objs: list) -> None:
+        for obj in reversed(objs):
             try:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - already gone with the session
                 pass
-        self._declared.clear()
+        objs.clear()
+
+    def _close(self) -> None:
+        # Input first (liveliness token, status queryable, subscriptions): the close hooks
+        # see what came before the stop and nothing after.  The publishers stay declared
+        # through the hooks: a hook's diagnostic (the recorder's drain, a callback failing
+        # there) goes out, where a put on an undeclared publisher raised ("Undeclared
+        # publisher") and the report failed with a traceback.
+        self._undeclare(self._declared)
         for sub in self._subs:
             sub._join_pump(timeout_s=2.0)
         for fn in self._on_close:
@@ -754,7 +771,8 @@ class Service:
             except Exception:  # noqa: BLE001 - the session must still close
                 self.log.exception("close hook %r failed", fn)
         for pub in self._publishers:
-            pub._zpub = None
+            pub._zpub = None  # (before the undeclare: a publish now is a counted drop)
+        self._undeclare(self._declared_outputs)
         session, self.session = self.session, None
         if session is not None:
             t0 = time.monotonic()
