@@ -296,11 +296,11 @@ HANGING_STOP_SCRIPT = textwrap.dedent("""
 
 
 @contextlib.contextmanager
-def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIPE):
-    """``python -c script <router port>`` once its service ``name`` is alive; killed (by
-    its PID) on the way out if the test left it running."""
+def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIPE, args: tuple = ()):
+    """``python -c script <router port> [args]`` once its service ``name`` is alive; killed
+    (by its PID) on the way out if the test left it running."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", script, str(router.port)], env=env,
+    proc = subprocess.Popen([sys.executable, "-c", script, str(router.port), *args], env=env,
                             stdout=stdout, stderr=subprocess.PIPE, text=True)
     s = None
     try:
@@ -604,3 +604,39 @@ def test_a_publish_racing_the_close_is_a_counted_drop():
     pub._zpub = type("Broken", (), {"put": lambda self, payload: (_ for _ in ()).throw(zenoh.ZError("other"))})()
     with pytest.raises(zenoh.ZError):  # a declared publisher's error is not hidden
         pub.publish(_hand(2))
+
+
+HANG_AFTER_RUN_SCRIPT = textwrap.dedent("""
+    import atexit, sys, time
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import client_config
+    svc = Service("aftersvc", client_config(int(sys.argv[1])))
+
+    def hang_after_the_service():  # the world closing its render workers, an exit handler
+        print("hanging", flush=True)
+        time.sleep(2.5)
+
+    if sys.argv[2] == "atexit":
+        atexit.register(hang_after_the_service)
+    rc = svc.run()
+    if sys.argv[2] == "after-run":
+        hang_after_the_service()
+    sys.exit(rc)
+""")
+
+
+@pytest.mark.parametrize("where", ["after-run", "atexit"])
+def test_the_traceback_signal_still_dumps_after_run_returns(zenoh_router, where):
+    """run()'s finally unregistered TRACEBACK_SIGNAL: the launcher's SIGUSR2 at the end of
+    its grace then ended a process hanging after run() (or in the interpreter's exit)
+    without a traceback.  It stays registered until the process exits."""
+    from pickassist.bus.runtime import TRACEBACK_SIGNAL
+
+    with _alive_service_process(HANG_AFTER_RUN_SCRIPT, zenoh_router, "aftersvc", args=(where,)) as proc:
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.stdout.readline().strip() == "hanging"
+        time.sleep(0.3)
+        os.kill(proc.pid, TRACEBACK_SIGNAL)
+        _, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, (proc.returncode, err[-2000:])
+        assert "most recent call first" in err and "in hang_after_the_service" in err, err[-2000:]

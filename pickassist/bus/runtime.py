@@ -290,7 +290,8 @@ TRACEBACK_SIGNAL = signal.SIGUSR2
 (``faulthandler``, in C: also while the main thread is inside a C call that holds the
 GIL, where no Python signal handler runs, so SIGTERM cannot arm :data:`STOP_DEADLINE_S`).
 The launcher sends it to a child still running at the end of its grace, before SIGKILL.
-A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
+Registered by :meth:`Service.run` (in the main thread) for the rest of the process: also
+after ``run()`` returns and through the interpreter's exit.  A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
 that is the executor's protective-stop reset."""
 
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
@@ -693,8 +694,9 @@ class Service:
             self._close()
             for sig, handler in old.items():
                 signal.signal(sig, handler)
-            if old:
-                faulthandler.unregister(TRACEBACK_SIGNAL)
+            # TRACEBACK_SIGNAL stays registered: what runs after run() returns (the world
+            # closing its render workers) and the interpreter's exit can hang too, and an
+            # unregistered SIGUSR2 ended the process without a word.
             self._stopped.set()
 
     def start(self, wait_ready_s: float | None = 10.0) -> "Service":
@@ -712,7 +714,11 @@ class Service:
     def _stop_on_signal(self) -> None:
         """SIGINT / SIGTERM: stop, and exit :data:`STOP_DEADLINE_S` later whatever is
         still running (its threads' tracebacks go to stderr first); the deadline holds
-        through the interpreter's own exit.
+        after :meth:`run` returns and through the interpreter's exit (atexit handlers,
+        threads joined, modules torn down) until the interpreter disables faulthandler,
+        the last step of its finalisation: a hang after that (in a C or Rust exit
+        handler) is not ended by it, and there :data:`TRACEBACK_SIGNAL` ends the process
+        (its default action) with no traceback to print.
 
         Takes no lock (:mod:`pickassist.signal_flag`): ``_wake.set()`` here, inside the
         loop's ``_wake.wait()``, waited for the lock its own thread held (a world at the
