@@ -117,6 +117,42 @@ def test_the_recording_is_complete_before_the_session_closes(zenoh_router, tmp_p
         rec.stop()
 
 
+def test_a_stop_over_a_large_backlog_closes_a_complete_file_within_the_deadline(zenoh_router, tmp_path):
+    """The stop's drain wrote every queued message (up to QUEUE_DEPTH, a million): a slow
+    writer or a large backlog took it past STOP_DEADLINE_S, whose exit cut the file before
+    its summary and footer.  It writes until STOP_DRAIN_S after the stop, closes the file
+    and counts the rest as unwritten (run-end metadata, diag/recorder)."""
+    from pickassist.bus.runtime import STOP_DEADLINE_S
+    from services.recorder.recorder import STOP_DRAIN_S
+
+    rec = Recorder(tmp_path / "run.mcap", zenoh_router.client_config())
+    payload = encode("hand_observation", example("hand_observation", seq=0))
+    write = rec.writer.write
+
+    def slow_write(*args, **kwargs):  # ~1 ms a message: 6000 would take over 6 s
+        time.sleep(0.001)
+        write(*args, **kwargs)
+
+    n = 6000
+    try:
+        rec.start()
+        rec.writer.write = slow_write
+        for _ in range(n):  # queued, as the pump thread queues what Zenoh received
+            rec._sub.buffer.append((time.time_ns(), "hands/right", payload))
+        t0 = time.monotonic()
+        rec.stop(join_s=20.0)
+        took = time.monotonic() - t0
+    finally:
+        rec.stop()
+    assert STOP_DRAIN_S <= took < STOP_DEADLINE_S - 0.5, took
+    s = summary(rec.path)
+    assert s["complete"], s["problem"]
+    unwritten = int(s["metadata"]["pickassist.run_end"]["unwritten"])
+    assert unwritten > 0 and s["messages"] == rec.writer.message_count
+    assert rec.writer.message_count + unwritten == n
+    assert rec.service.counters.per_key[rec.service._diag_pub.key].published == 1  # reported
+
+
 RECORDER_CMD = [sys.executable, "-m", "services.recorder", "--flush-interval", "0.5", "--seed", "world=7"]
 
 

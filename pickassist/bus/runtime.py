@@ -349,6 +349,7 @@ class Service:
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
         self.exit_status = 0  # what run() returns: set by fail()
+        self.stop_began_mono: float | None = None  # when stop() was called or the loop saw the stop
         self.scheduling = "normal"  # or "nice <n>" (_lower_priority), "SCHED_FIFO <priority>" (_raise_priority)
         self._diag_pub = self.publisher("diagnostic", service=self.name)
         compile_all()
@@ -429,11 +430,14 @@ class Service:
         nothing)."""
         self._on_close.append(fn)
 
-    def dispatch_pending(self, sub: "Subscription") -> None:
+    def dispatch_pending(self, sub: "Subscription", until_mono: float | None = None) -> int:
         """Hand every sample ``sub`` still holds to its callback (from an :meth:`on_close`
-        hook: what came in before the stop)."""
-        while sub.buffer:
-            self._dispatch(sub)
+        hook: what came in before the stop), or those it gets to before ``time.monotonic()``
+        reaches ``until_mono``; returns how many are left undispatched."""
+        until = float("inf") if until_mono is None else until_mono
+        while sub.buffer and self._dispatch(sub, until):
+            pass
+        return len(sub.buffer)
 
     def every(self, period_s: float, fn: Callable[[], Any]) -> None:
         """Call ``fn()`` on the service thread every ``period_s`` seconds (wall clock)."""
@@ -576,17 +580,26 @@ class Service:
         self._queries.append(query)  # answered on the service thread
         self._wake.set()
 
-    def _dispatch(self, sub: Subscription) -> None:
+    def _dispatch(self, sub: Subscription, until: float | None = None) -> bool:
+        """Dispatch what ``sub`` holds now; False if it stopped before the end: the service
+        is stopping (``until`` None: the loop), or ``time.monotonic()`` reached ``until``."""
         # Only what is queued now, with due timers run between messages: a callback slower
         # than its stream's rate (the executor's plan checks under CPU contention) would
         # otherwise keep this loop busy and starve the timers - a 1.37 s gap in the
-        # executor's 100 Hz control loop, measured in a covering run.
+        # executor's 100 Hz control loop, measured in a covering run.  And not on past a
+        # stop: a recorder's backlog of a million messages held its stop past the deadline.
         buf = sub.buffer
+        stop = self._stop
         for _ in range(len(buf)):
+            if until is None:
+                if stop.is_set():
+                    return False
+            elif time.monotonic() >= until:
+                return False
             try:
                 recv_ns, key, payload = buf.popleft()
             except IndexError:
-                return
+                return True
             c = self.counters.per_key[key]
             c.received += 1
             if sub.raw:
@@ -624,6 +637,7 @@ class Service:
                 self._problem(key, "callback_error", f"{type(exc).__name__}: {exc}")
             if self._timers and self._timers[0][0] <= time.monotonic():
                 self._run_timers()  # a due control tick goes before the next message
+        return True
 
     def _answer_queries(self) -> None:
         while self._queries:
@@ -743,6 +757,8 @@ class Service:
 
     def stop(self, join_s: float = 5.0) -> None:
         """Ask the service to stop; from another thread, also wait for it (up to ``join_s``)."""
+        if self.stop_began_mono is None:
+            self.stop_began_mono = time.monotonic()
         self._stop.set()
         self._wake.set()
         t = self._thread
@@ -763,6 +779,8 @@ class Service:
         objs.clear()
 
     def _close(self) -> None:
+        if self.stop_began_mono is None:  # (a signal: the loop saw it within 0.1 s)
+            self.stop_began_mono = time.monotonic()
         # Input first (liveliness token, status queryable, subscriptions): the close hooks
         # see what came before the stop and nothing after.  The publishers stay declared
         # through the hooks: a hook's diagnostic (the recorder's drain, a callback failing

@@ -14,11 +14,12 @@ import datetime as _dt
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import json5
 
-from pickassist.bus.runtime import Service
+from pickassist.bus.runtime import STOP_DEADLINE_S, Service
 from pickassist.bus.session import json5_reason, load_config, public_config
 from pickassist.errors import UserError
 from pickassist.paths import input_file, output_file, output_folder, read_text, refuse_existing
@@ -29,6 +30,12 @@ from pickassist.recording.writer import RecordingWriter
 QUEUE_DEPTH = 1_000_000
 #: Samples Zenoh itself may hold for the recorder before it applies back-pressure.
 ZENOH_FIFO = 200_000
+
+STOP_DRAIN_S = 2.5
+"""On stop, the recorder writes what it still holds for at most this long after the stop
+began, then closes the file (summary, footer) and counts the rest as unwritten: well inside
+:data:`~pickassist.bus.runtime.STOP_DEADLINE_S`, whose exit would cut the file before its
+summary (with up to :data:`QUEUE_DEPTH` messages queued, the drain could outlast it)."""
 
 
 def default_path(directory: str | os.PathLike = "runs", namespace: str | None = None) -> Path:
@@ -85,8 +92,14 @@ class Recorder:
         and the recording lost its last half second: the task's last status.)"""
         if self.writer.closed:
             return
-        self.service.dispatch_pending(self._sub)
-        self.writer.close({"dropped": self.service.counters.total("dropped")})
+        began = self.service.stop_began_mono or time.monotonic()
+        unwritten = self.service.dispatch_pending(self._sub, until_mono=began + STOP_DRAIN_S)
+        self.writer.close({"dropped": self.service.counters.total("dropped"), "unwritten": unwritten})
+        if unwritten:
+            self.service.report("warning", "unwritten_at_stop",
+                                f"{unwritten} messages received before the stop left unwritten: the file is "
+                                f"closed {STOP_DRAIN_S:g} s after the stop, within its {STOP_DEADLINE_S:g} s "
+                                f"deadline ({self.writer.message_count} written)", count=unwritten)
         if not self.service.wait_ready(0):
             # Never connected (no router, a bad configuration): nothing was recorded, and the
             # empty file left at --out would refuse the retry ("exists").
