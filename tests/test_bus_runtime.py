@@ -640,3 +640,42 @@ def test_the_traceback_signal_still_dumps_after_run_returns(zenoh_router, where)
         _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, (proc.returncode, err[-2000:])
         assert "most recent call first" in err and "in hang_after_the_service" in err, err[-2000:]
+
+
+def test_a_ring_counts_each_drop_on_the_key_of_the_message_it_evicted():
+    """A ring on a wildcard subscription (the latest of several keys) evicts its oldest
+    message, maybe of another key: the drop was counted on the incoming message's key.
+    Per key, messages handed on plus drops counted equal messages received, also with the
+    service thread taking messages while they come in."""
+    svc = Service("ringsvc", namespace="")
+    got: list = []
+    sub = svc.subscribe("**", lambda payload, key, recv_ns: got.append(key), raw=True, depth=1)
+    sub._on_sample(_FakeSample("a/x", b"1"))
+    sub._on_sample(_FakeSample("b/y", b"2"))  # evicts a/x's
+    assert svc.counters.per_key["a/x"].dropped == 1 and svc.counters.per_key["b/y"].dropped == 0
+    svc._dispatch(sub)
+    assert got == ["b/y"]
+
+    got.clear()
+    svc.counters.per_key.clear()
+    n = 40_000
+    done = threading.Event()
+
+    def consume():
+        while not done.is_set() or sub.buffer:
+            if sub.buffer:
+                svc._dispatch(sub)
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # (switch threads often: the race shows in a short run)
+    consumer = threading.Thread(target=consume)
+    try:
+        consumer.start()
+        for i in range(n):
+            sub._on_sample(_FakeSample("a/x" if i % 2 else "b/y", b"p"))
+    finally:
+        done.set()
+        consumer.join(30.0)
+        sys.setswitchinterval(interval)
+    for key in ("a/x", "b/y"):
+        assert got.count(key) + svc.counters.per_key[key].dropped == n // 2, key

@@ -242,7 +242,15 @@ class Subscription:
             item = (time.time_ns(), str(sample.key_expr), sample.payload.to_bytes())
             buf = self.buffer
             if len(buf) >= self.depth:
-                self.service.counters.per_key[item[1]].dropped += 1
+                # Evict the oldest here, not by the deque's maxlen, to count the drop on
+                # the evicted message's key (another key, on a wildcard subscription),
+                # and only if the service thread has not taken it meanwhile.
+                try:
+                    evicted = buf.popleft()
+                except IndexError:
+                    pass
+                else:
+                    self.service.counters.per_key[evicted[1]].dropped += 1
             buf.append(item)
             self.service._wake.set()
         except Exception:  # noqa: BLE001 - never let anything escape into Zenoh
