@@ -296,11 +296,11 @@ HANGING_STOP_SCRIPT = textwrap.dedent("""
 
 
 @contextlib.contextmanager
-def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIPE):
-    """``python -c script <router port>`` once its service ``name`` is alive; killed (by
-    its PID) on the way out if the test left it running."""
+def _alive_service_process(script: str, router, name: str, stdout=subprocess.PIPE, args: tuple = ()):
+    """``python -c script <router port> [args]`` once its service ``name`` is alive; killed
+    (by its PID) on the way out if the test left it running."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", script, str(router.port)], env=env,
+    proc = subprocess.Popen([sys.executable, "-c", script, str(router.port), *args], env=env,
                             stdout=stdout, stderr=subprocess.PIPE, text=True)
     s = None
     try:
@@ -516,3 +516,166 @@ def test_stop_ends_the_pump_threads_of_channel_subscriptions(zenoh_router, servi
     assert pumps and all(t.is_alive() for t in pumps)
     sub.stop()
     assert not any(t.is_alive() for t in pumps)
+
+
+class _FakeSample:  # what Subscription._on_sample reads of a zenoh.Sample
+    def __init__(self, key, payload):
+        self.key_expr = key
+        self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_a_timer_or_callback_raising_on_every_call_logs_one_traceback_then_counts(caplog):
+    """A world timer raising on every 2 ms call logged a full traceback each time: the
+    first is logged with its traceback, the next ones as one line with a count, at most
+    once per diag interval.  (No session: nothing is sent.)"""
+    svc = Service("flaky", namespace="t_flaky", diag_interval_s=0.2)
+
+    def broken_timer():
+        raise ValueError("timer always fails")
+
+    def broken_callback(payload, key, recv_ns):
+        raise KeyError("callback always fails")
+
+    svc.every(0.002, broken_timer)
+    sub = svc.subscribe("hands/right", broken_callback, raw=True)
+    with caplog.at_level("ERROR", logger="pickassist.service.flaky"):
+        t_end = time.monotonic() + 0.9
+        while time.monotonic() < t_end:
+            sub._on_sample(_FakeSample("t_flaky/hands/right", b"x"))
+            svc._dispatch(sub)
+            time.sleep(svc._run_timers())
+    for what, exc_type in ((f"timer {broken_timer!r}", "ValueError"), ("callback for t_flaky/hands/right", "KeyError")):
+        lines = [r for r in caplog.records if r.getMessage().startswith(what)]
+        assert lines and lines[0].exc_info and lines[0].exc_info[0].__name__ == exc_type, what
+        assert not any(r.exc_info for r in lines[1:]), what
+        assert 2 <= len(lines) - 1 <= 6, (what, [r.getMessage() for r in lines])  # one per 0.2 s
+        assert all(exc_type in r.getMessage() and "time(s) since" in r.getMessage() for r in lines[1:])
+    assert svc.counters.callback_errors > 100
+
+
+def test_a_diagnostic_from_a_close_hook_goes_out_without_a_traceback(zenoh_router, services, caplog):
+    """The recorder's close hook hands its last samples to its callback; one failing there
+    is reported on diag/<service>.  The publishers were undeclared before the hooks ran:
+    the put raised zenoh.ZError ("Undeclared publisher") and "could not report" logged a
+    traceback.  Now the publishers are undeclared after the hooks and the report goes out."""
+    cfg = zenoh_router.client_config()
+    diags: list = []
+    watcher = Service("watcher", cfg, namespace="t_hook")
+    watcher.subscribe("diagnostic", lambda msg, key: diags.append(msg), service="closer")
+    svc = Service("closer", cfg, namespace="t_hook")
+    services += [watcher, svc]
+
+    def failing(payload, key, recv_ns):
+        raise RuntimeError("cannot write this one")
+
+    sub = svc.subscribe("hands/right", failing, raw=True)
+
+    def drain():  # like the recorder's _finish: a sample still queued at the stop
+        sub._on_sample(_FakeSample("t_hook/hands/right", b"x"))
+        svc.dispatch_pending(sub)
+
+    svc.on_close(drain)
+    watcher.start()
+    svc.start()
+    time.sleep(0.5)  # (the watcher's subscription reaches the router)
+    with caplog.at_level("ERROR", logger="pickassist.service.closer"):
+        svc.stop()
+    assert not [r.getMessage() for r in caplog.records if "could not report" in r.getMessage()
+                or "close hook" in r.getMessage()]
+    assert svc.counters.per_key[svc._diag_pub.key].published == 1
+    assert wait_until(lambda: diags, 5.0)
+    assert diags[0]["code"] == "callback_error" and "cannot write this one" in diags[0]["message"]
+
+
+def test_a_publish_racing_the_close_is_a_counted_drop():
+    """A publish on another thread whose put comes just after the close undeclared the
+    publisher (Zenoh raises ZError "Undeclared publisher") is dropped and counted."""
+    svc = Service("racer", namespace="t_race")
+    pub = svc.publisher("hand_observation", side="right")
+
+    class ClosedMeanwhile:
+        def put(self, payload):
+            pub._zpub = None  # the close, between the publish's read and its put
+            raise zenoh.ZError("Undeclared publisher")
+
+    pub._zpub = ClosedMeanwhile()
+    assert pub.publish(_hand(1)) is False
+    assert svc.counters.per_key[pub.key].dropped == 1 and svc.counters.per_key[pub.key].published == 0
+    pub._zpub = type("Broken", (), {"put": lambda self, payload: (_ for _ in ()).throw(zenoh.ZError("other"))})()
+    with pytest.raises(zenoh.ZError):  # a declared publisher's error is not hidden
+        pub.publish(_hand(2))
+
+
+HANG_AFTER_RUN_SCRIPT = textwrap.dedent("""
+    import atexit, sys, time
+    from pickassist.bus.runtime import Service
+    from pickassist.bus.session import client_config
+    svc = Service("aftersvc", client_config(int(sys.argv[1])))
+
+    def hang_after_the_service():  # the world closing its render workers, an exit handler
+        print("hanging", flush=True)
+        time.sleep(2.5)
+
+    if sys.argv[2] == "atexit":
+        atexit.register(hang_after_the_service)
+    rc = svc.run()
+    if sys.argv[2] == "after-run":
+        hang_after_the_service()
+    sys.exit(rc)
+""")
+
+
+@pytest.mark.parametrize("where", ["after-run", "atexit"])
+def test_the_traceback_signal_still_dumps_after_run_returns(zenoh_router, where):
+    """run()'s finally unregistered TRACEBACK_SIGNAL: the launcher's SIGUSR2 at the end of
+    its grace then ended a process hanging after run() (or in the interpreter's exit)
+    without a traceback.  It stays registered until the process exits."""
+    from pickassist.bus.runtime import TRACEBACK_SIGNAL
+
+    with _alive_service_process(HANG_AFTER_RUN_SCRIPT, zenoh_router, "aftersvc", args=(where,)) as proc:
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.stdout.readline().strip() == "hanging"
+        time.sleep(0.3)
+        os.kill(proc.pid, TRACEBACK_SIGNAL)
+        _, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, (proc.returncode, err[-2000:])
+        assert "most recent call first" in err and "in hang_after_the_service" in err, err[-2000:]
+
+
+def test_a_ring_counts_each_drop_on_the_key_of_the_message_it_evicted():
+    """A ring on a wildcard subscription (the latest of several keys) evicts its oldest
+    message, maybe of another key: the drop was counted on the incoming message's key.
+    Per key, messages handed on plus drops counted equal messages received, also with the
+    service thread taking messages while they come in."""
+    svc = Service("ringsvc", namespace="")
+    got: list = []
+    sub = svc.subscribe("**", lambda payload, key, recv_ns: got.append(key), raw=True, depth=1)
+    sub._on_sample(_FakeSample("a/x", b"1"))
+    sub._on_sample(_FakeSample("b/y", b"2"))  # evicts a/x's
+    assert svc.counters.per_key["a/x"].dropped == 1 and svc.counters.per_key["b/y"].dropped == 0
+    svc._dispatch(sub)
+    assert got == ["b/y"]
+
+    got.clear()
+    svc.counters.per_key.clear()
+    n = 40_000
+    done = threading.Event()
+
+    def consume():
+        while not done.is_set() or sub.buffer:
+            if sub.buffer:
+                svc._dispatch(sub)
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # (switch threads often: the race shows in a short run)
+    consumer = threading.Thread(target=consume)
+    try:
+        consumer.start()
+        for i in range(n):
+            sub._on_sample(_FakeSample("a/x" if i % 2 else "b/y", b"p"))
+    finally:
+        done.set()
+        consumer.join(30.0)
+        sys.setswitchinterval(interval)
+    for key in ("a/x", "b/y"):
+        assert got.count(key) + svc.counters.per_key[key].dropped == n // 2, key

@@ -218,7 +218,13 @@ class Publisher:
         if zpub is None:
             counters.dropped += 1
             return False
-        zpub.put(payload)
+        try:
+            zpub.put(payload)
+        except zenoh.ZError:
+            if self._zpub is zpub:
+                raise
+            counters.dropped += 1  # undeclared meanwhile: the service is closing
+            return False
         counters.published += 1
         return True
 
@@ -247,7 +253,15 @@ class Subscription:
             item = (time.time_ns(), str(sample.key_expr), sample.payload.to_bytes())
             buf = self.buffer
             if len(buf) >= self.depth:
-                self.service.counters.per_key[item[1]].dropped += 1
+                # Evict the oldest here, not by the deque's maxlen, to count the drop on
+                # the evicted message's key (another key, on a wildcard subscription),
+                # and only if the service thread has not taken it meanwhile.
+                try:
+                    evicted = buf.popleft()
+                except IndexError:
+                    pass
+                else:
+                    self.service.counters.per_key[evicted[1]].dropped += 1
             buf.append(item)
             self.service._wake.set()
         except Exception:  # noqa: BLE001 - never let anything escape into Zenoh
@@ -295,7 +309,8 @@ TRACEBACK_SIGNAL = signal.SIGUSR2
 (``faulthandler``, in C: also while the main thread is inside a C call that holds the
 GIL, where no Python signal handler runs, so SIGTERM cannot arm :data:`STOP_DEADLINE_S`).
 The launcher sends it to a child still running at the end of its grace, before SIGKILL.
-A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
+Registered by :meth:`Service.run` (in the main thread) for the rest of the process: also
+after ``run()`` returns and through the interpreter's exit.  A cell run's executor was killed that way without a line after SIGTERM.  Not SIGUSR1:
 that is the executor's protective-stop reset."""
 
 LAUNCHER_PID_ENV = "PICKASSIST_LAUNCHER_PID"
@@ -349,9 +364,13 @@ class Service:
         self._ready = threading.Event()
         self._stopped = threading.Event()
         self._declared: list[Any] = []
+        self._declared_outputs: list[Any] = []  # publishers and their tokens: undeclared after the close hooks
         self._last_diag: dict[tuple[str, str], float] = {}
+        self._last_failure_log: dict[tuple[str, str], list] = {}  # (what, exception type) -> [when, unlogged]
         self._start_mono = time.monotonic()
         self._thread: threading.Thread | None = None
+        self.exit_status = 0  # what run() returns: set by fail()
+        self.stop_began_mono: float | None = None  # when stop() was called or the loop saw the stop
         self.scheduling = "normal"  # or "nice <n>" (_lower_priority), "SCHED_FIFO <priority>" (_raise_priority)
         self._diag_pub = self.publisher("diagnostic", service=self.name)
         compile_all()
@@ -426,16 +445,20 @@ class Service:
 
     def on_close(self, fn: Callable[[], Any]) -> None:
         """Call ``fn()`` when the service stops, once its subscriptions are undeclared and
-        before its Zenoh session closes (the recorder writes what it still holds and
-        closes its file there: a session close that hangs until the launcher's SIGKILL
-        then costs the recording nothing)."""
+        before its publishers are (what ``fn`` publishes goes out) and its Zenoh session
+        closes (the recorder writes what it still holds and closes its file there: a
+        session close that hangs until the launcher's SIGKILL then costs the recording
+        nothing)."""
         self._on_close.append(fn)
 
-    def dispatch_pending(self, sub: "Subscription") -> None:
+    def dispatch_pending(self, sub: "Subscription", until_mono: float | None = None) -> int:
         """Hand every sample ``sub`` still holds to its callback (from an :meth:`on_close`
-        hook: what came in before the stop)."""
-        while sub.buffer:
-            self._dispatch(sub)
+        hook: what came in before the stop), or those it gets to before ``time.monotonic()``
+        reaches ``until_mono``; returns how many are left undispatched."""
+        until = float("inf") if until_mono is None else until_mono
+        while sub.buffer and self._dispatch(sub, until):
+            pass
+        return len(sub.buffer)
 
     def every(self, period_s: float, fn: Callable[[], Any]) -> None:
         """Call ``fn()`` on the service thread every ``period_s`` seconds (wall clock)."""
@@ -473,6 +496,23 @@ class Service:
             self.report("warning" if code == "bad_input" else "error", code, reason, key=key, count=count)
         except Exception:  # noqa: BLE001 - reporting must never take the service down
             self.log.exception("could not report %s on %s", code, key)
+
+    def _log_failure(self, what: str, exc: Exception) -> None:
+        """Log that a callback or timer raised ``exc``: with its traceback the first time
+        (per callback or timer and exception type), then at most once per diag interval one
+        line with how many times since.  A timer of the world raising on every 2 ms call
+        logged a full traceback each time."""
+        now = time.monotonic()
+        entry = self._last_failure_log.get((what, type(exc).__name__))
+        if entry is None:
+            self._last_failure_log[(what, type(exc).__name__)] = [now, 0]
+            self.log.error("%s failed", what, exc_info=exc)
+            return
+        entry[1] += 1
+        if now - entry[0] >= self.diag_interval_s:
+            self.log.error("%s failed again, %d time(s) since its last report (%s: %s; traceback logged once)",
+                           what, entry[1], type(exc).__name__, exc)
+            entry[0], entry[1] = now, 0
 
     def status(self) -> dict:
         """Uptime and message counters (what the status queryable answers)."""
@@ -528,8 +568,8 @@ class Service:
     # --- lifecycle -------------------------------------------------------------------
     def _declare_publisher(self, pub: Publisher) -> None:
         pub._declare(self.session)
-        self._declared.append(pub._zpub)
-        self._declared.append(self.session.liveliness().declare_token(
+        self._declared_outputs.append(pub._zpub)
+        self._declared_outputs.append(self.session.liveliness().declare_token(
             keys.publisher_token_key(self.name, pub.local_key, self.namespace)))
 
     def _open(self) -> bool:
@@ -571,17 +611,26 @@ class Service:
         self._queries.append(query)  # answered on the service thread
         self._wake.set()
 
-    def _dispatch(self, sub: Subscription) -> None:
+    def _dispatch(self, sub: Subscription, until: float | None = None) -> bool:
+        """Dispatch what ``sub`` holds now; False if it stopped before the end: the service
+        is stopping (``until`` None: the loop), or ``time.monotonic()`` reached ``until``."""
         # Only what is queued now, with due timers run between messages: a callback slower
         # than its stream's rate (the executor's plan checks under CPU contention) would
         # otherwise keep this loop busy and starve the timers - a 1.37 s gap in the
-        # executor's 100 Hz control loop, measured in a covering run.
+        # executor's 100 Hz control loop, measured in a covering run.  And not on past a
+        # stop: a recorder's backlog of a million messages held its stop past the deadline.
         buf = sub.buffer
+        stop = self._stop
         for _ in range(len(buf)):
+            if until is None:
+                if stop.is_set():
+                    return False
+            elif time.monotonic() >= until:
+                return False
             try:
                 recv_ns, key, payload = buf.popleft()
             except IndexError:
-                return
+                return True
             c = self.counters.per_key[key]
             c.received += 1
             if sub.raw:
@@ -615,10 +664,11 @@ class Service:
                 sub.callback(*arg)
             except Exception as exc:  # noqa: BLE001 - a bug in a callback must not stop the service
                 self.counters.callback_errors += 1
-                self.log.exception("callback for %s failed", key)
+                self._log_failure(f"callback for {key}", exc)
                 self._problem(key, "callback_error", f"{type(exc).__name__}: {exc}")
             if self._timers and self._timers[0][0] <= time.monotonic():
                 self._run_timers()  # a due control tick goes before the next message
+        return True
 
     def _answer_queries(self) -> None:
         while self._queries:
@@ -642,7 +692,7 @@ class Service:
                 fn()
             except Exception as exc:  # noqa: BLE001
                 self.counters.callback_errors += 1
-                self.log.exception("timer %r failed", fn)
+                self._log_failure(f"timer {fn!r}", exc)
                 self._problem(self._diag_pub.key, "callback_error", f"timer: {type(exc).__name__}: {exc}")
             nxt = due + period
             now = time.monotonic()
@@ -653,7 +703,8 @@ class Service:
         return wait
 
     def run(self, install_signals: bool = True) -> int:
-        """Open the session, serve until :meth:`stop` (or SIGINT / SIGTERM), clean up; returns 0."""
+        """Open the session, serve until :meth:`stop` (or SIGINT / SIGTERM), clean up;
+        returns 0, or the exit status given to :meth:`fail`."""
         old = {}
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -679,13 +730,14 @@ class Service:
                         self._dispatch(sub)
                 if self._queries:
                     self._answer_queries()
-            return 0
+            return self.exit_status
         finally:
             self._close()
             for sig, handler in old.items():
                 signal.signal(sig, handler)
-            if old:
-                faulthandler.unregister(TRACEBACK_SIGNAL)
+            # TRACEBACK_SIGNAL stays registered: what runs after run() returns (the world
+            # closing its render workers) and the interpreter's exit can hang too, and an
+            # unregistered SIGUSR2 ended the process without a word.
             self._stopped.set()
 
     def start(self, wait_ready_s: float | None = 10.0) -> "Service":
@@ -703,7 +755,11 @@ class Service:
     def _stop_on_signal(self) -> None:
         """SIGINT / SIGTERM: stop, and exit :data:`STOP_DEADLINE_S` later whatever is
         still running (its threads' tracebacks go to stderr first); the deadline holds
-        through the interpreter's own exit.
+        after :meth:`run` returns and through the interpreter's exit (atexit handlers,
+        threads joined, modules torn down) until the interpreter disables faulthandler,
+        the last step of its finalisation: a hang after that (in a C or Rust exit
+        handler) is not ended by it, and there :data:`TRACEBACK_SIGNAL` ends the process
+        (its default action) with no traceback to print.
 
         Takes no lock (:mod:`pickassist.signal_flag`): ``_wake.set()`` here, inside the
         loop's ``_wake.wait()``, waited for the lock its own thread held (a world at the
@@ -713,8 +769,23 @@ class Service:
             faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True, file=sys.stderr)
         self._stop.raise_from_signal()
 
+    def fail(self, code: str, message: str, exit_status: int = 1) -> None:
+        """Stop the service because it cannot go on (a render worker of the world died):
+        reported once on ``diag/<service>`` (level error), and :meth:`run` returns
+        ``exit_status`` instead of 0, so the launcher restarts the process.  Call it on the
+        service thread (a timer or callback); later calls only stop."""
+        if not self.exit_status:
+            self.exit_status = int(exit_status) or 1
+            try:
+                self.report("error", code, f"{message}; stopping (exit status {self.exit_status})")
+            except Exception:  # noqa: BLE001 - the stop must still happen
+                self.log.exception("could not report %s", code)
+        self.stop()
+
     def stop(self, join_s: float = 5.0) -> None:
         """Ask the service to stop; from another thread, also wait for it (up to ``join_s``)."""
+        if self.stop_began_mono is None:
+            self.stop_began_mono = time.monotonic()
         self._stop.set()
         self._wake.set()
         t = self._thread
@@ -725,13 +796,24 @@ class Service:
     def running(self) -> bool:
         return self._ready.is_set() and not self._stopped.is_set()
 
-    def _close(self) -> None:
-        for obj in reversed(self._declared):
+    @staticmethod
+    def _undeclare(objs: list) -> None:
+        for obj in reversed(objs):
             try:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - already gone with the session
                 pass
-        self._declared.clear()
+        objs.clear()
+
+    def _close(self) -> None:
+        if self.stop_began_mono is None:  # (a signal: the loop saw it within 0.1 s)
+            self.stop_began_mono = time.monotonic()
+        # Input first (liveliness token, status queryable, subscriptions): the close hooks
+        # see what came before the stop and nothing after.  The publishers stay declared
+        # through the hooks: a hook's diagnostic (the recorder's drain, a callback failing
+        # there) goes out, where a put on an undeclared publisher raised ("Undeclared
+        # publisher") and the report failed with a traceback.
+        self._undeclare(self._declared)
         for sub in self._subs:
             sub._join_pump(timeout_s=2.0)
         for fn in self._on_close:
@@ -740,7 +822,8 @@ class Service:
             except Exception:  # noqa: BLE001 - the session must still close
                 self.log.exception("close hook %r failed", fn)
         for pub in self._publishers:
-            pub._zpub = None
+            pub._zpub = None  # (before the undeclare: a publish now is a counted drop)
+        self._undeclare(self._declared_outputs)
         session, self.session = self.session, None
         if session is not None:
             t0 = time.monotonic()
