@@ -947,6 +947,70 @@ def test_a_new_box_in_the_way_of_an_own_move_stops_it_and_the_move_goes_on_check
         assert "approach" in failed[0]["detail"] and "clearance" in failed[0]["detail"], failed[0]["detail"]
 
 
+@pytest.mark.parametrize("steps", [0, 1, 2])
+def test_a_new_box_in_the_way_of_an_own_move_just_started_from_rest_stops_it(arm, steps):
+    """The box comes in the approach's first control steps, the arm still under the
+    follower's rest speed (the move's reference starts 20 ms ahead): the motion it is about
+    to make is re-checked all the same, and it stops instead of driving into the box
+    (33.5 mm inside it, the protective stop latched, when at rest meant going nowhere)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    t = T0
+    for _ in range(steps + 1):
+        core.step(t)
+        t += DT
+    assert core.subtask == "PUO" and core.follower.at_rest and core.follower.traj is not None
+    core.on_obstacle(_box_msg(tool + [0.0, 0.0, 0.04], [0.12, 0.12, 0.2], seq=2), t)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "stopped_for_obstacle" and "approach move" in d["message"] for d in diags), diags
+    least = np.inf
+    for _ in range(300):
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+        if core.task is None:
+            break
+    assert not core.pstop.active, core.pstop.reason
+    assert core.task is None and least > core.cfg.live_min_clearance  # refused from rest: PUO failed
+
+
+def test_a_new_box_drops_a_pending_blend_check_with_the_arm_at_rest(arm):
+    """A newer plan's blend check finished against the old box while the arm rests at the
+    end of the plan it followed; a box then comes on the new plan's path: the plan waiting
+    for its check is dropped (it was checked against the old box), not taken into the box."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.0, 0.0, 0.001], down_quat(), down_quat(), t, 3.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    for _ in range(30):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    here = core.tcp_position
+    goal = here + [0.20, 0.0, -0.10]
+    tt, pp, oo, _ = segment(here, goal, down_quat(), down_quat(), t + 40_000_000, 1.2)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver"), t).ok
+    while core._blend is not None and not core._blend[0].finished:
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert core._blend is not None and core._blend[0].finished and core._blend[0].verdict is None
+    assert core.follower.at_rest
+    core.on_obstacle(_box_msg((here + goal) / 2, [0.08, 0.08, 0.08], seq=2), t)
+    assert core._blend is None and core._blend_next is None
+    least = np.inf
+    for _ in range(100):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+    assert not core.pstop.active, core.pstop.reason
+    assert least > core.cfg.safety.min_clearance
+
+
 def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
     """Every plan/robot of the hand-over is rejected (here: out of the workspace); once the
     person's hand rests at the hand-over point the executor brings the tool to it on its

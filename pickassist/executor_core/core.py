@@ -374,43 +374,48 @@ class ExecutorCore(OwnMoves):
                                     f"{size}) confidence {float(msg.get('confidence', 1.0)):.2f}, contains the "
                                     f"robot's {link} ({d * 1000:.0f} mm): measured with the arm; kept the "
                                     f"previous box", every=20)
-            if old is not None and self.scene.obstacle is box:
+            if self.scene.obstacle is box:  # (taken: checked against no box before, or another)
                 self._recheck_motion(seq, now_ns)
 
     def _recheck_motion(self, seq, now: int) -> None:
-        """The box in use has changed while the arm moves: what it does was checked against
-        the old box.  The motion it makes from here on
-        (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the blend check
-        simulates it) is checked against the new box at the blend's margin; if it is not
-        clear the arm stops smoothly.  Following plans (or meeting a hand in HO/OC), it
-        waits for a plan checked against the new box; plans waiting for their blend check
-        were checked against the old box: dropped (the next plan comes within ~0.1 s).  On
-        one of the executor's own moves (pick-up, put-down, retreat, CO-R's meeting move),
-        the stage makes its move again from where the arm came to rest, checked against
-        the new box (``_Stage.resume``), and fails if that is refused.
+        """The box in use has changed: what the arm does was checked against the old box.
+        Plans waiting for their blend check were checked against the old box: dropped,
+        whatever the arm does (the next plan comes within ~0.1 s).  The motion the arm makes
+        from here on (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the
+        blend check simulates it) is checked against the new box at the blend's margin,
+        whenever the arm moves or its reference still will (:meth:`JointFollower.moves_after`:
+        an own move just started, its reference 20 ms ahead, or a plan that holds still and
+        then moves, with the arm at rest now), during a task; if it is not clear the arm
+        stops smoothly.  Following plans (or meeting a hand in HO/OC), it waits for a plan
+        checked against the new box.  On one of the executor's own moves (pick-up,
+        put-down, retreat, CO-R's meeting move), the stage makes its move again from where
+        the arm came to rest, checked against the new box (``_Stage.resume``), and fails if
+        that is refused.
 
         A covering run (OCWC seed 6, series 10 of issue 6): a box measured 3 cm longer
         towards the robot (the cloth hanging from the gripper at its edge, confidence 0.37)
         came while the arm followed a plan along that edge, checked against the box before;
         270 ms later the live check found a finger pad 10 mm from the new box and latched a
-        protective stop, which ended the task.
+        protective stop, which ended the task.  With an arm at rest (under 0.01 rad/s) not
+        re-checked, an own move that had just started drove 33.5 mm into a box that came in
+        its first steps, and a blend check made against the old box let a plan be taken
+        into the new one.
         """
-        stage = self._stage()
-        if (stage is None or self.paused or self.follower.traj is None or self.follower.stopping
-                or self.follower.at_rest or self.pstop.active):
-            return  # (an arm at rest goes nowhere: the live check watches it once it moves)
-        follows_plans = isinstance(stage, _FollowPlans)
-        if follows_plans:
-            self._blend = self._blend_next = None
-        bad = motion_clearance(self.follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
+        self._blend = self._blend_next = None
+        follower = self.follower
+        if (self._stage() is None or self.paused or follower.traj is None or follower.stopping
+                or self.pstop.active or not follower.moves_after(follower.last_t_ns or now)):
+            return  # (an arm its reference keeps at rest goes nowhere)
+        bad = motion_clearance(follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
                                self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
-        self.arm.set_joints(self.follower.q)
+        self.arm.set_joints(follower.q)
         if bad is None:
             return
-        self.follower.stop()
+        follower.stop()
         near = (f"would come {bad.details['distance_mm']} mm from the {bad.details['against']} "
                 f"({bad.details['link']}) with the new box")
-        if follows_plans:
+        stage = self._stage()
+        if isinstance(stage, _FollowPlans):
             self.paused = True
             self._diag("warning", "stopped_for_obstacle",
                        f"env/obstacle seq {seq}: the motion being followed {near}: stopping smoothly until "

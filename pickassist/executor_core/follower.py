@@ -195,6 +195,19 @@ class JointFollower:
     def at_rest(self) -> bool:
         return float(np.max(np.abs(self.qd))) < self.cfg.rest_speed
 
+    def moves_after(self, t_ns: int) -> bool:
+        """The arm moves, or its reference still will after ``t_ns``: a trajectory not yet
+        ended or a blend from the last one not yet over, whatever the arm's speed now (an
+        own move just started from rest, its reference 20 ms ahead; a plan that holds
+        still, then moves)."""
+        if not self.at_rest:
+            return True
+        if self.traj is None:
+            return False
+        blending = self._old is not None and self._blend_t0 is not None \
+            and t_ns < self._blend_t0 + int(self.cfg.blend_s * 1e9)
+        return t_ns < self.traj.end_ns or blending
+
     def reference(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Blended reference position and velocity at ``t_ns``."""
         q_new, v_new = self.traj.sample(t_ns)
