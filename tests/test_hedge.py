@@ -116,6 +116,47 @@ def test_a_hedge_no_decision_follows_goes_back_home(arm):
     np.testing.assert_allclose(core.tcp_position, core.home_pose[0], atol=0.01)
 
 
+@pytest.mark.parametrize("home", [False, True])
+def test_a_new_box_on_the_way_of_the_hedge_or_home_stops_the_arm(arm, home):
+    """The hedge and the move home after it run with no task: a box that comes on their
+    way re-checks them all the same, and the arm stops smoothly instead of going on into
+    it (30 mm inside the box, the protective stop latched, when only a task's motion was
+    re-checked)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.on_grasp(_grasps(), T0)
+    t = T0
+    core.step(t)
+    t += 10_000_000
+    core.on_intent(_intent(UNDECIDED), t)
+    if home:  # the hedge has ended and no task came: on the way back home
+        while core.follower.traj is None or core.follower.traj.end_ns > t or not core.follower.at_rest:
+            core.step(t)
+            t += 10_000_000
+        t = max(t, core._hedge_ns + core.cfg.hedge_timeout_ns)
+        core.step(t)
+        assert core._hedge_ns is None and core.follower.traj is not None and core.follower.traj.end_ns > t
+    traj = core.follower.traj
+    assert core.task is None and traj is not None
+    for _ in range(25):
+        core.step(t)
+        t += 10_000_000
+    end = core.arm.fk(traj.q[-1])[0]
+    core.arm.set_joints(core.follower.q)
+    assert not core.follower.at_rest
+    core.on_obstacle({"detected": True, "center": [float(v) for v in end], "size": [0.10, 0.10, 0.10],
+                      "confidence": 1.0, "seq": 2}, t)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "stopped_for_obstacle" and "no task" in d["message"] for d in diags), diags
+    assert core.follower.stopping
+    least = np.inf
+    for _ in range(200):
+        core.step(t)
+        t += 10_000_000
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+    assert not core.pstop.active, core.pstop.reason
+    assert core.follower.at_rest and least > core.cfg.live_min_clearance
+
+
 def test_no_hedge_while_something_is_held_or_a_fetch_is_as_likely(arm):
     for cfg, probs in [(ExecutorConfig(prepare="cloth"), UNDECIDED),
                        (ExecutorConfig(), {"OHTH_screw": 0.5, "OHTR_screwdriver": 0.5})]:

@@ -385,12 +385,14 @@ class ExecutorCore(OwnMoves):
         blend check simulates it) is checked against the new box at the blend's margin,
         whenever the arm moves or its reference still will (:meth:`JointFollower.moves_after`:
         an own move just started, its reference 20 ms ahead, or a plan that holds still and
-        then moves, with the arm at rest now), during a task; if it is not clear the arm
-        stops smoothly.  Following plans (or meeting a hand in HO/OC), it waits for a plan
-        checked against the new box.  On one of the executor's own moves (pick-up,
-        put-down, retreat, CO-R's meeting move), the stage makes its move again from where
-        the arm came to rest, checked against the new box (``_Stage.resume``), and fails if
-        that is refused.
+        then moves, with the arm at rest now), with a task or not (the hedge and the move
+        home after it); if it is not clear the arm stops smoothly.  Following plans (or
+        meeting a hand in HO/OC), it waits for a plan checked against the new box.  On one
+        of the executor's own moves (pick-up, put-down, retreat, CO-R's meeting move), the
+        stage makes its move again from where the arm came to rest, checked against the new
+        box (``_Stage.resume``), and fails if that is refused.  With no task it stays where
+        it came to rest (stopped on a hedge, it goes home at the hedge's timeout, on a move
+        checked against the new box).
 
         A covering run (OCWC seed 6, series 10 of issue 6): a box measured 3 cm longer
         towards the robot (the cloth hanging from the gripper at its edge, confidence 0.37)
@@ -399,12 +401,13 @@ class ExecutorCore(OwnMoves):
         protective stop, which ended the task.  With an arm at rest (under 0.01 rad/s) not
         re-checked, an own move that had just started drove 33.5 mm into a box that came in
         its first steps, and a blend check made against the old box let a plan be taken
-        into the new one.
+        into the new one; with no task not re-checked, a hedge ended 30 mm inside a box that
+        came on its way.
         """
         self._blend = self._blend_next = None
         follower = self.follower
-        if (self._stage() is None or self.paused or follower.traj is None or follower.stopping
-                or self.pstop.active or not follower.moves_after(follower.last_t_ns or now)):
+        if (self.paused or follower.traj is None or follower.stopping or self.pstop.active
+                or not follower.moves_after(follower.last_t_ns or now)):
             return  # (an arm its reference keeps at rest goes nowhere)
         bad = motion_clearance(follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
                                self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
@@ -415,7 +418,11 @@ class ExecutorCore(OwnMoves):
         near = (f"would come {bad.details['distance_mm']} mm from the {bad.details['against']} "
                 f"({bad.details['link']}) with the new box")
         stage = self._stage()
-        if isinstance(stage, _FollowPlans):
+        if stage is None:
+            self._diag("warning", "stopped_for_obstacle",
+                       f"env/obstacle seq {seq}: the arm's move with no task (the hedge, or home after "
+                       f"it) {near}: stopping smoothly", now)
+        elif isinstance(stage, _FollowPlans):
             self.paused = True
             self._diag("warning", "stopped_for_obstacle",
                        f"env/obstacle seq {seq}: the motion being followed {near}: stopping smoothly until "
