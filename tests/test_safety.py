@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pickassist.geometry import CELL, obstacle_box
+from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (
     ProtectiveStop,
@@ -264,6 +264,27 @@ def test_clearances_remembered_vouch_for_a_nearby_path_and_go_when_the_box_chang
         assert verdict is not None and verdict.details["distance_mm"] == _verdict_of_each(scene, first, cfg).details["distance_mm"]
     finally:
         scene.set_obstacle(box)
+
+
+def test_the_scene_version_counts_the_boxes_the_checks_see(arm):
+    """A new number whenever the box is replaced (by any change, its yaw alone too); the
+    box in use put back with its number is that scene again."""
+    box = obstacle_box(0.14, 0.185)
+    scene = SafetyScene(arm, box)
+    v0 = scene.version
+    turned = Box(box.center, box.size, np.pi / 2)
+    try:
+        scene.set_obstacle(turned)
+        v1 = scene.version
+        assert v1 != v0
+        scene.set_obstacle(box)
+        assert scene.version not in (v0, v1)  # the same box measured again: a new scene all the same
+        v2 = scene.version
+        scene.set_obstacle(turned)
+        scene.set_obstacle(box, v2)  # a measured box not taken: the one in use put back
+        assert scene.version == v2
+    finally:
+        scene.set_obstacle(None)
 
 
 def test_watchdog():

@@ -1873,6 +1873,45 @@ def test_a_prepared_first_move_is_not_used_once_the_grasp_has_changed(arm):
     np.testing.assert_allclose(end, g1, atol=2e-3)  # (the merged move ends on the grasp)
 
 
+def test_a_prepared_first_move_is_not_used_once_the_box_has_turned(arm):
+    """A box turned 90 degrees about its centre (the same centre and size) is a new scene
+    for the checks: the first move prepared against the box before is not made (it ran
+    10 mm into the turned box), the pick-up is planned against the turned one; a measured
+    box that is not taken leaves the prepared move as it was."""
+    from pickassist.geometry import Box
+
+    center, size = np.array([0.06, 0.23, 0.96]), np.array([0.04, 0.40, 0.10])
+    core = ExecutorCore(arm=arm, obstacle=Box(center, size, 0.0))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    t = T0
+    for _ in range(80):  # idle and at rest: the first move is prepared
+        core.step(t)
+        t += DT
+    ready = core._ready_moves["screwdriver"]
+    assert ready[1] is not None and core._ready_move_holds(ready, core.grasps["screwdriver"])
+    # the arm measured with the box (a box round the arm, confidence under the minimum): not taken
+    tcp = core.tcp_position
+    core.on_obstacle({"detected": True, "center": [float(v) for v in tcp], "size": [0.3, 0.3, 0.3],
+                      "confidence": 0.2, "seq": 2}, t)
+    assert core.scene.obstacle.size[0] == pytest.approx(size[0])
+    assert core._ready_move_holds(ready, core.grasps["screwdriver"])
+    core.on_obstacle({"detected": True, "center": [float(v) for v in center], "size": [float(v) for v in size],
+                      "yaw": float(np.pi / 2), "confidence": 1.0, "seq": 3}, t)
+    assert core.scene.obstacle.yaw == pytest.approx(np.pi / 2)
+    assert not core._ready_move_holds(ready, core.grasps["screwdriver"])
+    core.on_intent({"decided": "OHTH_screwdriver"}, t)
+    least = np.inf
+    for _ in range(300):
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+        if core.pstop.active or core.task is None or core._stage_i > 0:
+            break
+    assert core.first_moves_prepared == 0
+    assert not core.pstop.active, core.pstop.reason
+    assert least > core.cfg.live_min_clearance
+
+
 @pytest.mark.parametrize("revise_at", ["descent", "lift", "moving"])
 def test_a_revised_intent_before_the_grasp_replaces_the_pick_up(arm, revise_at):
     """The predictor revises its decision when the hand rests short of the decided task's

@@ -324,7 +324,7 @@ class ExecutorCore(OwnMoves):
             return
         box = Box(np.asarray(msg["center"], float), np.asarray(msg["size"], float),
                   float(msg.get("yaw", 0.0)))
-        old = self.scene.obstacle
+        old, old_version = self.scene.obstacle, self.scene.version
         if (old is None or np.max(np.abs(old.center - box.center)) > 0.005
                 or np.max(np.abs(old.size - box.size)) > 0.005 or abs(old.yaw - box.yaw) > 0.01):
             self.scene.set_obstacle(box)
@@ -360,16 +360,16 @@ class ExecutorCore(OwnMoves):
             seq, size = msg.get("seq"), np.round(box.size, 3).tolist()
             if shrunk:
                 share = float(np.prod(box.size)) / float(np.prod(old.size))
-                self._keep_obstacle(old, "obstacle_shrank", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_shrank", now_ns,
                                     f"env/obstacle seq {seq} (size {size}) lies inside the box in use (size "
                                     f"{np.round(old.size, 3).tolist()}) with {share * 100:.0f} % of its volume "
                                     f"during {self.task}: part of it hidden; kept the box in use")
             elif at_tool:
-                self._keep_obstacle(old, "obstacle_grew_at_tool", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_grew_at_tool", now_ns,
                                     f"env/obstacle seq {seq} (size {size}) grew towards the tool by the object "
                                     f"it holds or just handed over; kept the previous box")
             elif d < 0.0 and old is not None and (grown or unsure):
-                self._keep_obstacle(old, "obstacle_self_overlap", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_self_overlap", now_ns,
                                     f"env/obstacle seq {seq} (center {np.round(box.center, 3).tolist()}, size "
                                     f"{size}) confidence {float(msg.get('confidence', 1.0)):.2f}, contains the "
                                     f"robot's {link} ({d * 1000:.0f} mm): measured with the arm; kept the "
@@ -433,9 +433,10 @@ class ExecutorCore(OwnMoves):
                        f"env/obstacle seq {seq}: the {stage.label} move {near}: stopping smoothly, then "
                        f"moving on from there on a move checked against it", now)
 
-    def _keep_obstacle(self, old: Box, code: str, now_ns: int, why: str, every: int = 1) -> None:
-        """Go back to the box in use; report it (the first time and then every ``every``)."""
-        self.scene.set_obstacle(old)
+    def _keep_obstacle(self, old: Box, version: int, code: str, now_ns: int, why: str, every: int = 1) -> None:
+        """Go back to the box in use, the scene its checks saw (``version``); report it (the
+        first time and then every ``every``)."""
+        self.scene.set_obstacle(old, version)
         self.obstacles_rejected += 1
         if self.obstacles_rejected == 1 or self.obstacles_rejected % every == 0:
             self._diag("warning", code, f"{why} ({self.obstacles_rejected} so far)", now_ns)

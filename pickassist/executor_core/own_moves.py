@@ -415,11 +415,12 @@ class OwnMoves:
 
     def _first_move_key(self, grasp: dict) -> tuple:
         """What PUO's first move depends on, besides the joints: the grasp, the gripper,
-        the box."""
-        box = self.scene.obstacle
+        the scene as its checks saw it (:attr:`SafetyScene.version`: any box replaced, by
+        its centre, size or yaw; keyed on the centre and size alone, a prepared move ran
+        10 mm into a box turned 90 degrees about its centre)."""
         p = grasp["pose"]
         return (tuple(p["position"]), tuple(p["orientation"]), grasp["width"], self.gripper_width,
-                None if box is None else (box.center.tobytes(), box.size.tobytes()))
+                self.scene.version)
 
     def _ready_move_holds(self, ready, grasp: dict) -> bool:
         """A prepared first move (:meth:`_prepare_first_moves`) is still the one to make:

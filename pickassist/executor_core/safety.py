@@ -200,11 +200,23 @@ class SafetyScene:
         self.obstacle: Box | None = None
         self._obstacle_body: int | None = None
         self.memory = ClearanceMemory()
+        self.version = 0
+        """Counts the scenes the checks have seen: a new number whenever the obstacle box
+        is replaced, its number again when a box is put back (``set_obstacle(box,
+        version)``).  What was checked against the scene (a prepared first move) holds
+        while it is unchanged."""
+        self._versions = 0
         self.set_obstacle(obstacle)
 
-    def set_obstacle(self, box: Box | None) -> None:
-        """Replace the obstacle box (None removes it); the clearances remembered go."""
+    def set_obstacle(self, box: Box | None, version: int | None = None) -> None:
+        """Replace the obstacle box (None removes it); the clearances remembered go.
+        ``version``: the scene's :attr:`version` when ``box`` was in use before (a measured
+        box not taken, the box in use put back): the scene is that one again."""
         self.memory.clear()
+        if version is None:
+            self._versions += 1
+            version = self._versions
+        self.version = int(version)
         if self._obstacle_body is not None:
             pb.removeBody(self._obstacle_body, physicsClientId=self.arm.cid)
             self._obstacle_body = None
