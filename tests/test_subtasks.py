@@ -459,6 +459,45 @@ def test_stale_plan_dropped_unsafe_plan_stops(arm):
     assert core.mode == "paused" and core.follower.stopping
 
 
+def test_a_plan_that_comes_while_the_arm_stops_for_the_watchdog_waits_until_it_is_at_rest(arm):
+    """The plans went stale at speed (the watchdog's smooth stop); a plan that comes while
+    the arm still decelerates is checked and started once it is at rest, on a move onto it
+    from there: taken at once, the move from the moving arm (a joint path from rest) was
+    not what the arm did, which ran on and came back up to 42 mm from the path checked."""
+    from pickassist.executor_core.safety import sweep_samples
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.25, 0.0, -0.05], down_quat(), down_quat(), t + 20_000_000, 1.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    while not core.paused:  # no plan after it: stale after plan_timeout_ns, mid-way
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert core.follower.stopping and float(np.max(np.abs(core.follower.qd))) > 0.3
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [-0.30, 0.20, 0.10], down_quat(), down_quat(), t + 20_000_000, 1.5)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver"), t) is None
+    assert core.paused and core.follower.traj is None  # not taken while the arm moves
+    for _ in range(100):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        at_rest = core.follower.at_rest
+        core.step(t)
+        t += DT
+        if not core.paused:
+            break
+    assert not core.paused and at_rest and core.follower.traj is not None
+    checked = arm.tcp_positions(sweep_samples(arm, core.follower.traj.q, core.cfg.safety))
+    off = []
+    for _ in range(200):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+        off.append(float(np.min(np.linalg.norm(checked - core.tcp_position, axis=1))))
+    assert not core.pstop.active and max(off) < 0.005, max(off)
+
+
 def test_plans_of_another_task_or_subtask_are_not_followed(arm):
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)

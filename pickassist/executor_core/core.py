@@ -143,6 +143,9 @@ class ExecutorCore(OwnMoves):
         """A newer plan whose blend is being checked, and that check."""
         self._blend_next: _CheckedPlan | None = None
         """The newest plan waiting for that check to end."""
+        self._plan_at_rest: dict | None = None
+        """The newest plan that came while the arm was stopping (paused): tried once it is at
+        rest (:meth:`_try_plan`)."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         # and its times and TCP points (None where they do not match the times)
         self._newest_plan_path: tuple[np.ndarray, np.ndarray | None] | None = None
@@ -637,6 +640,10 @@ class ExecutorCore(OwnMoves):
             return
         if self._blend is not None and now >= self._blend[0].adopt_ns:
             self._take_blended(now)
+        if self._plan_at_rest is not None and (self.follower.at_rest or not self.paused):
+            msg, self._plan_at_rest = self._plan_at_rest, None
+            if self.paused and self._wants_plan(msg):
+                self._try_plan(msg, now)  # (checked now, from rest: refused if stale by now)
         obj = self.cfg.prepare
         if (obj is not None and not self._prepare_started and self.task is None
                 and self.held_object is None and obj in self.grasps
@@ -760,7 +767,7 @@ class ExecutorCore(OwnMoves):
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
         self._meeting_from_lift = None
         self.paused = False
-        self._pending_plan = None
+        self._pending_plan = self._plan_at_rest = None
 
     def _fail(self, reason: str, now: int) -> None:
         self._diag("error", "subtask_failed", f"{self.task}/{self.subtask}: {reason}", now)
@@ -786,9 +793,20 @@ class ExecutorCore(OwnMoves):
         self.outbox.append(("diagnostic", {"schema_version": 1, "stamp_ns": int(now), "service": "executor",
                                            "level": level, "code": code, "message": message[:4000]}))
 
-    def _try_plan(self, msg: dict, now: int) -> Verdict:
-        """Check a plan; on success follow it (blending), else report and keep still."""
+    def _try_plan(self, msg: dict, now: int) -> Verdict | None:
+        """Check a plan; on success follow it (blending), else report and keep still.
+
+        None: the arm is stopping (paused: the watchdog, a refused plan, a new box) and the
+        plan waits until it is at rest, to be checked and started from there (the newest
+        such plan, in the first control step at rest).  Started from the moving arm, the
+        move onto it (:meth:`_connected`, a joint path from rest) was not what the arm
+        did: it ran on, then came back, up to 42 mm from the path checked, and not blended
+        either (no blend check: nothing was being followed).
+        """
         self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
+        if self.paused and not self.follower.at_rest:
+            self._plan_at_rest = msg
+            return None
         msg = self._at_held_orientation(msg)
         v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
         self.last_verdict = v
