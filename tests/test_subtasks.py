@@ -459,6 +459,45 @@ def test_stale_plan_dropped_unsafe_plan_stops(arm):
     assert core.mode == "paused" and core.follower.stopping
 
 
+def test_a_plan_that_comes_while_the_arm_stops_for_the_watchdog_waits_until_it_is_at_rest(arm):
+    """The plans went stale at speed (the watchdog's smooth stop); a plan that comes while
+    the arm still decelerates is checked and started once it is at rest, on a move onto it
+    from there: taken at once, the move from the moving arm (a joint path from rest) was
+    not what the arm did, which ran on and came back up to 42 mm from the path checked."""
+    from pickassist.executor_core.safety import sweep_samples
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.25, 0.0, -0.05], down_quat(), down_quat(), t + 20_000_000, 1.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    while not core.paused:  # no plan after it: stale after plan_timeout_ns, mid-way
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert core.follower.stopping and float(np.max(np.abs(core.follower.qd))) > 0.3
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [-0.30, 0.20, 0.10], down_quat(), down_quat(), t + 20_000_000, 1.5)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver"), t) is None
+    assert core.paused and core.follower.traj is None  # not taken while the arm moves
+    for _ in range(100):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        at_rest = core.follower.at_rest
+        core.step(t)
+        t += DT
+        if not core.paused:
+            break
+    assert not core.paused and at_rest and core.follower.traj is not None
+    checked = arm.tcp_positions(sweep_samples(arm, core.follower.traj.q, core.cfg.safety))
+    off = []
+    for _ in range(200):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+        off.append(float(np.min(np.linalg.norm(checked - core.tcp_position, axis=1))))
+    assert not core.pstop.active and max(off) < 0.005, max(off)
+
+
 def test_plans_of_another_task_or_subtask_are_not_followed(arm):
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
@@ -945,6 +984,70 @@ def test_a_new_box_in_the_way_of_an_own_move_stops_it_and_the_move_goes_on_check
         failed = [e for e in events if e["state"] == "failed"]
         assert core.task is None and failed and failed[0]["subtask"] == "PUO"
         assert "approach" in failed[0]["detail"] and "clearance" in failed[0]["detail"], failed[0]["detail"]
+
+
+@pytest.mark.parametrize("steps", [0, 1, 2])
+def test_a_new_box_in_the_way_of_an_own_move_just_started_from_rest_stops_it(arm, steps):
+    """The box comes in the approach's first control steps, the arm still under the
+    follower's rest speed (the move's reference starts 20 ms ahead): the motion it is about
+    to make is re-checked all the same, and it stops instead of driving into the box
+    (33.5 mm inside it, the protective stop latched, when at rest meant going nowhere)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    tool = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", tool, 0.030), T0)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    t = T0
+    for _ in range(steps + 1):
+        core.step(t)
+        t += DT
+    assert core.subtask == "PUO" and core.follower.at_rest and core.follower.traj is not None
+    core.on_obstacle(_box_msg(tool + [0.0, 0.0, 0.04], [0.12, 0.12, 0.2], seq=2), t)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert any(d["code"] == "stopped_for_obstacle" and "approach move" in d["message"] for d in diags), diags
+    least = np.inf
+    for _ in range(300):
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+        if core.task is None:
+            break
+    assert not core.pstop.active, core.pstop.reason
+    assert core.task is None and least > core.cfg.live_min_clearance  # refused from rest: PUO failed
+
+
+def test_a_new_box_drops_a_pending_blend_check_with_the_arm_at_rest(arm):
+    """A newer plan's blend check finished against the old box while the arm rests at the
+    end of the plan it followed; a box then comes on the new plan's path: the plan waiting
+    for its check is dropped (it was checked against the old box), not taken into the box."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = _enter(core, "OHTR_screwdriver", "FO", T0)
+    here = core.tcp_position
+    tt, pp, oo, _ = segment(here, here + [0.0, 0.0, 0.001], down_quat(), down_quat(), t, 3.0)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTR_screwdriver"), t).ok
+    for _ in range(30):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    here = core.tcp_position
+    goal = here + [0.20, 0.0, -0.10]
+    tt, pp, oo, _ = segment(here, goal, down_quat(), down_quat(), t + 40_000_000, 1.2)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=2, task="OHTR_screwdriver"), t).ok
+    while core._blend is not None and not core._blend[0].finished:
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+    assert core._blend is not None and core._blend[0].finished and core._blend[0].verdict is None
+    assert core.follower.at_rest
+    core.on_obstacle(_box_msg((here + goal) / 2, [0.08, 0.08, 0.08], seq=2), t)
+    assert core._blend is None and core._blend_next is None
+    least = np.inf
+    for _ in range(100):
+        core.on_hand(_hand_msg(t, HO_POINT + [0.3, 0, 0]), t)
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+    assert not core.pstop.active, core.pstop.reason
+    assert least > core.cfg.safety.min_clearance
 
 
 def test_handover_with_no_acceptable_plan_meets_the_resting_hand(arm):
@@ -1807,6 +1910,45 @@ def test_a_prepared_first_move_is_not_used_once_the_grasp_has_changed(arm):
     end = core.arm.fk(core.follower.traj.q[-1])[0]
     core.arm.set_joints(core.follower.q)
     np.testing.assert_allclose(end, g1, atol=2e-3)  # (the merged move ends on the grasp)
+
+
+def test_a_prepared_first_move_is_not_used_once_the_box_has_turned(arm):
+    """A box turned 90 degrees about its centre (the same centre and size) is a new scene
+    for the checks: the first move prepared against the box before is not made (it ran
+    10 mm into the turned box), the pick-up is planned against the turned one; a measured
+    box that is not taken leaves the prepared move as it was."""
+    from pickassist.geometry import Box
+
+    center, size = np.array([0.06, 0.23, 0.96]), np.array([0.04, 0.40, 0.10])
+    core = ExecutorCore(arm=arm, obstacle=Box(center, size, 0.0))
+    core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
+    t = T0
+    for _ in range(80):  # idle and at rest: the first move is prepared
+        core.step(t)
+        t += DT
+    ready = core._ready_moves["screwdriver"]
+    assert ready[1] is not None and core._ready_move_holds(ready, core.grasps["screwdriver"])
+    # the arm measured with the box (a box round the arm, confidence under the minimum): not taken
+    tcp = core.tcp_position
+    core.on_obstacle({"detected": True, "center": [float(v) for v in tcp], "size": [0.3, 0.3, 0.3],
+                      "confidence": 0.2, "seq": 2}, t)
+    assert core.scene.obstacle.size[0] == pytest.approx(size[0])
+    assert core._ready_move_holds(ready, core.grasps["screwdriver"])
+    core.on_obstacle({"detected": True, "center": [float(v) for v in center], "size": [float(v) for v in size],
+                      "yaw": float(np.pi / 2), "confidence": 1.0, "seq": 3}, t)
+    assert core.scene.obstacle.yaw == pytest.approx(np.pi / 2)
+    assert not core._ready_move_holds(ready, core.grasps["screwdriver"])
+    core.on_intent({"decided": "OHTH_screwdriver"}, t)
+    least = np.inf
+    for _ in range(300):
+        core.step(t)
+        t += DT
+        least = min(least, core.scene.clearances(core.follower.q, core.cfg.safety)["obstacle"][0])
+        if core.pstop.active or core.task is None or core._stage_i > 0:
+            break
+    assert core.first_moves_prepared == 0
+    assert not core.pstop.active, core.pstop.reason
+    assert least > core.cfg.live_min_clearance
 
 
 @pytest.mark.parametrize("revise_at", ["descent", "lift", "moving"])

@@ -143,6 +143,9 @@ class ExecutorCore(OwnMoves):
         """A newer plan whose blend is being checked, and that check."""
         self._blend_next: _CheckedPlan | None = None
         """The newest plan waiting for that check to end."""
+        self._plan_at_rest: dict | None = None
+        """The newest plan that came while the arm was stopping (paused): tried once it is at
+        rest (:meth:`_try_plan`)."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
         # and its times and TCP points (None where they do not match the times)
         self._newest_plan_path: tuple[np.ndarray, np.ndarray | None] | None = None
@@ -324,7 +327,7 @@ class ExecutorCore(OwnMoves):
             return
         box = Box(np.asarray(msg["center"], float), np.asarray(msg["size"], float),
                   float(msg.get("yaw", 0.0)))
-        old = self.scene.obstacle
+        old, old_version = self.scene.obstacle, self.scene.version
         if (old is None or np.max(np.abs(old.center - box.center)) > 0.005
                 or np.max(np.abs(old.size - box.size)) > 0.005 or abs(old.yaw - box.yaw) > 0.01):
             self.scene.set_obstacle(box)
@@ -360,57 +363,69 @@ class ExecutorCore(OwnMoves):
             seq, size = msg.get("seq"), np.round(box.size, 3).tolist()
             if shrunk:
                 share = float(np.prod(box.size)) / float(np.prod(old.size))
-                self._keep_obstacle(old, "obstacle_shrank", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_shrank", now_ns,
                                     f"env/obstacle seq {seq} (size {size}) lies inside the box in use (size "
                                     f"{np.round(old.size, 3).tolist()}) with {share * 100:.0f} % of its volume "
                                     f"during {self.task}: part of it hidden; kept the box in use")
             elif at_tool:
-                self._keep_obstacle(old, "obstacle_grew_at_tool", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_grew_at_tool", now_ns,
                                     f"env/obstacle seq {seq} (size {size}) grew towards the tool by the object "
                                     f"it holds or just handed over; kept the previous box")
             elif d < 0.0 and old is not None and (grown or unsure):
-                self._keep_obstacle(old, "obstacle_self_overlap", now_ns,
+                self._keep_obstacle(old, old_version, "obstacle_self_overlap", now_ns,
                                     f"env/obstacle seq {seq} (center {np.round(box.center, 3).tolist()}, size "
                                     f"{size}) confidence {float(msg.get('confidence', 1.0)):.2f}, contains the "
                                     f"robot's {link} ({d * 1000:.0f} mm): measured with the arm; kept the "
                                     f"previous box", every=20)
-            if old is not None and self.scene.obstacle is box:
+            if self.scene.obstacle is box:  # (taken: checked against no box before, or another)
                 self._recheck_motion(seq, now_ns)
 
     def _recheck_motion(self, seq, now: int) -> None:
-        """The box in use has changed while the arm moves: what it does was checked against
-        the old box.  The motion it makes from here on
-        (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the blend check
-        simulates it) is checked against the new box at the blend's margin; if it is not
-        clear the arm stops smoothly.  Following plans (or meeting a hand in HO/OC), it
-        waits for a plan checked against the new box; plans waiting for their blend check
-        were checked against the old box: dropped (the next plan comes within ~0.1 s).  On
-        one of the executor's own moves (pick-up, put-down, retreat, CO-R's meeting move),
-        the stage makes its move again from where the arm came to rest, checked against
-        the new box (``_Stage.resume``), and fails if that is refused.
+        """The box in use has changed: what the arm does was checked against the old box.
+        Plans waiting for their blend check were checked against the old box: dropped,
+        whatever the arm does (the next plan comes within ~0.1 s).  The motion the arm makes
+        from here on (:func:`~pickassist.executor_core.blend_check.motion_clearance`, as the
+        blend check simulates it) is checked against the new box at the blend's margin,
+        whenever the arm moves or its reference still will (:meth:`JointFollower.moves_after`:
+        an own move just started, its reference 20 ms ahead, or a plan that holds still and
+        then moves, with the arm at rest now), with a task or not (the hedge and the move
+        home after it); if it is not clear the arm stops smoothly.  Following plans (or
+        meeting a hand in HO/OC), it waits for a plan checked against the new box.  On one
+        of the executor's own moves (pick-up, put-down, retreat, CO-R's meeting move), the
+        stage makes its move again from where the arm came to rest, checked against the new
+        box (``_Stage.resume``), and fails if that is refused.  With no task it stays where
+        it came to rest (stopped on a hedge, it goes home at the hedge's timeout, on a move
+        checked against the new box).
 
         A covering run (OCWC seed 6, series 10 of issue 6): a box measured 3 cm longer
         towards the robot (the cloth hanging from the gripper at its edge, confidence 0.37)
         came while the arm followed a plan along that edge, checked against the box before;
         270 ms later the live check found a finger pad 10 mm from the new box and latched a
-        protective stop, which ended the task.
+        protective stop, which ended the task.  With an arm at rest (under 0.01 rad/s) not
+        re-checked, an own move that had just started drove 33.5 mm into a box that came in
+        its first steps, and a blend check made against the old box let a plan be taken
+        into the new one; with no task not re-checked, a hedge ended 30 mm inside a box that
+        came on its way.
         """
-        stage = self._stage()
-        if (stage is None or self.paused or self.follower.traj is None or self.follower.stopping
-                or self.follower.at_rest or self.pstop.active):
-            return  # (an arm at rest goes nowhere: the live check watches it once it moves)
-        follows_plans = isinstance(stage, _FollowPlans)
-        if follows_plans:
-            self._blend = self._blend_next = None
-        bad = motion_clearance(self.follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
+        self._blend = self._blend_next = None
+        follower = self.follower
+        if (self.paused or follower.traj is None or follower.stopping or self.pstop.active
+                or not follower.moves_after(follower.last_t_ns or now)):
+            return  # (an arm its reference keeps at rest goes nowhere)
+        bad = motion_clearance(follower, self.scene, self.cfg.safety, self.cfg.blend_min_clearance,
                                self.cfg.blend_sim_step_ns, self.cfg.blend_settle_ns)
-        self.arm.set_joints(self.follower.q)
+        self.arm.set_joints(follower.q)
         if bad is None:
             return
-        self.follower.stop()
+        follower.stop()
         near = (f"would come {bad.details['distance_mm']} mm from the {bad.details['against']} "
                 f"({bad.details['link']}) with the new box")
-        if follows_plans:
+        stage = self._stage()
+        if stage is None:
+            self._diag("warning", "stopped_for_obstacle",
+                       f"env/obstacle seq {seq}: the arm's move with no task (the hedge, or home after "
+                       f"it) {near}: stopping smoothly", now)
+        elif isinstance(stage, _FollowPlans):
             self.paused = True
             self._diag("warning", "stopped_for_obstacle",
                        f"env/obstacle seq {seq}: the motion being followed {near}: stopping smoothly until "
@@ -421,9 +436,10 @@ class ExecutorCore(OwnMoves):
                        f"env/obstacle seq {seq}: the {stage.label} move {near}: stopping smoothly, then "
                        f"moving on from there on a move checked against it", now)
 
-    def _keep_obstacle(self, old: Box, code: str, now_ns: int, why: str, every: int = 1) -> None:
-        """Go back to the box in use; report it (the first time and then every ``every``)."""
-        self.scene.set_obstacle(old)
+    def _keep_obstacle(self, old: Box, version: int, code: str, now_ns: int, why: str, every: int = 1) -> None:
+        """Go back to the box in use, the scene its checks saw (``version``); report it (the
+        first time and then every ``every``)."""
+        self.scene.set_obstacle(old, version)
         self.obstacles_rejected += 1
         if self.obstacles_rejected == 1 or self.obstacles_rejected % every == 0:
             self._diag("warning", code, f"{why} ({self.obstacles_rejected} so far)", now_ns)
@@ -624,6 +640,10 @@ class ExecutorCore(OwnMoves):
             return
         if self._blend is not None and now >= self._blend[0].adopt_ns:
             self._take_blended(now)
+        if self._plan_at_rest is not None and (self.follower.at_rest or not self.paused):
+            msg, self._plan_at_rest = self._plan_at_rest, None
+            if self.paused and self._wants_plan(msg):
+                self._try_plan(msg, now)  # (checked now, from rest: refused if stale by now)
         obj = self.cfg.prepare
         if (obj is not None and not self._prepare_started and self.task is None
                 and self.held_object is None and obj in self.grasps
@@ -747,7 +767,7 @@ class ExecutorCore(OwnMoves):
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
         self._meeting_from_lift = None
         self.paused = False
-        self._pending_plan = None
+        self._pending_plan = self._plan_at_rest = None
 
     def _fail(self, reason: str, now: int) -> None:
         self._diag("error", "subtask_failed", f"{self.task}/{self.subtask}: {reason}", now)
@@ -773,9 +793,20 @@ class ExecutorCore(OwnMoves):
         self.outbox.append(("diagnostic", {"schema_version": 1, "stamp_ns": int(now), "service": "executor",
                                            "level": level, "code": code, "message": message[:4000]}))
 
-    def _try_plan(self, msg: dict, now: int) -> Verdict:
-        """Check a plan; on success follow it (blending), else report and keep still."""
+    def _try_plan(self, msg: dict, now: int) -> Verdict | None:
+        """Check a plan; on success follow it (blending), else report and keep still.
+
+        None: the arm is stopping (paused: the watchdog, a refused plan, a new box) and the
+        plan waits until it is at rest, to be checked and started from there (the newest
+        such plan, in the first control step at rest).  Started from the moving arm, the
+        move onto it (:meth:`_connected`, a joint path from rest) was not what the arm
+        did: it ran on, then came back, up to 42 mm from the path checked, and not blended
+        either (no blend check: nothing was being followed).
+        """
         self.watchdog.feed("plan", int(msg.get("stamp_ns", 0)))
+        if self.paused and not self.follower.at_rest:
+            self._plan_at_rest = msg
+            return None
         msg = self._at_held_orientation(msg)
         v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
         self.last_verdict = v
