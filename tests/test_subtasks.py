@@ -2065,3 +2065,35 @@ def test_a_stalled_hand_over_meets_the_resting_hand_once_the_newest_plan_has_end
     met = next(e["stamp_ns"] for e in events if e["subtask"] == "HO" and e["event"] == "meet_hand")
     # not before the newest plan had ended; at once then, not meet_after_ns after HO began
     assert ho_start + 500_000_000 < met < ho_start + 700_000_000 < ho_start + core.cfg.meet_after_ns
+
+
+def test_the_pick_up_does_not_close_on_a_hand_at_the_tool(arm):
+    """The hand is in none of the clearance checks: a person reaching for the same tool
+    while the gripper came down on it would have had a finger between the pads.  The
+    close waits (the gripper held where it is) while a fresh hand sample is within
+    ``close_hand_clearance`` of the TCP, says so once, and goes on once the hand is clear."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    g0 = CELL.on_table(CELL.screwdriver_xy, 0.055)
+    core.on_grasp(_grasp_msg("screwdriver", g0, 0.03), T0)
+    core.on_intent({"decided": "OHTH_screwdriver"}, T0)
+    t, widths, diags, events, leave_at = T0, [], [], [], None
+    while t < T0 + 20_000_000_000 and core.held_object is None:
+        at_tool = type(core._stage()).__name__ == "_Gripper" and core.subtask == "PUO"
+        if at_tool and leave_at is None:
+            leave_at = t + 1_000_000_000  # the hand stays at the tool for 1 s of the close
+        hand = g0 + [0.0, 0.04, 0.02] if leave_at is None or t < leave_at else g0 + [0.0, 0.40, 0.10]
+        if (t // DT) % 3 == 0:
+            core.on_hand(_hand_msg(t, hand), t)
+        core.step(t)
+        if leave_at is not None and t < leave_at:
+            widths.append(core.gripper_width)
+        for kind, msg in core.drain():
+            (events if kind == "task_status" else diags).append(msg)
+        t += DT
+    assert leave_at is not None and core.held_object == "screwdriver"
+    assert max(widths) - min(widths) < 0.002  # held where it was (a step's travel at most)
+    held = [d for d in diags if d["code"] == "close_held_for_hand"]
+    assert len(held) == 1 and "cm from the gripper" in held[0]["message"]
+    grasped = next(e for e in events if e.get("event") == "grasped")
+    assert grasped["stamp_ns"] > leave_at  # closed only once the hand had gone
+    assert any(e.get("event") == "close_resumed" for e in events)

@@ -133,6 +133,14 @@ class ExecutorConfig:
     0.77: screwdriver, screw box, fetch)."""
     grasp_squeeze: float = 0.004
     """Close this much below the object's width (m)."""
+    close_hand_clearance: float = 0.10
+    """The pick-up's gripper does not close, or stops closing where it is, while the
+    person's hand (a fresh sample) is within this (m) of the TCP: the hand is in none of
+    the clearance checks, and a person reaching for the same tool would have had a finger
+    between the pads (a review of the executor's safety paths).  10 cm: the pads span
+    4.3 cm either side of the TCP, and the hand point is the palm's centre.  It goes on
+    closing once the hand is farther.  Not for the fetch's close, which takes the tool
+    from the hand by design (README, "What the checks do not cover")."""
     fetch_close_width: float = 0.026
     """Width the gripper closes to on a tool presented by the person (FO)."""
     put_down_height: float = 0.06

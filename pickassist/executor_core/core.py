@@ -1033,7 +1033,7 @@ class ExecutorCore(OwnMoves):
             return [
                 _ApproachDescend(obj, above_grasp, lambda c: above_grasp(c, 0.0), cfg.grasp_timeout_ns,
                                  open_for_pick),
-                _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
+                _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj, clear_of_hand=True),
                 _Lift(cfg.prepare_lift if prepare else cfg.lift_height,
                       on_to_hand=not prepare and "HO" in TASKS[task]),
             ]

@@ -262,17 +262,48 @@ class _Lift(_Stage):
 
 
 class _Gripper(_Stage):
-    def __init__(self, label: str, width, attach: str | None = None, release: bool = False):
+    def __init__(self, label: str, width, attach: str | None = None, release: bool = False,
+                 clear_of_hand: bool = False):
         self.label = label
         self.width = width  # callable(core) -> float
         self.attach = attach
         self.release = release
+        self.clear_of_hand = clear_of_hand
+        """Hold the gripper where it is while the person's hand is near the TCP
+        (``close_hand_clearance``): the pick-up's close."""
+        self._target = None
+        self._held_for_hand = False
 
     def start(self, core, now):
         super().start(core, now)
-        core.gripper_target = float(np.clip(self.width(core), 0.0, core.arm.model.max_opening))
+        self._target = float(np.clip(self.width(core), 0.0, core.arm.model.max_opening))
+        self._held_for_hand = False
+        core.gripper_target = self._target
+        self._hold_for_hand(core, now)
+
+    def _hold_for_hand(self, core, now) -> bool:
+        """Whether the close waits for the hand (and the gripper is held where it is)."""
+        if not self.clear_of_hand:
+            return False
+        hand = core.fresh_hand(now)
+        gap = None if hand is None else float(np.linalg.norm(hand - core.tcp_position))
+        if gap is not None and gap < core.cfg.close_hand_clearance:
+            core.gripper_target = core.gripper_width
+            if not self._held_for_hand:
+                self._held_for_hand = True
+                core._diag("warning", "close_held_for_hand",
+                           f"{self.label}: the person's hand is {gap * 100:.0f} cm from the gripper: "
+                           f"not closing until it is {core.cfg.close_hand_clearance * 100:.0f} cm away", now)
+            return True
+        if self._held_for_hand:
+            self._held_for_hand = False
+            core.gripper_target = self._target
+            core._event("close_resumed", f"{self.label}: the hand is clear, closing", now)
+        return False
 
     def update(self, core, now):
+        if self._hold_for_hand(core, now):
+            return False
         if abs(core.gripper_width - core.gripper_target) > 1e-4:
             return False
         if self.attach:
