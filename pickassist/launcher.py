@@ -56,42 +56,39 @@ tracebacks (:data:`~pickassist.bus.runtime.TRACEBACK_SIGNAL`) before its SIGKILL
 
 
 @contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
+def _signal_handlers(signals, handler) -> Iterator[None]:
+    """Within (main thread only; off it, where there are no signals, nothing): ``handler``
+    for each of ``signals``; the handlers before are back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, handler) for sig in signals}
+    try:
+        yield
+    finally:
+        for sig, before in previous.items():
+            signal.signal(sig, before)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def sigterm_as_interrupt():
     """Within: SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does, so a
     command that runs a cell stops its services on the way out (SIGTERM's default would
     end this process alone and leave them running until they notice).  The handler before
     is back afterwards; off the main thread (no signals there) it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def _interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    return _signal_handlers((signal.SIGTERM,), _interrupt)
 
 
-@contextmanager
-def _signals_noted(flag: SignalFlag) -> Iterator[None]:
+def _signals_noted(flag: SignalFlag):
     """Within (main thread only): SIGINT and SIGTERM raise ``flag`` instead of
     KeyboardInterrupt, so a second Ctrl-C (or a CI job's second SIGTERM) during
     :meth:`Launcher.stop` cannot cut it short: it aborted the stop in a child's grace, that
     child was never killed, the later ones were not waited for and the router stayed open.
     The handlers before are back afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, lambda signum, frame: flag.raise_from_signal())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return _signal_handlers((signal.SIGINT, signal.SIGTERM), lambda signum, frame: flag.raise_from_signal())
 
 
 @dataclass

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pickassist.bus.keys import key_for, subscription_key
-from pickassist.bus.runtime import as_received
+from pickassist.bus.runtime import taken_in
 from pickassist.models import load_model
 from pickassist.predictor_core import PredictorCore
 from pickassist.recording.reader import iter_messages
@@ -87,7 +87,7 @@ def replay_predictor(recording: str | Path, model: str | Path, max_mismatches: i
     for m in iter_messages(recording, skip_invalid=True):
         if m.msg_type in recorded:
             recorded[m.msg_type].append(m.message)
-        elif not as_received([m]):  # (what the live predictor never took in)
+        elif not taken_in(m):  # (what the live predictor never took in)
             continue
         elif m.msg_type == "hand_observation":
             hands.append((m.key, m.message))

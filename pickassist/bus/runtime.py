@@ -77,17 +77,24 @@ def stamped_too_far_ahead(stamp_ns: int, received_ns: int, max_future_s: float |
     return max_future_s is not None and stamp_ns - received_ns > int(round(max_future_s * 1e9))
 
 
+_TRACKED_HAND_KEY = keys.key_for("hand_observation", side=keys.TRACKED_SIDE)
+
+
+def taken_in(m) -> bool:
+    """Whether a cell service took in the recorded message ``m``
+    (:class:`~pickassist.recording.reader.RecordedMessage`, its log time the arrival): a
+    hand sample only of the tracked hand (:data:`~pickassist.bus.keys.TRACKED_SIDE`), and
+    none the runtime drops as stamped too far ahead."""
+    if m.msg_type == "hand_observation" and not m.key.endswith(_TRACKED_HAND_KEY):
+        return False
+    stamp = None if m.message is None else m.message.get("stamp_ns")
+    return not (isinstance(stamp, int) and stamped_too_far_ahead(stamp, m.log_time_ns))
+
+
 def as_received(messages: Iterable) -> list:
-    """Of recorded messages (:class:`~pickassist.recording.reader.RecordedMessage`, their
-    log time the arrival), those a cell service took in: hand samples of the tracked hand
-    only (:data:`~pickassist.bus.keys.TRACKED_SIDE`), and none the runtime drops as stamped
-    too far ahead.  What a replay through a core feeds it, so that it gets what the live
-    service got."""
-    tracked = keys.key_for("hand_observation", side=keys.TRACKED_SIDE)
-    return [m for m in messages
-            if not (m.msg_type == "hand_observation" and not m.key.endswith(tracked))
-            and not (m.message is not None and isinstance(m.message.get("stamp_ns"), int)
-                     and stamped_too_far_ahead(m.message["stamp_ns"], m.log_time_ns))]
+    """Of recorded messages, those a cell service took in (:func:`taken_in`): what a
+    replay through a core feeds it, so that it gets what the live service got."""
+    return [m for m in messages if taken_in(m)]
 
 
 class _StopOrOrphaned:

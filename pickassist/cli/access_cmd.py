@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import os
-
 from pathlib import Path
 
 from pickassist.cli.arg_types import namespace
@@ -54,17 +52,13 @@ def _compose_config(args) -> int:
     from pickassist.bus import compose_access
     from pickassist.bus.session import config_path
     from pickassist.errors import UserError
-    from pickassist.paths import os_reason, output_file, refuse_special
+    from pickassist.paths import os_reason, output_file, refuse_special, write_atomic
 
     out = args.out if args.out is not None else config_path(compose_access.ACCESS_CONFIG)
     path = refuse_special(output_file(out, "-o"), "-o")
-    text = compose_access.router_config_text(args.namespace)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)  # a router (re)starting meanwhile reads the old file or the new one
+    try:  # (a router (re)starting meanwhile reads the old file or the new one)
+        write_atomic(path, compose_access.router_config_text(args.namespace))
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise UserError(f"-o {out}: cannot write ({os_reason(exc)})") from None
     print(f"wrote {path}")
     return 0
