@@ -119,6 +119,41 @@ def test_message_is_valid_and_deterministic(detector, frame):
     assert {o["object"] for o in a["objects"]} == {"screwdriver", "screw_box", "cloth"}
 
 
+def test_each_object_comes_with_the_box_it_was_seen_to_fill(detector, scene, frame):
+    """``grasp/pose`` gives each object's extent (what the executor checks it as, held):
+    from the completed cloud, within 1 cm of the world's screw box (12 x 6 x 6 cm) and
+    screwdriver (20 cm long, 3.2 cm across), both lying along world x."""
+    msg = detector.message(detector.detect_objects(frame), frame, [{"key": "camera/scene/rgbd", "seq": frame.seq}])
+    check("grasp_set", dict(msg, seq=0, schema_version=1))
+    ext = {o["object"]: o["extent"] for o in msg["objects"]}
+    assert set(ext) == {"screwdriver", "screw_box", "cloth"}
+    for name, true_size in (("screw_box", (0.12, 0.06, 0.06)), ("screwdriver", (0.20, 0.032, 0.032))):
+        e = ext[name]
+        p, o = scene.object_pose(name)
+        centre = p if name == "screw_box" else p + _axis(o) * 0.05  # (the handle's centre, then the shaft)
+        assert np.linalg.norm(np.asarray(e["center"]) - centre) < 0.01, (name, e, centre)
+        # the long side along the object's: world x for both
+        c, s_ = np.cos(e["yaw"]), np.sin(e["yaw"])
+        long_axis = np.array([c, s_]) if e["size"][0] > e["size"][1] else np.array([-s_, c])
+        assert abs(long_axis[0]) > 0.99, (name, e)
+        assert np.allclose(sorted(e["size"][:2])[::-1] + [e["size"][2]], true_size, atol=0.01), (name, e)
+
+
+def test_an_objects_extent_holds_its_points():
+    """The least upright box of points: a turned 10 x 4 cm rectangle's corners give it back."""
+    from pickassist.perception.grasp import object_extent
+    yaw = 0.4
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    xy = np.array([[sx * 0.05, sy * 0.02] for sx in (-1, 1) for sy in (-1, 1)]) @ R.T + [0.3, -0.1]
+    pts = np.vstack([np.c_[xy, np.full(4, 0.80)], np.c_[xy, np.full(4, 0.83)]])
+    e = object_extent(pts)
+    assert np.allclose(e.center, [0.3, -0.1, 0.815], atol=1e-6)
+    assert np.allclose(sorted(e.size[:2]), [0.04, 0.10], atol=1e-6) and e.size[2] == pytest.approx(0.03)
+    c, s_ = np.cos(e.yaw), np.sin(e.yaw)
+    local = (pts[:, :2] - e.center[:2]) @ np.array([[c, -s_], [s_, c]])
+    assert np.all(np.abs(local) <= e.size[:2] / 2 + 1e-6)
+
+
 def test_a_bad_grasp_fails_the_lift_trial(scene):
     p, o = scene.object_pose("screw_box")
     from pickassist.perception.grasp import grasp_quaternion

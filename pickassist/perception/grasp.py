@@ -87,8 +87,8 @@ from pickassist.perception.frames import Frame
 from pickassist.perception.gripper_model import GripperModel, gripper_model
 from pickassist.perception.tracker import glove_mask
 
-__all__ = ["GraspCandidate", "GraspConfig", "GraspDetector", "OBJECTS", "ObjectSpec", "PartSpec", "grasp_quaternion",
-           "search_regions"]
+__all__ = ["DetectedObject", "GraspCandidate", "GraspConfig", "GraspDetector", "OBJECTS", "ObjectExtent",
+           "ObjectSpec", "PartSpec", "grasp_quaternion", "object_extent", "search_regions"]
 
 
 def _o3d():
@@ -268,6 +268,39 @@ class ObjectCloud:
     full_normals: np.ndarray
     full_labels: np.ndarray
     mirror: tuple | None = None  # (m, s)
+
+
+@dataclass(frozen=True)
+class ObjectExtent:
+    """The volume an object was seen to take: a box upright on the table, turned ``yaw``
+    about world z (what the executor checks a held object as, ``grasp_set``'s ``extent``)."""
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: float
+
+    def message(self) -> dict:
+        return {"center": [float(v) for v in self.center], "size": [float(v) for v in self.size],
+                "yaw": float(self.yaw)}
+
+
+def object_extent(points: np.ndarray) -> ObjectExtent:
+    """The smallest upright box holding ``points`` (N, 3): the least-area rectangle of their
+    horizontal projection (OpenCV's rotating calipers, ``cv2.minAreaRect``), over their
+    height.  Given the completed cloud (observed + mirrored), it holds the object's unseen
+    side too."""
+    p = np.asarray(points, float)
+    (cx, cy), (w, d), deg = cv2.minAreaRect(p[:, :2].astype(np.float32))
+    z0, z1 = float(p[:, 2].min()), float(p[:, 2].max())
+    return ObjectExtent(np.array([cx, cy, (z0 + z1) / 2.0]), np.array([w, d, z1 - z0]), float(np.radians(deg)))
+
+
+@dataclass
+class DetectedObject:
+    """One object of :meth:`GraspDetector.detect_objects`: its ranked grasps and its extent."""
+
+    candidates: list
+    extent: ObjectExtent
 
 
 @dataclass
@@ -648,7 +681,13 @@ class GraspDetector:
     # ---------------------------------------------------------------------- all
     def detect(self, frame: Frame, task: str | None = None, hand=None,
                names=None) -> dict[str, list[GraspCandidate]]:
-        """Candidates for every object seen in the frame.
+        """Candidates for every object seen in the frame (:meth:`detect_objects`'s, without
+        the objects' extents)."""
+        return {name: d.candidates for name, d in self.detect_objects(frame, task, hand, names).items()}
+
+    def detect_objects(self, frame: Frame, task: str | None = None, hand=None,
+                       names=None) -> dict[str, "DetectedObject"]:
+        """Candidates and extent of every object seen in the frame.
 
         Parameters
         ----------
@@ -688,18 +727,22 @@ class GraspDetector:
                 for m in self._part_masks(hsv, ObjectSpec(spec.name, spec.soft, ())):
                     drop |= m.reshape(-1)
             env = scene[~drop[scene_px]]
-            out[spec.name] = self.candidates(frame, obj, spec, env, task, hand_arr, glove)
+            out[spec.name] = DetectedObject(self.candidates(frame, obj, spec, env, task, hand_arr, glove),
+                                            object_extent(obj.full_points))
         return out
 
     @staticmethod
-    def message(result: dict[str, list[GraspCandidate]], frame: Frame, inputs: list[dict]) -> dict:
-        """The ``grasp_set`` message (``grasp/pose``)."""
-        return {
-            "stamp_ns": int(frame.stamp_ns),
-            "inputs": inputs[:64],
-            "objects": [{"object": name, "candidates": [
+    def message(result: dict, frame: Frame, inputs: list[dict]) -> dict:
+        """The ``grasp_set`` message (``grasp/pose``) of :meth:`detect_objects`'s result (or
+        :meth:`detect`'s: candidates only, no extents)."""
+        objects = []
+        for name, found in result.items():
+            cands = found.candidates if isinstance(found, DetectedObject) else found
+            entry = {"object": name, "candidates": [
                 {"pose": {"position": [float(v) for v in gc.position],
                           "orientation": [float(v) for v in gc.orientation]},
                  "width": float(gc.width), "score": float(gc.score), "part": gc.part} for gc in cands]}
-                for name, cands in result.items()],
-        }
+            if isinstance(found, DetectedObject):
+                entry["extent"] = found.extent.message()
+            objects.append(entry)
+        return {"stamp_ns": int(frame.stamp_ns), "inputs": inputs[:64], "objects": objects}

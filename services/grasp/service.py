@@ -114,7 +114,7 @@ class GraspService:
             return
         self.reasons[reason.split(":")[0]] = self.reasons.get(reason.split(":")[0], 0) + 1
         self._last_ns = frame.stamp_ns
-        result = self.core.detect(frame, task=task, hand=hand)
+        result = self.core.detect_objects(frame, task=task, hand=hand)
         inputs = [{"key": key, "seq": frame.seq}] + list(self._inputs.values())
         self.pub.publish(self.core.message(result, frame, inputs))
 
