@@ -187,7 +187,7 @@ def test_executor_hand_is_never_nan_from_a_detected_hand_without_a_position(exec
     feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
     feed(ex.service, "hands/right", dict(_hand(now + 10**7, seq=2), position=None), recv_ns=now + 10**7)
     assert ex.core.hand.tolist() == [0.1, 0.2, 0.9] and ex.core.hand_stamp == now
-    assert [d["code"] for d in diags] == ["bad_input"] and "position must be array" in diags[0]["message"]
+    assert [d["code"] for d in diags] == ["bad_input"] and "position must be array (got None)" in diags[0]["message"]
     undetected = dict(_hand(now + 2 * 10**7, seq=3), detected=False, position=None, confidence=0.0)
     feed(ex.service, "hands/right", undetected, recv_ns=now + 2 * 10**7)  # a lost hand: fine
     assert ex.service.counters.per_key["hands/right"].rejected == 1

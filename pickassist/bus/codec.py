@@ -64,6 +64,18 @@ def unpack(payload: bytes | bytearray | memoryview) -> Any:
         raise DecodeError(f"not a valid msgpack payload: {type(exc).__name__}: {exc}") from None
 
 
+def _got(exc: Exception) -> str:
+    """`` (got <value>)`` for a schema rejection of one scalar value (a number, a bool,
+    a short string, null): "data.size[1] must be bigger than 0 (got 0.0)" says what came,
+    not only what was wanted.  Nothing for arrays, maps and the raw-array checks."""
+    if getattr(exc, "rule", None) in ("x-ndarray", "x-unit-quaternion") or not hasattr(exc, "value"):
+        return ""
+    v = exc.value
+    if v is None or isinstance(v, (bool, int, float)) or (isinstance(v, str) and len(v) <= 64):
+        return f" (got {v!r})"
+    return ""
+
+
 def check(msg_type: str, msg: Any) -> dict:
     """Validate a decoded message against its schema; DecodeError with the reason."""
     try:
@@ -72,6 +84,7 @@ def check(msg_type: str, msg: Any) -> dict:
         raise
     except Exception as exc:  # JsonSchemaValueException, or a TypeError on odd input
         reason = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+        reason += _got(exc)
         if isinstance(msg, dict) and msg.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
             reason = f"schema_version {msg.get('schema_version')!r} is not {SCHEMA_VERSION} ({reason})"
         raise DecodeError(reason, msg_type) from None
