@@ -331,3 +331,68 @@ def test_a_replay_feeds_a_core_what_the_live_service_took_in():
                rec(keys.key_for("obstacle"), "obstacle", t + int(MAX_FUTURE_S * 1e9) + 1, t)]
     assert as_received(kept + dropped) == kept
     assert not stamped_too_far_ahead(t + HOUR_NS, t, None)  # a service built to take every stamp
+
+
+# ----------------------------------------------------------------- obstacle size
+def _box(size, seq: int, detected: bool = True) -> dict:
+    from pickassist.geometry import obstacle_box
+
+    m = example("obstacle", seq=seq, stamp_ns=time.time_ns())
+    m.update(detected=detected, center=[float(v) for v in obstacle_box(0.14, 0.185).center],
+             size=[float(v) for v in size])
+    return m
+
+
+@pytest.mark.parametrize("size, field, value", [([0.3, 0.0, 0.185], "size[1]", "0.0"),
+                                                ([0.0, 0.0, 0.0], "size[0]", "0.0"),
+                                                ([0.3, 0.14, -0.185], "size[2]", "-0.185"),
+                                                ([0.3, 50.0, 0.185], "size[1]", "50.0")])
+def test_executor_keeps_its_box_through_a_detected_box_of_no_size(executor, size, field, value):
+    """A detected env/obstacle with a size of 0 in some axis passed the schema (each size
+    only had to be >= 0) and the executor's safety scene took it for the box: a box 0 m
+    wide stood where the 0.14 m box is, and the clearance checks saw a plane.  A detected
+    box now needs a size over 0 (and at most 10 m) in every axis: rejected at the bus,
+    naming the field and the value, and the box in use stays."""
+    ex, diags = executor
+    good = _box([0.3, 0.14, 0.185], seq=1)
+    feed(ex.service, "env/obstacle", good)
+    version = ex.core.scene.version
+    feed(ex.service, "env/obstacle", _box(size, seq=2))
+    assert ex.core.scene.obstacle.size.tolist() == good["size"] and ex.core.scene.version == version
+    assert [d["code"] for d in diags] == ["bad_input"] and diags[0]["key"] == "env/obstacle"
+    assert f"size{field[4:]}" in diags[0]["message"] and f"(got {value})" in diags[0]["message"]
+    assert ex.service.counters.per_key["env/obstacle"].rejected == 1
+    for _ in range(3):
+        ex.tick()
+    assert ex.service.counters.callback_errors == 0 and ex.ticks == 3
+
+
+def test_an_undetected_obstacle_still_has_no_size():
+    """What the obstacle service publishes when it sees no box: detected false, size 0 in
+    every axis.  That stays valid (the rule is for detected boxes), and the executor and
+    the predictor keep the box they had."""
+    from pickassist.bus.codec import check
+    from pickassist.perception.obstacle import ObstacleEstimator, ObstacleMeasurement
+    from types import SimpleNamespace
+
+    none = ObstacleMeasurement(False, np.zeros(3), np.zeros(3), 0.0, 0.0)
+    msg = ObstacleEstimator.message(none, SimpleNamespace(seq=3, stamp_ns=time.time_ns()), "camera/scene/rgbd")
+    assert msg["size"] == [0.0, 0.0, 0.0] and not msg["detected"]
+    check("obstacle", dict(msg, schema_version=1, seq=0))
+
+
+def test_predictor_keeps_its_environment_through_a_detected_box_of_no_size(covering, executor):
+    models, _, obstacle = covering
+    p, diags = _predictor(models)
+    feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    flat = dict(obstacle, seq=obstacle["seq"] + 1, size=[0.3, 0.0, obstacle["size"][2]])
+    feed(p.service, "env/obstacle", flat, recv_ns=obstacle["stamp_ns"] + 6_000_000)
+    lost = dict(obstacle, seq=obstacle["seq"] + 2, detected=False, size=[0.0, 0.0, 0.0], confidence=0.0)
+    feed(p.service, "env/obstacle", lost, recv_ns=obstacle["stamp_ns"] + 7_000_000)
+    assert p.core.obstacle["seq"] == obstacle["seq"] and p.core.obstacle["size"] == obstacle["size"]
+    assert [d["code"] for d in diags] == ["bad_input"] and "size[1]" in diags[0]["message"]
+    assert p.service.counters.per_key["env/obstacle"].rejected == 1
+    ex, ex_diags = executor
+    feed(ex.service, "env/obstacle", _box([0.3, 0.14, 0.185], seq=1))
+    feed(ex.service, "env/obstacle", _box([0.0, 0.0, 0.0], seq=2, detected=False))
+    assert ex.core.scene.obstacle.size.tolist() == [0.3, 0.14, 0.185] and not ex_diags
