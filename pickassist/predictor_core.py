@@ -19,7 +19,9 @@ Per hand sample, while a motion is under way (Qian et al., §4):
    task that is done when the hand rests short of the decided one's end,
    ``stopped_phase``; the most likely one until then) is conditioned on the observation
    and, if an obstacle has been measured and the model has an environment regression, on ``e* = (w, h)``
-   (EIProMP); otherwise plain IProMP, and the output says so (``model``);
+   (EIProMP); otherwise plain IProMP, and the output says so (``model``); an ``e*`` far
+   outside the demonstrations' environments is still used, and the output says that too
+   (``env_extrapolated``, ``PredictorConfig.env_max_distance``);
 5. ``plan/robot`` (the robot's end-effector trajectory, each point with its time),
    ``task/intent`` and ``predict/human`` (mean, standard deviation, phase) are returned,
    in that order (:meth:`PredictorCore.outputs` yields each when it is ready).  The plan
@@ -192,6 +194,18 @@ class PredictorConfig:
     start_quantile: float = 0.999
     """The start gate admits a task when the start's squared Mahalanobis distance is
     within this quantile of chi-square with 3 degrees of freedom (radius about 4 r)."""
+    env_max_distance: float = 3.0
+    """An environment ``e*`` (the obstacle's size) more than this many standard deviations
+    (Mahalanobis distance) from the environments of a task's demonstrations is outside
+    what they show: EIProMP extrapolates linearly there, and the task's plans and
+    predictions carry ``env_extrapolated`` (:attr:`PredictorCore.env_outside`).  The
+    spread is the model's own: ``e`` under the prior, ``N(e_bar, beta^T Sigma_w beta +
+    R_e)`` (the covering model's: standard deviations 0.058 m in width and 0.059 m in
+    height, those of its demonstrations' 0.07-0.21 m and 0.117-0.259 m, 0.057 / 0.058 m).
+    The demonstrated grid's corners lie 1.7 from its centre.  Measured on the covering
+    (tests/test_bad_bus_input.py's motion): at 3.6 (a 0.35 m wide box) its plans moved
+    2.5 cm from those at the demonstrated size, a 0.5 x 0.5 m box (8.2) 4.6 cm and up to
+    1.29 m high, a 1 m one 11 cm and 1.8 m high, a 5 m one to 6 m high."""
     axis_tolerance: float = 0.01
     """Reversal (m) along a task's monotone SUII axis taken as tracker noise (the
     non-advancing samples are dropped, Algorithm 1 needs a monotone axis).  Without it a
@@ -244,6 +258,16 @@ class PredictorCore:
             cov = pred.human_cov[0] + config.start_tolerance ** 2 * np.eye(pred.human_cov.shape[1])
             self._starts[name] = (pred.human_mean[0], np.linalg.inv(cov))
         self._start_bound = float(chi2.ppf(config.start_quantile, df=len(next(iter(self._starts.values()))[0])))
+        # The environment under each EIProMP task's prior (config.env_max_distance).
+        self._env_priors = {}
+        for name, m in self.models.items():
+            fm = m.forecaster.model
+            if m.env_names and m.forecaster.kind == "eipromp":
+                cov = fm.beta.T @ fm.promp.cov @ fm.beta + fm.env_noise
+                self._env_priors[name] = (fm.predict_env(), np.sqrt(np.diag(cov)), np.linalg.inv(cov))
+        self.env_outside: dict[str, float] = {}
+        """Tasks whose environment, from the obstacle in use, lies more than
+        ``env_max_distance`` from their demonstrations' (task -> its Mahalanobis distance)."""
         self.obstacle: dict | None = None
         self.obstacle_key: str | None = None
         self._reset_motion()
@@ -257,6 +281,33 @@ class PredictorCore:
         """Keep the latest detected obstacle: its (w, h) is ``e*`` for EIProMP."""
         if msg.get("detected"):
             self.obstacle, self.obstacle_key = msg, key
+            self.env_outside = {}
+            for name in self._env_priors:
+                d = self.env_distance(name)
+                if d is not None and d > self.config.env_max_distance:
+                    self.env_outside[name] = d
+
+    def env_distance(self, task: str) -> float | None:
+        """Mahalanobis distance of the obstacle's environment from task ``task``'s
+        demonstrations' (``PredictorConfig.env_max_distance``); None without an
+        obstacle or an environment regression."""
+        env = self.environment(task)
+        if env is None or task not in self._env_priors:
+            return None
+        mean, _, prec = self._env_priors[task]
+        r = env - mean
+        return float(np.sqrt(max(float(r @ prec @ r), 0.0)))
+
+    def environment(self, task: str) -> np.ndarray | None:
+        """``e*`` of task ``task`` from the obstacle in use (its model's ``env_names``);
+        None when none enters its conditioning."""
+        return self._env_for(self.models[task])
+
+    def env_spread(self, task: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """Mean and standard deviation of task ``task``'s demonstrated environment (its
+        model's ``env_names``); None without an environment regression."""
+        prior = self._env_priors.get(task)
+        return None if prior is None else (prior[0], prior[1])
 
     def on_hand(self, msg: dict, key: str) -> list[tuple[str, dict]]:
         """One hand sample; returns ``[(message type, message), ...]`` to publish."""
@@ -547,13 +598,19 @@ class PredictorCore:
         plan = {"stamp_ns": stamp, "inputs": used, "task": task,
                 "times_ns": plan_t.tolist(), "positions": plan_p.tolist(),
                 "orientations": [list(GRIPPER_DOWN)] * len(plan_t), "model": label}
+        outside = env is not None and task in self.env_outside
+        if outside:
+            plan["env_extrapolated"] = True
 
         def human() -> dict:
             std = np.sqrt(np.clip(np.diagonal(fc.human_cov, axis1=1, axis2=2), 0.0, None))
-            return {"stamp_ns": stamp, "inputs": used, "task": task, "phase": float(fc.phase_last),
-                    "phase_index": int(est.index_last), "times_ns": times_ns.tolist(),
-                    "mean": fc.human_mean.tolist(), "std": std.tolist(), "model": label,
-                    "env": None if env is None else [float(v) for v in env]}
+            out = {"stamp_ns": stamp, "inputs": used, "task": task, "phase": float(fc.phase_last),
+                   "phase_index": int(est.index_last), "times_ns": times_ns.tolist(),
+                   "mean": fc.human_mean.tolist(), "std": std.tolist(), "model": label,
+                   "env": None if env is None else [float(v) for v in env]}
+            if outside:
+                out["env_extrapolated"] = True
+            return out
         return plan, human
 
     def _priors_for(self, loglik):

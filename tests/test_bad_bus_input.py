@@ -396,3 +396,30 @@ def test_predictor_keeps_its_environment_through_a_detected_box_of_no_size(cover
     feed(ex.service, "env/obstacle", _box([0.3, 0.14, 0.185], seq=1))
     feed(ex.service, "env/obstacle", _box([0.0, 0.0, 0.0], seq=2, detected=False))
     assert ex.core.scene.obstacle.size.tolist() == [0.3, 0.14, 0.185] and not ex_diags
+
+
+def test_predictor_flags_an_environment_far_outside_its_demonstrations(covering):
+    """EIProMP takes the obstacle's width and height as e* and extrapolates linearly: a
+    0.5 x 0.5 m box (the demonstrations: 0.07-0.21 m wide, 0.117-0.259 m high) moved the
+    covering's plans 4.6 cm and up to 1.29 m above the floor, a 5 m box to 6 m, silently.
+    Such a plan is still published (a real box may be bigger than any demonstrated one),
+    flagged ``env_extrapolated``, and the predictor says so once on diag/predictor; a box
+    inside the demonstrations' range is not flagged."""
+    models, hands, obstacle = covering
+    big = dict(obstacle, size=[0.3, 0.5, 0.5])
+    plans = {}
+    for name, ob in (("in", obstacle), ("out", big)):
+        p, diags = _predictor(models)
+        feed(p.service, "env/obstacle", ob, recv_ns=ob["stamp_ns"] + 5_000_000)
+        feed(p.service, "env/obstacle", dict(ob, seq=ob["seq"] + 1), recv_ns=ob["stamp_ns"] + 6_000_000)
+        for m in hands:
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        plans[name] = (_plans(p), list(p.pubs["human_prediction"].sent), diags)
+    inside, preds, diags = plans["in"]
+    assert len(inside) > 10 and not diags
+    assert not any("env_extrapolated" in m for m in inside + preds)
+    outside, preds, diags = plans["out"]
+    assert len(outside) == len(inside) and all(m["model"] == "eipromp" for m in outside)
+    assert all(m.get("env_extrapolated") is True for m in outside + preds)
+    assert [d["code"] for d in diags] == ["env_extrapolated"] and diags[0]["key"] == "env/obstacle"
+    assert "width 0.500 m" in diags[0]["message"] and "OCWC" in diags[0]["message"]

@@ -46,7 +46,21 @@ class PredictorService:
         svc.subscribe("obstacle", self._on_obstacle)
 
     def _on_obstacle(self, msg: dict, key: str) -> None:
+        before = set(self.core.env_outside)
         self.core.on_obstacle(msg, self._local(key))
+        # once when a task's environment goes outside its demonstrations' (not per message)
+        for task, distance in self.core.env_outside.items():
+            if task not in before:
+                names = self.core.models[task].env_names
+                mean, std = self.core.env_spread(task)
+                env = self.core.environment(task)
+                got = ", ".join(f"{n} {v:.3f} m" for n, v in zip(names, env))
+                shown = ", ".join(f"{n} {m:.3f} +- {s:.3f} m" for n, m, s in zip(names, mean, std))
+                self.service.report("warning", "env_extrapolated",
+                                    f"env/obstacle seq {msg['seq']}: {got} lies {distance:.1f} standard deviations "
+                                    f"from {task}'s demonstrated environments ({shown}; at most "
+                                    f"{self.core.config.env_max_distance:g} taken as shown): its plans extrapolate, "
+                                    "flagged env_extrapolated", key=self._local(key), stamp_ns=int(msg["stamp_ns"]))
 
     def _on_hand(self, msg: dict, key: str) -> None:
         was_moving = self.core.moving
