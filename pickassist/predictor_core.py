@@ -274,6 +274,8 @@ class PredictorCore:
         self._rest_anchor: tuple[int, np.ndarray] | None = None
         self._recent: collections.deque = collections.deque()
         self._last_stamp: int | None = None
+        self.stale = 0
+        """Hand samples dropped as stale: stamped at or before :attr:`latest_stamp`."""
 
     # --- inputs ---------------------------------------------------------------------
 
@@ -309,6 +311,11 @@ class PredictorCore:
         prior = self._env_priors.get(task)
         return None if prior is None else (prior[0], prior[1])
 
+    @property
+    def latest_stamp(self) -> int | None:
+        """``stamp_ns`` of the newest hand sample taken (None before the first)."""
+        return self._last_stamp
+
     def on_hand(self, msg: dict, key: str) -> list[tuple[str, dict]]:
         """One hand sample; returns ``[(message type, message), ...]`` to publish."""
         return list(self.outputs(msg, key))
@@ -323,7 +330,8 @@ class PredictorCore:
         """
         stamp = int(msg["stamp_ns"])
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            return  # stale or repeated sample: order is the stamp order
+            self.stale += 1  # stale or repeated sample: order is the stamp order
+            return
         gap = None if self._last_stamp is None else (stamp - self._last_stamp) * 1e-9
         self._last_stamp = stamp
         if not msg.get("detected") or msg.get("position") is None or \

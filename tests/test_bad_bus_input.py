@@ -133,23 +133,31 @@ def _plans(p) -> list[dict]:
     return [{k: v for k, v in m.items() if k not in ("seq", "schema_version")} for m in p.pubs["robot_plan"].sent]
 
 
+def _beside(covering, extra):
+    """Two predictors fed the covering motion, the second one also ``extra(k, sample)``, a
+    list of hand samples, after the k-th sample (each arriving 6 ms after that sample's
+    stamp): (the reference, the second one, its diagnostics)."""
+    models, hands, obstacle = covering
+    ref, _ = _predictor(models)
+    other, diags = _predictor(models)
+    for p in (ref, other):
+        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    for k, m in enumerate(hands):
+        for p in (ref, other):
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        for x in extra(k, m):
+            feed(other.service, "hands/right", x, recv_ns=m["stamp_ns"] + 6_000_000)
+    return ref, other, diags
+
+
 def test_predictor_mid_motion_keeps_its_observation_through_a_far_future_hand_sample(covering):
     """A hand sample stamped an hour ahead, halfway through a covering motion: dropped at
     the bus, and the predictor goes on publishing exactly the plans it publishes without
     it (the core took it as the newest sample before, and every later sample as stale:
     no plan after it)."""
-    models, hands, obstacle = covering
-    ref, _ = _predictor(models)
-    bad, diags = _predictor(models)
-    for p in (ref, bad):
-        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
-    half = len(hands) // 2
-    for k, m in enumerate(hands):
-        for p in (ref, bad):
-            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
-        if k == half:
-            wild = dict(m, seq=10_000, stamp_ns=m["stamp_ns"] + HOUR_NS, position=[0.9, 0.9, 1.5])
-            feed(bad.service, "hands/right", wild, recv_ns=m["stamp_ns"] + 6_000_000)
+    half = len(covering[1]) // 2
+    ref, bad, diags = _beside(covering, lambda k, m: [dict(m, seq=10_000, stamp_ns=m["stamp_ns"] + HOUR_NS,
+                                                           position=[0.9, 0.9, 1.5])] if k == half else [])
     assert bad.core.moving == ref.core.moving
     assert len(_plans(ref)) > 10 and _plans(bad) == _plans(ref)
     assert [d["code"] for d in diags] == ["bad_input"] and "seq 10000" in diags[0]["message"]
@@ -423,3 +431,54 @@ def test_predictor_flags_an_environment_far_outside_its_demonstrations(covering)
     assert all(m.get("env_extrapolated") is True for m in outside + preds)
     assert [d["code"] for d in diags] == ["env_extrapolated"] and diags[0]["key"] == "env/obstacle"
     assert "width 0.500 m" in diags[0]["message"] and "OCWC" in diags[0]["message"]
+
+
+# ----------------------------------------------------------------- stale hand samples
+def test_predictor_reports_the_stale_hand_samples_it_drops(covering):
+    """The predictor's core takes hand samples in stamp order and dropped one older than
+    (or as old as) the newest it had without a word: a second tracker on hands/right, or
+    one restarted with its clock behind, lost every sample and nothing said why.  They
+    are still dropped (the plans are those without them), now counted per key
+    (``discarded``) and reported like bad input: once on diag/predictor
+    (``stale_input``, naming the seq and how much older), then at most once per interval
+    with the running count."""
+    hands = covering[1]
+    half = len(hands) // 2
+
+    def burst(k, m):  # four samples each two samples late, then one stamped as the newest
+        if half <= k < half + 4:
+            return [dict(hands[k - 2], seq=20_000 + k, position=[0.9, 0.9, 1.5])]
+        return [dict(m, seq=30_000)] if k == half + 4 else []
+
+    ref, late, diags = _beside(covering, burst)
+    assert late.core.moving == ref.core.moving and _plans(late) == _plans(ref)
+    c = late.service.counters.per_key["hands/right"]
+    assert (c.discarded, c.rejected, c.accepted) == (5, 0, len(hands) + 5)
+    assert late.service.status()["discarded"] == 5
+    assert [(d["code"], d["level"], d["key"], d["count"]) for d in diags] == [("stale_input", "warning", "hands/right", 1)]
+    assert f"seq {20_000 + half}" in diags[0]["message"] and "ms older than" in diags[0]["message"]
+    late.service.diag_interval_s = 0.0  # the next burst, an interval later: reported again, with the count
+    feed(late.service, "hands/right", dict(hands[0], seq=40_000), recv_ns=hands[-1]["stamp_ns"] + 6_000_000)
+    assert [d["count"] for d in diags] == [1, 6]
+
+
+def test_executor_reports_the_stale_hand_samples_it_drops(executor):
+    """The executor's core keeps the newest hand and dropped an older sample silently; now
+    counted and reported once (``stale_input`` on diag/executor), and robot/state's
+    ``inputs`` keep naming the hand sample in use, not the dropped one."""
+    ex, diags = executor
+    now = time.time_ns()
+    feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
+    for k in range(3):
+        feed(ex.service, "hands/right", _hand(now - 10**7 * (k + 1), seq=2 + k, position=(0.3, 0.3, 0.9)),
+             recv_ns=now + 10**6)
+    feed(ex.service, "hands/right", dict(_hand(now - 10**7, seq=9), detected=False, position=None, confidence=0.0),
+         recv_ns=now + 10**6)  # (an older "no hand": the core takes no undetected sample either way)
+    assert ex.core.hand.tolist() == [0.1, 0.2, 0.9] and ex.core.hand_stamp == now
+    assert ex.service.counters.per_key["hands/right"].discarded == 3
+    assert ex._inputs["hand_observation"]["seq"] == 9  # (the undetected one is named, as before)
+    assert [(d["code"], d["count"]) for d in diags] == [("stale_input", 1)] and "seq 2" in diags[0]["message"]
+    feed(ex.service, "hands/right", _hand(now, seq=10, position=(0.2, 0.2, 0.9)), recv_ns=now + 2 * 10**6)
+    assert ex.core.hand.tolist() == [0.2, 0.2, 0.9]  # as old as the newest: taken (the core's rule)
+    ex.tick()
+    assert ex.service.counters.per_key["hands/right"].discarded == 3

@@ -77,6 +77,14 @@ def stamped_too_far_ahead(stamp_ns: int, received_ns: int, max_future_s: float |
     return max_future_s is not None and stamp_ns - received_ns > int(round(max_future_s * 1e9))
 
 
+def stale_reason(msg: dict, latest_ns: int) -> str:
+    """The reason of a ``stale_input`` :meth:`Service.discard`: ``msg`` is stamped no later
+    than ``latest_ns``, the newest sample of its key the core has taken."""
+    return (f"seq {msg['seq']}: stamp_ns {msg['stamp_ns']} is {(latest_ns - int(msg['stamp_ns'])) / 1e6:.1f} ms "
+            "older than the newest sample's: dropped (samples are taken in stamp order; two publishers "
+            "on one key, or one whose clock went back?)")
+
+
 _TRACKED_HAND_KEY = keys.key_for("hand_observation", side=keys.TRACKED_SIDE)
 
 
@@ -148,6 +156,9 @@ class KeyCounters:
     accepted: int = 0
     rejected: int = 0
     dropped: int = 0
+    discarded: int = 0
+    """Taken in by the bus, then not used by the service (:meth:`Service.discard`: a
+    sample older than one it has)."""
     published: int = 0
     publish_errors: int = 0
     last_reason: str = ""
@@ -170,6 +181,7 @@ class Counters:
             "out": self.total("published"),
             "rejected": self.total("rejected"),
             "dropped": self.total("dropped"),
+            "discarded": self.total("discarded"),
             "publish_errors": self.total("publish_errors"),
             "callback_errors": self.callback_errors,
             "per_key": {k: {n: v for n, v in vars(c).items() if v} for k, c in sorted(self.per_key.items())},
@@ -486,7 +498,16 @@ class Service:
             msg["count"] = int(count)
         return self._diag_pub.publish(msg)
 
-    def _problem(self, key: str, code: str, reason: str) -> None:
+    def discard(self, key: str, code: str, reason: str) -> None:
+        """A message on ``key`` that a callback took in and then did not use, since its
+        core cannot (``code`` e.g. ``stale_input``: a sample older than the newest it
+        has): counted (``discarded``) and reported as bad input is, once on
+        ``diag/<service>`` and then at most once per diag interval with the running
+        count, never a line per message."""
+        self.counters.per_key[key].discarded += 1
+        self._problem(key, code, reason, counted="discarded")
+
+    def _problem(self, key: str, code: str, reason: str, counted: str | None = None) -> None:
         """Report a problem about ``key`` once, then at most once per diag interval."""
         now = time.monotonic()
         c = self.counters.per_key[key]
@@ -495,12 +516,14 @@ class Service:
         if last is not None and now - last < self.diag_interval_s:
             return
         self._last_diag[(key, code)] = now
-        count = c.rejected if code == "bad_input" else (c.publish_errors if code == "invalid_output" else None)
+        counted = counted or {"bad_input": "rejected", "invalid_output": "publish_errors"}.get(code)
+        count = None if counted is None else getattr(c, counted)
         try:
             if key == self._diag_pub.key and code == "invalid_output":
                 self.log.error("%s: %s", code, reason)  # never recurse on our own diag publisher
                 return
-            self.report("warning" if code == "bad_input" else "error", code, reason, key=key, count=count)
+            self.report("warning" if counted in ("rejected", "discarded") else "error", code, reason, key=key,
+                        count=count)
         except Exception:  # noqa: BLE001 - reporting must never take the service down
             self.log.exception("could not report %s on %s", code, key)
 

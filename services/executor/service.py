@@ -22,7 +22,7 @@ import time
 from dataclasses import replace
 
 from pickassist.bus import keys
-from pickassist.bus.runtime import Service
+from pickassist.bus.runtime import Service, stale_reason
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.errors import UserError
 from pickassist.executor_core.config import DEFAULT_ACCELERATION_SCALE, ExecutorConfig, cell_config
@@ -67,7 +67,8 @@ class ExecutorService:
         svc.subscribe("robot_plan", self._cb(self.core.on_plan, "robot_plan"))
         svc.subscribe("grasp_set", self._cb(self.core.on_grasp, "grasp_set"))
         svc.subscribe("obstacle", self._cb(self.core.on_obstacle, "obstacle"))
-        svc.subscribe("hand_observation", self._cb(self.core.on_hand, "hand_observation"), side=side)
+        self._hand = self._cb(self.core.on_hand, "hand_observation")
+        svc.subscribe("hand_observation", self._on_hand, side=side)
         svc.every(1.0 / rate_hz, self.tick)
         self._reset_requested = SignalFlag()  # raised by SIGUSR1: its handler must take no lock
         self.ticks = 0
@@ -78,6 +79,17 @@ class ExecutorService:
                                   "seq": int(msg["seq"])}
             fn(msg, self.clock())
         return callback
+
+    def _on_hand(self, msg: dict, key: str) -> None:
+        """hands/<side>: the core keeps the newest hand and drops a detected sample older
+        than it (:meth:`ExecutorCore.on_hand`), which is reported (``stale_input``, counted
+        ``discarded``) and not named in robot/state's ``inputs``."""
+        latest, named = self.core.hand_stamp, self._inputs.get("hand_observation")
+        self._hand(msg, key)
+        if msg.get("detected", False) and latest is not None and self.core.hand_stamp != int(msg["stamp_ns"]):
+            if named is not None:
+                self._inputs["hand_observation"] = named
+            self.service.discard(key, "stale_input", stale_reason(msg, latest))
 
     def request_reset(self) -> None:
         """Operator reset of a latched protective stop (done on the next tick); from the

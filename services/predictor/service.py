@@ -17,7 +17,7 @@ import argparse
 import gc
 
 from pickassist.bus import keys
-from pickassist.bus.runtime import Service
+from pickassist.bus.runtime import Service, stale_reason
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.models import load_model
 from pickassist.predictor_core import PredictorConfig, PredictorCore
@@ -64,9 +64,12 @@ class PredictorService:
 
     def _on_hand(self, msg: dict, key: str) -> None:
         was_moving = self.core.moving
+        stale, latest = self.core.stale, self.core.latest_stamp
         # each output goes out as soon as the core has it: the plan first
         for msg_type, out in self.core.outputs(msg, self._local(key)):
             self.pubs[msg_type].publish(out)
+        if self.core.stale != stale:
+            self.service.discard(key, "stale_input", stale_reason(msg, latest))
         if self.core.moving and not was_moving and not self.core.candidates:
             start = ", ".join(f"{v:.3f}" for v in self.core.motion_start)
             self.service.report("info", "motion_not_a_task",
