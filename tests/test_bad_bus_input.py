@@ -133,23 +133,31 @@ def _plans(p) -> list[dict]:
     return [{k: v for k, v in m.items() if k not in ("seq", "schema_version")} for m in p.pubs["robot_plan"].sent]
 
 
+def _beside(covering, extra):
+    """Two predictors fed the covering motion, the second one also ``extra(k, sample)``, a
+    list of hand samples, after the k-th sample (each arriving 6 ms after that sample's
+    stamp): (the reference, the second one, its diagnostics)."""
+    models, hands, obstacle = covering
+    ref, _ = _predictor(models)
+    other, diags = _predictor(models)
+    for p in (ref, other):
+        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    for k, m in enumerate(hands):
+        for p in (ref, other):
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        for x in extra(k, m):
+            feed(other.service, "hands/right", x, recv_ns=m["stamp_ns"] + 6_000_000)
+    return ref, other, diags
+
+
 def test_predictor_mid_motion_keeps_its_observation_through_a_far_future_hand_sample(covering):
     """A hand sample stamped an hour ahead, halfway through a covering motion: dropped at
     the bus, and the predictor goes on publishing exactly the plans it publishes without
     it (the core took it as the newest sample before, and every later sample as stale:
     no plan after it)."""
-    models, hands, obstacle = covering
-    ref, _ = _predictor(models)
-    bad, diags = _predictor(models)
-    for p in (ref, bad):
-        feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
-    half = len(hands) // 2
-    for k, m in enumerate(hands):
-        for p in (ref, bad):
-            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
-        if k == half:
-            wild = dict(m, seq=10_000, stamp_ns=m["stamp_ns"] + HOUR_NS, position=[0.9, 0.9, 1.5])
-            feed(bad.service, "hands/right", wild, recv_ns=m["stamp_ns"] + 6_000_000)
+    half = len(covering[1]) // 2
+    ref, bad, diags = _beside(covering, lambda k, m: [dict(m, seq=10_000, stamp_ns=m["stamp_ns"] + HOUR_NS,
+                                                           position=[0.9, 0.9, 1.5])] if k == half else [])
     assert bad.core.moving == ref.core.moving
     assert len(_plans(ref)) > 10 and _plans(bad) == _plans(ref)
     assert [d["code"] for d in diags] == ["bad_input"] and "seq 10000" in diags[0]["message"]
@@ -187,7 +195,7 @@ def test_executor_hand_is_never_nan_from_a_detected_hand_without_a_position(exec
     feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
     feed(ex.service, "hands/right", dict(_hand(now + 10**7, seq=2), position=None), recv_ns=now + 10**7)
     assert ex.core.hand.tolist() == [0.1, 0.2, 0.9] and ex.core.hand_stamp == now
-    assert [d["code"] for d in diags] == ["bad_input"] and "position must be array" in diags[0]["message"]
+    assert [d["code"] for d in diags] == ["bad_input"] and "position must be array (got None)" in diags[0]["message"]
     undetected = dict(_hand(now + 2 * 10**7, seq=3), detected=False, position=None, confidence=0.0)
     feed(ex.service, "hands/right", undetected, recv_ns=now + 2 * 10**7)  # a lost hand: fine
     assert ex.service.counters.per_key["hands/right"].rejected == 1
@@ -331,3 +339,146 @@ def test_a_replay_feeds_a_core_what_the_live_service_took_in():
                rec(keys.key_for("obstacle"), "obstacle", t + int(MAX_FUTURE_S * 1e9) + 1, t)]
     assert as_received(kept + dropped) == kept
     assert not stamped_too_far_ahead(t + HOUR_NS, t, None)  # a service built to take every stamp
+
+
+# ----------------------------------------------------------------- obstacle size
+def _box(size, seq: int, detected: bool = True) -> dict:
+    from pickassist.geometry import obstacle_box
+
+    m = example("obstacle", seq=seq, stamp_ns=time.time_ns())
+    m.update(detected=detected, center=[float(v) for v in obstacle_box(0.14, 0.185).center],
+             size=[float(v) for v in size])
+    return m
+
+
+@pytest.mark.parametrize("size, field, value", [([0.3, 0.0, 0.185], "size[1]", "0.0"),
+                                                ([0.0, 0.0, 0.0], "size[0]", "0.0"),
+                                                ([0.3, 0.14, -0.185], "size[2]", "-0.185"),
+                                                ([0.3, 50.0, 0.185], "size[1]", "50.0")])
+def test_executor_keeps_its_box_through_a_detected_box_of_no_size(executor, size, field, value):
+    """A detected env/obstacle with a size of 0 in some axis passed the schema (each size
+    only had to be >= 0) and the executor's safety scene took it for the box: a box 0 m
+    wide stood where the 0.14 m box is, and the clearance checks saw a plane.  A detected
+    box now needs a size over 0 (and at most 10 m) in every axis: rejected at the bus,
+    naming the field and the value, and the box in use stays."""
+    ex, diags = executor
+    good = _box([0.3, 0.14, 0.185], seq=1)
+    feed(ex.service, "env/obstacle", good)
+    version = ex.core.scene.version
+    feed(ex.service, "env/obstacle", _box(size, seq=2))
+    assert ex.core.scene.obstacle.size.tolist() == good["size"] and ex.core.scene.version == version
+    assert [d["code"] for d in diags] == ["bad_input"] and diags[0]["key"] == "env/obstacle"
+    assert f"size{field[4:]}" in diags[0]["message"] and f"(got {value})" in diags[0]["message"]
+    assert ex.service.counters.per_key["env/obstacle"].rejected == 1
+    for _ in range(3):
+        ex.tick()
+    assert ex.service.counters.callback_errors == 0 and ex.ticks == 3
+
+
+def test_an_undetected_obstacle_still_has_no_size():
+    """What the obstacle service publishes when it sees no box: detected false, size 0 in
+    every axis.  That stays valid (the rule is for detected boxes), and the executor and
+    the predictor keep the box they had."""
+    from pickassist.bus.codec import check
+    from pickassist.perception.obstacle import ObstacleEstimator, ObstacleMeasurement
+    from types import SimpleNamespace
+
+    none = ObstacleMeasurement(False, np.zeros(3), np.zeros(3), 0.0, 0.0)
+    msg = ObstacleEstimator.message(none, SimpleNamespace(seq=3, stamp_ns=time.time_ns()), "camera/scene/rgbd")
+    assert msg["size"] == [0.0, 0.0, 0.0] and not msg["detected"]
+    check("obstacle", dict(msg, schema_version=1, seq=0))
+
+
+def test_predictor_keeps_its_environment_through_a_detected_box_of_no_size(covering, executor):
+    models, _, obstacle = covering
+    p, diags = _predictor(models)
+    feed(p.service, "env/obstacle", obstacle, recv_ns=obstacle["stamp_ns"] + 5_000_000)
+    flat = dict(obstacle, seq=obstacle["seq"] + 1, size=[0.3, 0.0, obstacle["size"][2]])
+    feed(p.service, "env/obstacle", flat, recv_ns=obstacle["stamp_ns"] + 6_000_000)
+    lost = dict(obstacle, seq=obstacle["seq"] + 2, detected=False, size=[0.0, 0.0, 0.0], confidence=0.0)
+    feed(p.service, "env/obstacle", lost, recv_ns=obstacle["stamp_ns"] + 7_000_000)
+    assert p.core.obstacle["seq"] == obstacle["seq"] and p.core.obstacle["size"] == obstacle["size"]
+    assert [d["code"] for d in diags] == ["bad_input"] and "size[1]" in diags[0]["message"]
+    assert p.service.counters.per_key["env/obstacle"].rejected == 1
+    ex, ex_diags = executor
+    feed(ex.service, "env/obstacle", _box([0.3, 0.14, 0.185], seq=1))
+    feed(ex.service, "env/obstacle", _box([0.0, 0.0, 0.0], seq=2, detected=False))
+    assert ex.core.scene.obstacle.size.tolist() == [0.3, 0.14, 0.185] and not ex_diags
+
+
+def test_predictor_flags_an_environment_far_outside_its_demonstrations(covering):
+    """EIProMP takes the obstacle's width and height as e* and extrapolates linearly: a
+    0.5 x 0.5 m box (the demonstrations: 0.07-0.21 m wide, 0.117-0.259 m high) moved the
+    covering's plans 4.6 cm and up to 1.29 m above the floor, a 5 m box to 6 m, silently.
+    Such a plan is still published (a real box may be bigger than any demonstrated one),
+    flagged ``env_extrapolated``, and the predictor says so once on diag/predictor; a box
+    inside the demonstrations' range is not flagged."""
+    models, hands, obstacle = covering
+    big = dict(obstacle, size=[0.3, 0.5, 0.5])
+    plans = {}
+    for name, ob in (("in", obstacle), ("out", big)):
+        p, diags = _predictor(models)
+        feed(p.service, "env/obstacle", ob, recv_ns=ob["stamp_ns"] + 5_000_000)
+        feed(p.service, "env/obstacle", dict(ob, seq=ob["seq"] + 1), recv_ns=ob["stamp_ns"] + 6_000_000)
+        for m in hands:
+            feed(p.service, "hands/right", m, recv_ns=m["stamp_ns"] + 5_000_000)
+        plans[name] = (_plans(p), list(p.pubs["human_prediction"].sent), diags)
+    inside, preds, diags = plans["in"]
+    assert len(inside) > 10 and not diags
+    assert not any("env_extrapolated" in m for m in inside + preds)
+    outside, preds, diags = plans["out"]
+    assert len(outside) == len(inside) and all(m["model"] == "eipromp" for m in outside)
+    assert all(m.get("env_extrapolated") is True for m in outside + preds)
+    assert [d["code"] for d in diags] == ["env_extrapolated"] and diags[0]["key"] == "env/obstacle"
+    assert "width 0.500 m" in diags[0]["message"] and "OCWC" in diags[0]["message"]
+
+
+# ----------------------------------------------------------------- stale hand samples
+def test_predictor_reports_the_stale_hand_samples_it_drops(covering):
+    """The predictor's core takes hand samples in stamp order and dropped one older than
+    (or as old as) the newest it had without a word: a second tracker on hands/right, or
+    one restarted with its clock behind, lost every sample and nothing said why.  They
+    are still dropped (the plans are those without them), now counted per key
+    (``discarded``) and reported like bad input: once on diag/predictor
+    (``stale_input``, naming the seq and how much older), then at most once per interval
+    with the running count."""
+    hands = covering[1]
+    half = len(hands) // 2
+
+    def burst(k, m):  # four samples each two samples late, then one stamped as the newest
+        if half <= k < half + 4:
+            return [dict(hands[k - 2], seq=20_000 + k, position=[0.9, 0.9, 1.5])]
+        return [dict(m, seq=30_000)] if k == half + 4 else []
+
+    ref, late, diags = _beside(covering, burst)
+    assert late.core.moving == ref.core.moving and _plans(late) == _plans(ref)
+    c = late.service.counters.per_key["hands/right"]
+    assert (c.discarded, c.rejected, c.accepted) == (5, 0, len(hands) + 5)
+    assert late.service.status()["discarded"] == 5
+    assert [(d["code"], d["level"], d["key"], d["count"]) for d in diags] == [("stale_input", "warning", "hands/right", 1)]
+    assert f"seq {20_000 + half}" in diags[0]["message"] and "ms older than" in diags[0]["message"]
+    late.service.diag_interval_s = 0.0  # the next burst, an interval later: reported again, with the count
+    feed(late.service, "hands/right", dict(hands[0], seq=40_000), recv_ns=hands[-1]["stamp_ns"] + 6_000_000)
+    assert [d["count"] for d in diags] == [1, 6]
+
+
+def test_executor_reports_the_stale_hand_samples_it_drops(executor):
+    """The executor's core keeps the newest hand and dropped an older sample silently; now
+    counted and reported once (``stale_input`` on diag/executor), and robot/state's
+    ``inputs`` keep naming the hand sample in use, not the dropped one."""
+    ex, diags = executor
+    now = time.time_ns()
+    feed(ex.service, "hands/right", _hand(now, seq=1, position=(0.1, 0.2, 0.9)), recv_ns=now)
+    for k in range(3):
+        feed(ex.service, "hands/right", _hand(now - 10**7 * (k + 1), seq=2 + k, position=(0.3, 0.3, 0.9)),
+             recv_ns=now + 10**6)
+    feed(ex.service, "hands/right", dict(_hand(now - 10**7, seq=9), detected=False, position=None, confidence=0.0),
+         recv_ns=now + 10**6)  # (an older "no hand": the core takes no undetected sample either way)
+    assert ex.core.hand.tolist() == [0.1, 0.2, 0.9] and ex.core.hand_stamp == now
+    assert ex.service.counters.per_key["hands/right"].discarded == 3
+    assert ex._inputs["hand_observation"]["seq"] == 9  # (the undetected one is named, as before)
+    assert [(d["code"], d["count"]) for d in diags] == [("stale_input", 1)] and "seq 2" in diags[0]["message"]
+    feed(ex.service, "hands/right", _hand(now, seq=10, position=(0.2, 0.2, 0.9)), recv_ns=now + 2 * 10**6)
+    assert ex.core.hand.tolist() == [0.2, 0.2, 0.9]  # as old as the newest: taken (the core's rule)
+    ex.tick()
+    assert ex.service.counters.per_key["hands/right"].discarded == 3
