@@ -37,6 +37,7 @@ import ur_analytic_ik
 
 from pickassist.geometry import CELL, Box
 from pickassist.robot.model import ARM_JOINT_NAMES, TCP_LINK, RobotModel, robot_model
+from pickassist.robot.self_collision import checked_pairs, shape_points
 
 __all__ = ["HOME_Q", "IKResult", "UR5eArm", "box_body", "down_quat", "quat_angle",
            "robot_base_pose"]
@@ -51,6 +52,11 @@ REST_Q = HOME_Q
 #: of solutions the tasks use.  The hard limits stay the URDF's (about +-2 pi).
 IK_LOWER = np.array([-np.pi, -np.pi, 0.0, -2.5 * np.pi / 2, -np.pi, -np.pi])
 IK_UPPER = np.array([np.pi, 0.0, np.pi, np.pi / 2, 0.0, np.pi])
+
+
+PROBE = 0.25
+"""How far (m) :meth:`UR5eArm.self_clearance` measures a pair: the farther, the longer the
+distance remembered vouches for the pair."""
 
 
 def robot_base_pose(cell=CELL) -> tuple[np.ndarray, np.ndarray]:
@@ -179,6 +185,7 @@ class UR5eArm:
         self._q_set_key = b""  # the bytes of the joints last written to pybullet
         self._ik_cache: dict = {}
         self._reach: np.ndarray | None = None  # joint_reach(), once asked
+        self._self: dict | None = None  # the self check's pairs and memory, once asked
         self._width = self.model.max_opening
         self._analytic = ur_analytic_ik.ur5e
         self._base_inv, self._tcp_in_flange_inv = self._analytic_frames()
@@ -596,6 +603,111 @@ class UR5eArm:
                     best = (float(pt[8]), names.get(pt[3]))
             out[name] = best
         return out
+
+
+    def self_collision_pairs(self) -> list[tuple[str, str]]:
+        """The link pairs the self check tests (proximal link first), derived once per
+        arm from the model: :func:`~pickassist.robot.self_collision.checked_pairs`."""
+        names = self._link_names
+        return [(names[a], names[b]) for a, b in self._self_setup()["pairs"]]
+
+    def _self_setup(self) -> dict:
+        """The checked pairs, their reach bounds (:meth:`pair_reach`) and the distances
+        last measured, once per arm."""
+        if self._self is None:
+            pairs = checked_pairs(self)
+            self._self = {"pairs": pairs, "rho": self.pair_reach(pairs), "memory": {}}
+        return self._self
+
+    def pair_reach(self, pairs) -> np.ndarray:
+        """Per link pair ``(a, b)`` (indices, ``a`` proximal) and arm joint ``j``, a bound
+        (m) on how far any point of ``b`` lies from ``j``'s axis, zero for the joints that
+        move both links or neither: (P, 6).
+
+        A joint change ``dq`` then changes the pair's distance by at most
+        ``sum_j rho_j |dq_j|``: in ``a``'s frame only the joints between the two links
+        move ``b``, each point of ``b`` on an arc at most ``rho_j |dq_j|`` long about joint
+        ``j``'s axis (:meth:`joint_reach`'s argument, for ``b``'s points alone: ``rho_j <=
+        r_j``).  ``rho_j``: the frame-to-frame distances along the chain from joint ``j``
+        to ``b``'s frame (fixed: every joint's axis passes through its child frame's
+        origin) plus ``b``'s radius about its frame's origin, plus 1 mm.
+        """
+        cid, body = self.cid, self.body
+        parent = {i: pb.getJointInfo(body, i, physicsClientId=cid)[16]
+                  for i in range(pb.getNumJoints(body, physicsClientId=cid))}
+        q_was = self._q.copy()
+        self.set_joints(HOME_Q)
+        origin = {i: np.array(pb.getLinkState(body, i, computeForwardKinematics=True,
+                                              physicsClientId=cid)[4]) for i in parent}
+        self.set_joints(q_was)
+        rho = np.zeros((len(pairs), 6))
+        for k, (a, b) in enumerate(pairs):
+            pts, rad = shape_points(self, b)
+            along, i = float(np.max(np.linalg.norm(pts, axis=1) + rad)) + 1e-3, b
+            between = set(self._moved_by(b)) - set(self._moved_by(a))
+            while i != -1:
+                if i in between:
+                    rho[k, self.arm_joints.index(i)] = along
+                along += float(np.linalg.norm(origin[i] - origin[parent[i]])) if parent[i] != -1 else 0.0
+                i = parent[i]
+        return rho
+
+    def _moved_by(self, link: int) -> list[int]:
+        """The arm joints in a link's chain (their indices)."""
+        out = []
+        while link != -1:
+            if link in self.arm_joints:
+                out.append(link)
+            link = pb.getJointInfo(self.body, link, physicsClientId=self.cid)[16]
+        return out
+
+    def self_clearance(self, max_distance: float = 0.1, exact_below: float | None = None
+                       ) -> tuple[float, tuple[str, str] | None]:
+        """Smallest distance (m) between two links of the robot that may collide (the pairs
+        of :meth:`self_collision_pairs`), at the current joints and opening.
+
+        Each pair's distance last measured at this opening bounds it from below at the
+        current joints (:meth:`pair_reach`); a pair whose bound is under ``exact_below``
+        is measured (pybullet's ``getClosestPoints``), the others' bounds stand for their
+        distances.  So every pair nearer than ``exact_below`` is measured.
+
+        Parameters
+        ----------
+        max_distance : float
+            Distances beyond this are reported as ``max_distance``.
+        exact_below : float, optional
+            Default ``max_distance``.
+
+        Returns
+        -------
+        (distance, pair)
+            ``pair`` the two link names (proximal first) when ``distance`` was measured,
+            None for a bound or ``max_distance``; a negative distance is penetration.
+        """
+        s = self._self_setup()
+        exact_below = max_distance if exact_below is None else min(exact_below, max_distance)
+        mem = s["memory"].get(self._width)
+        if mem is None:
+            if len(s["memory"]) > 16:
+                s["memory"].clear()
+            n = len(s["pairs"])
+            mem = s["memory"][self._width] = (np.zeros((n, 6)), np.full(n, -np.inf))
+        qs, ds = mem
+        q = self._q
+        lower = ds - np.einsum("ij,ij->i", np.abs(q - qs), s["rho"])
+        measured = np.flatnonzero(lower < exact_below).tolist()
+        pairs, body, cid = s["pairs"], self.body, self.cid
+        for k in measured:
+            a, b = pairs[k]
+            pts = pb.getClosestPoints(body, body, PROBE, linkIndexA=a, linkIndexB=b, physicsClientId=cid)
+            lower[k] = ds[k] = min([p[8] for p in pts], default=PROBE)
+            qs[k] = q
+        k = int(np.argmin(lower))
+        least = float(lower[k])
+        if least >= max_distance:
+            return max_distance, None
+        a, b = pairs[k]
+        return least, ((self._link_names[a], self._link_names[b]) if k in measured else None)
 
 
 def box_body(client: int, box: Box, rgba=(0.6, 0.5, 0.4, 1.0), collision: bool = True) -> int:
