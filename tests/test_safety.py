@@ -208,7 +208,56 @@ def test_the_sweep_measures_a_part_of_the_samples_and_gives_the_verdict_of_measu
             assert measured <= len(samples)
             fewer.append((dz, every is None, round(measured / len(samples), 2)))
     clear = [f for dz, ok, f in fewer if ok]
-    assert len(clear) >= 4 and max(clear) < 0.7 and min(clear) < 0.5, fewer  # 0.44-0.64
+    # 0.59-0.73: the self distance (base to upper arm, 47 mm in these postures) vouches
+    # for less than the box's alone did (0.44-0.64)
+    assert len(clear) >= 4 and max(clear) < 0.8 and min(clear) < 0.7, fewer
+
+
+def _over_the_base(scene, z):
+    """The joint path of a plan from the home pose back over the base, down to ``z`` over
+    the table, and its sweep samples."""
+    start = _home_tcp(scene)
+    plan = _plan(start, [-0.3, 0.1, TOP + z])
+    v = check_plan(plan, HOME_Q, scene, NOW, config=SafetyConfig(min_self_clearance=-1.0))
+    assert v.ok, v.describe()  # (every other check passes)
+    return plan, sweep_samples(scene.arm, v.joints, SafetyConfig())
+
+
+def test_a_plan_that_puts_the_knuckle_into_the_upper_arm_is_rejected_naming_both_links(scene):
+    """Back over the base from home and down to 10 cm over the table: the gripper's knuckle
+    ends 8 mm inside the upper arm; passing every other check, it is refused for the self
+    distance, naming the two links.  Stopping 30 cm over the table is accepted."""
+    plan, _ = _over_the_base(scene, 0.10)
+    v = check_plan(plan, HOME_Q, scene, NOW)
+    assert not v.ok and v.reason == "clearance", v.describe()
+    assert v.details["against"] == "self"
+    assert (v.details["other_link"], v.details["link"]) == ("upper_arm_link", "gripper_left_inner_knuckle")
+    assert v.details["distance_mm"] < SafetyConfig().min_self_clearance * 1e3
+    assert check_plan(_over_the_base(scene, 0.30)[0], HOME_Q, scene, NOW).ok
+
+
+def test_the_sweep_gives_the_self_verdict_of_measuring_each_sample(scene):
+    """Paths over the base that do (10, 20 cm over the table) and do not (30 cm) come within
+    the self margin, both ways, with and without distances remembered: the sweep names the
+    sample, links and distance that measuring every sample does."""
+    cfg = SafetyConfig()
+    for z in (0.10, 0.20, 0.30):
+        samples = _over_the_base(scene, z)[1]
+        for order in (range(len(samples)), range(len(samples) - 1, -1, -1)):
+            every = next(((k, v) for k in order if (v := pose_clearance(scene, samples[k], cfg)) is not None), None)
+            for forget in (True, False):
+                if forget:
+                    scene.memory.clear()
+                verdict, measured = _sweep_measured(scene, samples, cfg, order)
+                if every is None:
+                    assert verdict is None and z == 0.30, (z, verdict)
+                else:
+                    k, v = every
+                    assert z < 0.30 and verdict is not None and verdict.details["sample"] == k, (z, k, verdict)
+                    assert v.details["against"] == "self"
+                    fields = ("against", "link", "other_link", "distance_mm")
+                    assert {f: verdict.details[f] for f in fields} == v.details
+                assert measured < len(samples)
 
 
 def _across_the_box(scene, dz, dx=0.0):

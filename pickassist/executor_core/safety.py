@@ -23,7 +23,13 @@
     vouches for the samples after it while no point of the arm can have moved more than
     ``d - min_clearance - sweep_tolerance`` (conservative advancement, with the joint reach
     bound of :meth:`UR5eArm.joint_reach`): those are not measured, and the verdict is the
-    one measuring every sample would give.
+    one measuring every sample would give.  The same check keeps every two links of the
+    arm that may collide (:meth:`UR5eArm.self_collision_pairs`: not adjacent, not the
+    gripper's links among themselves, not apart over the whole joint range) at least
+    ``min_self_clearance`` (1 cm) apart: ``against="self"``, ``link`` and ``other_link``
+    the two links.  Their distance changes by no more than the same bound (in one link's
+    frame only the joints between them move the other, no farther than any point of the
+    arm: :meth:`UR5eArm.pair_reach`), so it vouches too.
 
 :class:`Watchdog` and :class:`ProtectiveStop` are pure state machines driven by the times
 passed in (DESIGN section 3: logic uses stamps, never the wall clock).
@@ -97,6 +103,15 @@ class SafetyConfig:
     quat_norm_tol: float = 1e-3
     table_skip_links: tuple[str, ...] = ("base_link", "base_link_inertia", "shoulder_link")
     """Links always next to the table top (the base stands on it)."""
+    min_self_clearance: float = 0.01
+    """Least distance (m) between two links of the arm that may collide
+    (:meth:`UR5eArm.self_collision_pairs`).  Under ``min_clearance``: the joints the
+    follower tracks set it, not a box a camera measured.  The plans of the replayed series
+    came no nearer than 47 mm (the base and the upper arm, in every elbow-up posture); a
+    plan back over the base ends with the knuckle 8 mm inside the upper arm."""
+    self_measured_below: float = 0.05
+    """A link pair whose distance remembered bounds it at this (m) or more is not measured
+    again (:meth:`UR5eArm.self_clearance`)."""
 
 
 @dataclass
@@ -141,8 +156,10 @@ class ClearanceMemory:
     joint reach bound, :meth:`UR5eArm.joint_reach`, as in :func:`sweep_steps`).  The
     plans of a motion come every 60-110 ms and each goes much where the one before went;
     their sweeps (and the blend checks' simulated motions) measure again what the
-    previous ones measured.  Entries are kept per gripper opening and per set of table
-    links skipped, the newest ``size``; :meth:`SafetyScene.set_obstacle` forgets them all.
+    previous ones measured.  Entries are kept per gripper opening, per set of table
+    links skipped and per shift of the self distance in the least clearance
+    (:func:`_pose_check`), the newest ``size``; :meth:`SafetyScene.set_obstacle` forgets
+    them all (the arm's self distances would hold on).
     """
 
     def __init__(self, size: int = 256):
@@ -485,7 +502,7 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
     look = max(cfg.sweep_lookahead, cfg.min_clearance + 0.01)
     need = cfg.min_clearance + cfg.sweep_tolerance  # a lower bound above this vouches
     memory = scene.memory
-    key = (scene.arm.gripper_width, tuple(cfg.table_skip_links))
+    key = (scene.arm.gripper_width, tuple(cfg.table_skip_links), _self_offset(cfg))  # (_pose_check's least)
     remembered = memory.bounds(key, samples[order], reach)
     lower = -np.inf  # the best lower bound on the current sample's clearance
     for i, k in enumerate(order):
@@ -511,12 +528,28 @@ def pose_clearance(scene: SafetyScene, q, cfg: SafetyConfig) -> Verdict | None:
 
 
 def _pose_check(scene: SafetyScene, q, cfg: SafetyConfig, look: float) -> tuple[float, Verdict | None]:
-    """(least clearance seen, up to ``look`` m; the ``clearance`` verdict or None)."""
+    """(least clearance seen, up to ``look`` m; the ``clearance`` verdict or None).
+
+    The least clearance is that to the table and the box, or the self distance less
+    ``min_self_clearance`` plus ``min_clearance`` where that is less: so one bound on how
+    far the arm moves vouches for both margins (a pair's distance changes no more than
+    any point of the arm moves: :meth:`UR5eArm.pair_reach`).
+    """
     c = scene.clearances(q, cfg, max_distance=look)
     for what, (d, link) in c.items():
         if d < cfg.min_clearance:
             return d, _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1))
-    return min(d for d, _ in c.values()), None
+    least = min(d for d, _ in c.values())
+    d, pair = scene.arm.self_clearance(look, exact_below=max(cfg.self_measured_below, cfg.min_self_clearance))
+    if d < cfg.min_self_clearance:
+        return d, _reject("clearance", against="self", link=pair[1], other_link=pair[0],
+                          distance_mm=round(d * 1e3, 1))
+    return min(least, d + _self_offset(cfg)), None
+
+
+def _self_offset(cfg: SafetyConfig) -> float:
+    """What the self distance is shifted by to be compared with ``min_clearance``."""
+    return cfg.min_clearance - cfg.min_self_clearance
 
 
 class Watchdog:
