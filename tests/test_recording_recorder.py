@@ -57,7 +57,9 @@ def test_recorder_records_every_message_with_times_and_metadata(zenoh_router, tm
             assert hands.publish(m)
             if i % 20 == 0:
                 assert plan.publish(example("robot_plan", seq=i // 20))
-        assert wait_until(lambda: rec.writer.counts.get("cellA/hands/right", 0) == 200, 10)
+        # both keys: under load the last plans may come after the last hand sample
+        assert wait_until(lambda: rec.writer.counts.get("cellA/hands/right", 0) == 200
+                          and rec.writer.counts.get("cellA/plan/robot", 0) == 10, 10)
     finally:
         pub_svc.stop()
         rec.stop()
