@@ -6,6 +6,7 @@ import pytest
 from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (
+    HeldObject,
     ProtectiveStop,
     SafetyConfig,
     SafetyScene,
@@ -285,6 +286,60 @@ def test_the_scene_version_counts_the_boxes_the_checks_see(arm):
         assert scene.version == v2
     finally:
         scene.set_obstacle(None)
+
+
+def _screw_box_held(scene, q):
+    """The 12 x 6 x 6 cm screw box held under the TCP at joints ``q`` (its top 1 cm above
+    the TCP, its long side along the jaws)."""
+    p, o = scene.arm.fk(q)
+    ext = Box(p + np.array([0.0, 0.0, -0.02]), np.array([0.06, 0.12, 0.06]), np.pi / 2)
+    return HeldObject.seen("screw_box", ext, p, o)
+
+
+def test_a_held_object_is_checked_against_the_box_with_the_arm(arm):
+    """A path 6 cm over the box passes with nothing held, and is refused with the screw
+    box held under the TCP (its bottom 5 cm under the TCP, 1 cm over the box),
+    naming it; the sweep's verdict is that of measuring every sample (the held object's
+    reach counts in the bound); letting go checks the arm alone again."""
+    scene = SafetyScene(arm, obstacle_box(0.14, 0.185))
+    cfg = SafetyConfig()
+    try:
+        samples = _across_the_box(scene, 0.06)
+        assert _verdict_of_each(scene, samples, cfg) is None
+        assert _sweep_measured(scene, samples, cfg, range(len(samples)))[0] is None
+        reach = scene.joint_reach()
+        scene.hold(_screw_box_held(scene, samples[0]))
+        assert np.all(scene.joint_reach() >= reach + scene.held.radius - 1e-12)
+        every = _verdict_of_each(scene, samples, cfg)
+        assert every is not None and every.details["link"] == "held screw_box", every
+        for order in (range(len(samples)), range(len(samples) - 1, -1, -1)):
+            verdict = _sweep_measured(scene, samples, cfg, order)[0]
+            assert verdict is not None and verdict.details["link"] == "held screw_box"
+            first = next(v for k in order if (v := pose_clearance(scene, samples[k], cfg)) is not None)
+            assert {f: verdict.details[f] for f in ("against", "link", "distance_mm")} == first.details
+        # higher up it clears the box (the held box's bottom 6 cm over it), and the table
+        # is not checked against it: it was taken from there
+        high = _across_the_box(scene, 0.11)
+        assert _verdict_of_each(scene, high, cfg) is None
+        scene.hold(None)
+        assert scene.held is None and _verdict_of_each(scene, samples, cfg) is None
+    finally:
+        scene.hold(None)
+        scene.set_obstacle(None)
+
+
+def test_a_held_object_seen_is_fixed_to_the_tcp_where_it_was_grasped(arm):
+    """The box seen in the world, expressed in the TCP frame, is back where it was seen
+    with the TCP where it was, and moves with the TCP."""
+    q = arm.ik([0.1, 0.2, TOP + 0.2], down_quat(0.3), seed=HOME_Q).q
+    p, o = arm.fk(q)
+    ext = Box(p + np.array([0.01, -0.02, -0.03]), np.array([0.06, 0.12, 0.06]), 0.7)
+    held = HeldObject.seen("screw_box", ext, p, o)
+    import pybullet as pb
+    back = pb.multiplyTransforms(p.tolist(), o.tolist(), held.position.tolist(), held.orientation.tolist())
+    assert np.allclose(back[0], ext.center, atol=1e-9)
+    assert abs(pb.getEulerFromQuaternion(back[1])[2] - 0.7) < 1e-6
+    assert held.radius == pytest.approx(np.linalg.norm([0.01, -0.02, -0.03]) + 0.5 * np.linalg.norm([0.06, 0.12, 0.06]))
 
 
 def test_watchdog():

@@ -141,6 +141,10 @@ class ExecutorConfig:
     4.3 cm either side of the TCP, and the hand point is the palm's centre.  It goes on
     closing once the hand is farther.  Not for the fetch's close, which takes the tool
     from the hand by design (README, "What the checks do not cover")."""
+    held_extent_tolerance: float = 0.03
+    """A grasped object's last seen extent (``grasp/pose``) is taken as the held object's
+    volume only if the TCP is within this (m) of it (the gripper holds it): else it was
+    seen elsewhere (a fetched tool moved with the hand since) and is not checked."""
     fetch_close_width: float = 0.026
     """Width the gripper closes to on a tool presented by the person (FO)."""
     put_down_height: float = 0.06

@@ -66,7 +66,8 @@ from pickassist.executor_core.follower import JointFollower, JointTrajectory
 from pickassist.executor_core.hedge import hedge_target
 from pickassist.executor_core.own_moves import OwnMoves
 from pickassist.executor_core.plans import plan_message
-from pickassist.executor_core.safety import ProtectiveStop, SafetyScene, Verdict, Watchdog, check_plan, plan_arrays
+from pickassist.executor_core.safety import (HeldObject, ProtectiveStop, SafetyScene, Verdict, Watchdog, check_plan,
+                                             plan_arrays)
 from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper,
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
 from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
@@ -136,6 +137,7 @@ class ExecutorCore(OwnMoves):
         self.outbox: list[tuple[str, dict]] = []
         self.last_verdict: Verdict | None = None
         self.grasps: dict[str, dict] = {}
+        self.extents: dict[str, Box] = {}  # per object, the box it was last seen to fill (grasp/pose)
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
@@ -295,12 +297,42 @@ class ExecutorCore(OwnMoves):
         return msg.get("task") == self.task and (sub is None or sub == self.subtask)
 
     def on_grasp(self, msg: dict, now_ns: int) -> None:
-        """grasp/pose: keep the best-scored candidate per object."""
+        """grasp/pose: keep the best-scored candidate per object, and the object's extent
+        (what a held object is checked as, :meth:`_grasped`)."""
         for obj in msg.get("objects", []):
             cands = obj.get("candidates") or []
             if cands:
                 best = max(cands, key=lambda c: c["score"])
                 self.grasps[obj["object"]] = best
+            ext = obj.get("extent")
+            if ext is not None:
+                self.extents[obj["object"]] = Box(np.asarray(ext["center"], float), np.asarray(ext["size"], float),
+                                                  float(ext["yaw"]))
+
+    def _grasped(self, obj: str, now: int) -> None:
+        """The gripper has closed on ``obj``: it is held, and from now on checked with the
+        arm (against the obstacle box) as the box it was last seen to fill, fixed to the TCP
+        where it is now (:class:`~pickassist.executor_core.safety.HeldObject`).  An object never seen, or seen away from the gripper (its box more than
+        ``held_extent_tolerance`` from the TCP), is held unchecked, and said so."""
+        self.held_object = obj
+        self.held_orientation = self._tcp_o.copy()
+        self._event("grasped", f"holding {obj}", now)
+        ext = self.extents.get(obj)
+        gap = None if ext is None else float(ext.distance(self._tcp[None])[0])
+        if gap is None or gap > self.cfg.held_extent_tolerance:
+            self.scene.hold(None)
+            why = "never seen" if gap is None else f"its last extent {gap * 100:.0f} cm from the TCP"
+            self._diag("warning", "held_object_unchecked",
+                       f"holding {obj}: {why}; the checks model the arm and fingers only", now)
+            return
+        self.scene.hold(HeldObject.seen(obj, ext, self._tcp, self._tcp_o))
+
+    def _let_go(self, now: int) -> None:
+        """The gripper has opened on the held object."""
+        self._event("released", f"released {self.held_object}", now)
+        self.held_object = None
+        self._released_ns = now
+        self.scene.hold(None)
 
     def on_obstacle(self, msg: dict, now_ns: int) -> None:
         """env/obstacle: the box for the clearance checks (:meth:`_take_obstacle`); the first
@@ -699,6 +731,7 @@ class ExecutorCore(OwnMoves):
         # gripper moves towards its target at a fixed rate
         d = self.gripper_target - self.gripper_width
         self.gripper_width += float(np.clip(d, -self.cfg.gripper_speed * dt, self.cfg.gripper_speed * dt))
+        self._fingers_for_checks()
         self._kinematics()
         self._q_history.append((now, self.follower.q.copy()))
         while self._q_history and now - self._q_history[0][0] > 2_000_000_000:
@@ -711,6 +744,19 @@ class ExecutorCore(OwnMoves):
                     break
 
     _prev_now: int | None = None
+
+    FINGER_STEP = 0.005
+    """The checks' fingers move in steps of this (m): each opening is a key of the
+    clearances remembered (:class:`~pickassist.executor_core.safety.ClearanceMemory`)."""
+
+    def _fingers_for_checks(self) -> None:
+        """The checks' fingers at the narrower of the gripper's opening and its target,
+        rounded down to :attr:`FINGER_STEP`: closed fingers reach lowest (13.5 mm below
+        open ones), and a plan checked while the gripper closes runs with it closed."""
+        w = min(self.gripper_width, self.gripper_target)
+        w = float(np.floor(w / self.FINGER_STEP + 1e-6) * self.FINGER_STEP)
+        if abs(self.arm.gripper_width - w) > 1e-9:
+            self.arm.set_gripper(w)
 
     # ---------------------------------------------------------------- internals
     def _kinematics(self) -> None:

@@ -420,7 +420,7 @@ class OwnMoves:
         10 mm into a box turned 90 degrees about its centre)."""
         p = grasp["pose"]
         return (tuple(p["position"]), tuple(p["orientation"]), grasp["width"], self.gripper_width,
-                self.scene.version)
+                self.scene.version, self.scene.held_key)
 
     def _ready_move_holds(self, ready, grasp: dict) -> bool:
         """A prepared first move (:meth:`_prepare_first_moves`) is still the one to make:

@@ -41,6 +41,7 @@ from pickassist.robot.arm import UR5eArm, box_body
 
 __all__ = [
     "ClearanceMemory",
+    "HeldObject",
     "PlanCheck",
     "dynamics_check",
     "ProtectiveStop",
@@ -157,9 +158,16 @@ class ClearanceMemory:
         self._d.clear()
         self._n.clear()
 
+    KEYS = 8
+    """At most this many keys are kept (the newest): the checks' fingers move with the
+    gripper (an opening takes ~17 of their 5 mm steps)."""
+
     def add(self, key: tuple, q: np.ndarray, least: float) -> None:
         """Remember that the arm at ``q`` (opening and skipped links ``key``) keeps ``least``."""
         if key not in self._q:
+            while len(self._q) >= self.KEYS:
+                oldest = next(iter(self._q))
+                del self._q[oldest], self._d[oldest], self._n[oldest]
             self._q[key] = np.zeros((self.size, 6))
             self._d[key] = np.full(self.size, -np.inf)
             self._n[key] = 0
@@ -179,6 +187,39 @@ class ClearanceMemory:
         n = min(self._n[key], self.size)
         far = np.abs(samples[:, None, :] - qs[None, :n, :]) @ reach  # (N, n)
         return np.max(self._d[key][None, :n] - far, axis=1)
+
+
+@dataclass(frozen=True)
+class HeldObject:
+    """The object in the gripper as the checks see it: a box fixed to the TCP.
+
+    Attributes
+    ----------
+    name : str
+    size : ndarray (3,)
+        The box's sides (m).
+    position, orientation : ndarray (3,), (4,)
+        Its centre and turn (quaternion xyzw) in the TCP frame.
+    """
+
+    name: str
+    size: np.ndarray
+    position: np.ndarray
+    orientation: np.ndarray
+
+    @staticmethod
+    def seen(name: str, extent: Box, tcp_position, tcp_orientation) -> "HeldObject":
+        """The object whose extent (world, as ``grasp/pose`` gave it) the gripper holds
+        with the TCP at ``tcp_position``, ``tcp_orientation``: fixed to the TCP as it is."""
+        inv_p, inv_o = pb.invertTransform(list(map(float, tcp_position)), list(map(float, tcp_orientation)))
+        box_o = pb.getQuaternionFromEuler((0.0, 0.0, float(extent.yaw)))
+        p, o = pb.multiplyTransforms(inv_p, inv_o, np.asarray(extent.center, float).tolist(), box_o)
+        return HeldObject(name, np.asarray(extent.size, float).copy(), np.array(p), np.array(o))
+
+    @property
+    def radius(self) -> float:
+        """How far (m) from the TCP its farthest point is."""
+        return float(np.linalg.norm(self.position) + 0.5 * np.linalg.norm(self.size))
 
 
 class SafetyScene:
@@ -206,6 +247,10 @@ class SafetyScene:
         version)``).  What was checked against the scene (a prepared first move) holds
         while it is unchanged."""
         self._versions = 0
+        self.held: HeldObject | None = None
+        """The object in the gripper, checked with the arm (:meth:`hold`)."""
+        self._held_body: int | None = None
+        self._holds = 0  # counts hold() calls: what clearances were measured with
         self.set_obstacle(obstacle)
 
     def set_obstacle(self, box: Box | None, version: int | None = None) -> None:
@@ -224,14 +269,52 @@ class SafetyScene:
         if box is not None:
             self._obstacle_body = box_body(self.arm.cid, box)
 
+    def hold(self, held: HeldObject | None) -> None:
+        """The object now in the gripper (None: nothing); the clearances remembered go."""
+        self.memory.clear()
+        self._holds += 1
+        if self._held_body is not None:
+            pb.removeBody(self._held_body, physicsClientId=self.arm.cid)
+            self._held_body = None
+        self.held = held
+        if held is not None:
+            half = (np.asarray(held.size, float) / 2.0).tolist()
+            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=self.arm.cid)
+            self._held_body = pb.createMultiBody(0.0, col, -1, physicsClientId=self.arm.cid)
+
+    @property
+    def held_key(self) -> tuple:
+        """What the clearances depend on besides the joints, the fingers and the box."""
+        return (self._holds,)
+
+    def joint_reach(self) -> np.ndarray:
+        """:meth:`UR5eArm.joint_reach` with the held object: its points lie within
+        :attr:`HeldObject.radius` of the TCP, so no farther than ``r_j + radius`` from joint
+        ``j``'s axis (``r_j`` already bounds the TCP's distance)."""
+        reach = self.arm.joint_reach()
+        return reach if self.held is None else reach + self.held.radius
+
     def clearances(self, q, cfg: SafetyConfig, max_distance: float = 0.1) -> dict:
-        """Distance (m) and nearest link to the table and the obstacle at joints ``q``."""
+        """Distance (m) and nearest link (or ``held <name>``) to the table and the obstacle
+        at joints ``q``.  The held object counts against the obstacle box, not the table:
+        it is taken from the table and put down on it by design."""
         self.arm.set_joints(q)
         bodies = {"table": self._table_body}
         if self._obstacle_body is not None:
             bodies["obstacle"] = self._obstacle_body
-        return self.arm.clearance(bodies, max_distance=max_distance,
-                                  skip_links={"table": cfg.table_skip_links})
+        out = self.arm.clearance(bodies, max_distance=max_distance,
+                                 skip_links={"table": cfg.table_skip_links})
+        if self._held_body is not None and self._obstacle_body is not None:
+            cid, held = self.arm.cid, self.held
+            tcp_p, tcp_o = pb.getLinkState(self.arm.body, self.arm.tcp, computeForwardKinematics=True,
+                                           physicsClientId=cid)[4:6]
+            p, o = pb.multiplyTransforms(tcp_p, tcp_o, held.position.tolist(), held.orientation.tolist())
+            pb.resetBasePositionAndOrientation(self._held_body, p, o, physicsClientId=cid)
+            pts = pb.getClosestPoints(self._held_body, self._obstacle_body, max_distance, physicsClientId=cid)
+            d = min((float(pt[8]) for pt in pts), default=max_distance)
+            if d < out["obstacle"][0]:
+                out["obstacle"] = (d, f"held {held.name}")
+        return out
 
 
 def plan_arrays(plan: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -478,14 +561,14 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
     all.
     """
     order = np.arange(len(samples)) if order is None else np.asarray(order, dtype=int)
-    reach = scene.arm.joint_reach()
+    reach = scene.joint_reach()
     # how far any point of the arm may move from each sample to the next, along the path:
     # the bound of the step (summed, no less than that of two postures' difference)
     steps = np.abs(np.diff(samples[order], axis=0)) @ reach
     look = max(cfg.sweep_lookahead, cfg.min_clearance + 0.01)
     need = cfg.min_clearance + cfg.sweep_tolerance  # a lower bound above this vouches
     memory = scene.memory
-    key = (scene.arm.gripper_width, tuple(cfg.table_skip_links))
+    key = (scene.arm.gripper_width, tuple(cfg.table_skip_links), scene.held_key)
     remembered = memory.bounds(key, samples[order], reach)
     lower = -np.inf  # the best lower bound on the current sample's clearance
     for i, k in enumerate(order):

@@ -217,7 +217,7 @@ class _Lift(_Stage):
                 self.search = _RouteSearch(core._meet_routes(core.fresh_hand(now), rise=self.height))
                 self.lifted_z = float(core._tcp[2]) + self.height - core.cfg.corner_radius
             else:
-                core._move_to(self.top, core._tcp_o, now, "lift")
+                core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
                 return False
         if self.search is not None:
             if self.search.planned_this_step(core):
@@ -228,7 +228,7 @@ class _Lift(_Stage):
             self.search = None
             if traj is _RouteSearch.EXHAUSTED:  # none passed, or the person moved on
                 self.lifted_z = None
-                core._move_to(self.top, core._tcp_o, now, "lift")
+                core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
                 return False
             core._meeting_from_lift = core.follower.traj
             core._event("meet_hand", f"the person is done: lifting and meeting the resting hand "
@@ -258,7 +258,7 @@ class _Lift(_Stage):
     def resume(self, core, now):
         # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
         self.lifted_z, core._meeting_from_lift, self.search = None, None, None
-        core._move_to(self.top, core._tcp_o, now, "lift")
+        core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
 
 
 class _Gripper(_Stage):
@@ -307,13 +307,9 @@ class _Gripper(_Stage):
         if abs(core.gripper_width - core.gripper_target) > 1e-4:
             return False
         if self.attach:
-            core.held_object = self.attach
-            core.held_orientation = core._tcp_o.copy()
-            core._event("grasped", f"holding {self.attach}", now)
+            core._grasped(self.attach, now)
         if self.release and core.held_object is not None:
-            core._event("released", f"released {core.held_object}", now)
-            core.held_object = None
-            core._released_ns = now
+            core._let_go(now)
         return True
 
 
