@@ -18,12 +18,17 @@ BOX = CELL.on_table(CELL.screw_box_xy, 0.045)
 
 
 def _grasps():
-    def obj(name, p, width, yaw):
+    """The two tools' best grasps, and the boxes they were seen to fill (the world's
+    screwdriver lying along x on its stands, the screw box turned 0.3 rad with its grasp)."""
+    def obj(name, p, width, yaw, size, bottom):
+        centre = [float(p[0]), float(p[1]), float(CELL.table_top_z + bottom + size[2] / 2)]
         return {"object": name, "candidates": [
             {"pose": {"position": list(map(float, p)), "orientation": down_quat(yaw).tolist()},
-             "width": width, "score": 0.9}]}
+             "width": width, "score": 0.9}],
+            "extent": {"center": centre, "size": list(size), "yaw": yaw}}
     return {"schema_version": 1, "stamp_ns": T0, "seq": 0, "inputs": [],
-            "objects": [obj("screwdriver", DRIVER, 0.030, 0.0), obj("screw_box", BOX, 0.060, 0.3)]}
+            "objects": [obj("screwdriver", DRIVER, 0.030, 0.0, (0.20, 0.032, 0.032), 0.039),
+                        obj("screw_box", BOX, 0.060, 0.3, (0.12, 0.06, 0.06), 0.0)]}
 
 
 def _intent(probabilities, decided=None):

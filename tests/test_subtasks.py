@@ -32,15 +32,23 @@ def lift_stops(monkeypatch):
     monkeypatch.setattr(_Lift, "meets_on_course", False)
 
 
-def _grasp_msg(obj, position, width, orientation=None):
+def _grasp_msg(obj, position, width, orientation=None, extent=None):
+    """One object's grasp/pose; ``extent``: (centre, size, yaw) of the box it was seen to fill."""
     o = down_quat() if orientation is None else np.asarray(orientation, float)
+    entry = {"object": obj, "candidates": [
+        {"pose": {"position": list(map(float, position)), "orientation": o.tolist()},
+         "width": width, "score": 0.9},
+        {"pose": {"position": [0.0, 0.0, 2.0], "orientation": down_quat().tolist()},
+         "width": width, "score": 0.1}]}
+    if extent is not None:
+        c, size, yaw = extent
+        entry["extent"] = {"center": list(map(float, c)), "size": list(map(float, size)), "yaw": float(yaw)}
     return {"schema_version": 1, "stamp_ns": T0, "seq": 0,
-            "inputs": [{"key": "camera/scene/rgbd", "seq": 0}],
-            "objects": [{"object": obj, "candidates": [
-                {"pose": {"position": list(map(float, position)), "orientation": o.tolist()},
-                 "width": width, "score": 0.9},
-                {"pose": {"position": [0.0, 0.0, 2.0], "orientation": down_quat().tolist()},
-                 "width": width, "score": 0.1}]}]}
+            "inputs": [{"key": "camera/scene/rgbd", "seq": 0}], "objects": [entry]}
+
+
+SCREW_BOX_SEEN = (CELL.on_table(CELL.screw_box_xy, 0.03), (0.12, 0.06, 0.06), 0.0)
+"""The world's screw box at its place, as grasp/pose gives its extent."""
 
 
 def _hand_msg(t, p, confidence=0.9):
@@ -1204,13 +1212,17 @@ def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(ar
     assert released["subtask"] == "CO-R"
 
 
-def _hand_over_at_the_box_corner(arm, cfg=None):
+def _hand_over_at_the_box_corner(arm, cfg=None, seen=False, core_out=None):
     """OHTH_screw with the person's hand resting at the box's corner (cell run OHTH_screw
     seed 3: 6 mm past its +x face, 14 mm beside it, below its top) and plans that never
-    reach it: (events, diags)."""
+    reach it: (events, diags).  ``seen``: the grasp comes with the screw box's extent
+    (held, it is checked)."""
     hand_end = np.array([0.256, -0.084, 0.918])
     core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
-    core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060), T0)
+    if core_out is not None:
+        core_out.append(core)
+    core.on_grasp(_grasp_msg("screw_box", CELL.on_table(CELL.screw_box_xy, 0.045), 0.060,
+                             extent=SCREW_BOX_SEEN if seen else None), T0)
     too_high = HO_POINT + [0.0, 0.0, 0.9]
     plan_fn = lambda t0, p0: _waypoint_plan([p0, too_high], t0, [2.0])  # noqa: E731
     hand = _hand_towards(hand_end, CELL.on_table(CELL.hand_rest_xy, 0.03), 1.0, 1.5)
@@ -1225,6 +1237,83 @@ def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     assert any(e["event"] == "meet_over" for e in events)
     assert not any(d["code"] == "protective_stop" for d in diags)
+
+
+def test_a_held_screw_box_is_not_brought_into_the_box_for_a_hand_at_its_corner(arm, monkeypatch):
+    """The screw box held (its extent seen) and the hand resting at the box's corner, 1.7
+    cm under its top: with nothing held the arm meets it (the test above); holding the 12
+    cm box, closed across its 6 cm side, no point within CO-R's release distance of the
+    hand keeps the box and the gripper 2 cm from the obstacle (the box is long along the
+    face the hand is at, the gripper's knuckles wide along the other).  The arm does not
+    bring it there: it waits, holding it clear of the box, and says so, once."""
+    import pybullet as pb
+
+    least = []
+    real_step = ExecutorCore.step
+
+    def step(self, now):
+        real_step(self, now)
+        if self.scene.held is not None:
+            self.scene.clearances(self.follower.q, self.cfg.safety, max_distance=0.1)  # (places the held box)
+            pts = pb.getClosestPoints(self.scene._held_body, self.scene._obstacle_body, 0.1,
+                                      physicsClientId=self.arm.cid)
+            least.append(min((p[8] for p in pts), default=0.1))
+
+    monkeypatch.setattr(ExecutorCore, "step", step)
+    events, diags = _hand_over_at_the_box_corner(arm, seen=True)
+    assert _sequence(events) == ["PUO"], [(e["subtask"], e["event"]) for e in events]
+    assert not any(d["code"] in ("protective_stop", "held_object_unchecked") for d in diags), diags
+    unmet = [d for d in diags if d["code"] == "no_meeting_point"]
+    assert len(unmet) == 1 and "held screw_box" in unmet[0]["message"], unmet
+    assert least and min(least) >= 0.02, min(least)
+
+
+def test_the_checks_hold_the_object_seen_and_let_it_go(arm):
+    """At the close the object's last extent becomes the held box, fixed to the TCP;
+    one seen away from the gripper, or never seen, is held unchecked and said so; the
+    cloth, laid on the box by the task, is not checked against it; the release clears it."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core._tcp = CELL.on_table(CELL.screw_box_xy, 0.045)
+    core.on_grasp(_grasp_msg("screw_box", core._tcp, 0.060, extent=SCREW_BOX_SEEN), T0)
+    core._grasped("screw_box", T0)
+    assert core.scene.held is not None and core.scene.held.name == "screw_box"
+    assert np.allclose(core.scene.held.size, (0.12, 0.06, 0.06))
+    core._let_go(T0)
+    assert core.scene.held is None and core.held_object is None
+    far = (SCREW_BOX_SEEN[0] + [0.2, 0.0, 0.0],) + SCREW_BOX_SEEN[1:]
+    core.on_grasp(_grasp_msg("screw_box", core._tcp, 0.060, extent=far), T0)
+    core._grasped("screw_box", T0)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert core.scene.held is None and diags[-1]["code"] == "held_object_unchecked", diags
+    assert "20 cm from the TCP" in diags[-1]["message"] or "cm from the TCP" in diags[-1]["message"]
+    core._let_go(T0)
+    core.on_grasp(_grasp_msg("cloth", core._tcp, 0.02, extent=(core._tcp, (0.024, 0.024, 0.06), 0.0)), T0)
+    core._grasped("cloth", T0)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert core.scene.held is None and diags[-1]["code"] == "held_laid_on_box"
+
+
+def test_the_checks_fingers_are_where_the_gripper_closes_to(arm):
+    """The checks' fingers are at the narrower of the gripper's opening and its target,
+    in 5 mm steps: closing, at the target from the start (closed fingers reach lowest);
+    opening, where they are."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    t = T0
+    core.step(t)
+    assert core.arm.gripper_width == pytest.approx(0.085, abs=0.005)
+    core.gripper_target = 0.032
+    t += DT
+    core.step(t)
+    assert core.arm.gripper_width == pytest.approx(0.030)
+    while abs(core.gripper_width - core.gripper_target) > 1e-6:
+        t += DT
+        core.step(t)
+    core.gripper_target = 0.085
+    t += 5 * DT
+    for _ in range(5):
+        core.step(t)
+        t += DT
+    assert core.arm.gripper_width <= core.gripper_width < core.arm.gripper_width + 0.005
 
 
 def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
@@ -1251,7 +1340,9 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
     assert len(refused) >= 3, refused
-    assert any("at=the move's end" in d["message"] for d in refused)
+    # (the meeting points are checked at their end before any route to them is tried:
+    # OwnMoves._clear_meeting_points; what is refused is on the way)
+    assert not any("at=the move's end" in d["message"] for d in refused), refused
     assert (1, True) in meetings and all(n == 1 for n, ok in meetings if ok), meetings
 
 
@@ -1341,7 +1432,8 @@ def test_when_no_route_to_the_hand_passes_the_lift_goes_straight_up_the_step_aft
     lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
     labels = [lb for t, lb, _ in per_step if t >= lift and lb]
     n = labels.index(["lift"])
-    assert n == 8 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]  # 4 targets, straight and over
+    # 4 meeting points, each straight, over the top, and over and down onto it
+    assert n == 12 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]
     assert any(e["subtask"] == "PUO" and e["state"] == "done" for e in events)
 
 
@@ -1624,8 +1716,10 @@ def test_a_meeting_move_after_live_plans_stopped_coming_is_not_stopped_for_want_
             ho.setdefault("start", t)
         return "start" in ho and t < ho["start"] + 1_000_000_000
 
+    # (to 1.5 cm above the hand-over point: there the fingers, closed on the screwdriver,
+    # pass 19.9 mm from the box, and every plan is refused)
     events, diags, log, core = _handover_run(
-        arm, plan_until, lambda t, core: _waypoint_plan([core.tcp_position, HO_POINT], t, [4.0]))
+        arm, plan_until, lambda t, core: _waypoint_plan([core.tcp_position, HO_POINT + [0.0, 0.0, 0.015]], t, [4.0]))
     ev = [(e["subtask"], e["event"]) for e in events]
     assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
     stops = [d for d in diags if d["code"] == "watchdog"]
@@ -2058,7 +2152,9 @@ def test_a_stalled_hand_over_meets_the_resting_hand_once_the_newest_plan_has_end
     events, diags, _, core = _handover_run(arm, lambda t, core: True, plans, t_max_s=20.0)
     ho_start = seen_ho[0]
     assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
-    rejected = [d for d in diags if d["code"] == "plan_rejected"]
+    # (the meeting's own routes may be refused too: the fingers closed on the screwdriver
+    # pass 19.6-19.7 mm from the box on some)
+    rejected = [d for d in diags if d["code"] == "plan_rejected" and d["message"].startswith("seq")]
     assert rejected and all("workspace" in d["message"] for d in rejected)
     assert not any(d["code"] == "plan_caught_up" for d in diags)  # none was followed
     assert not core.plans_stopped(events[-1]["stamp_ns"])  # the plans never stopped coming

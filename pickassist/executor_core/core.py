@@ -70,7 +70,7 @@ from pickassist.executor_core.safety import (HeldObject, ProtectiveStop, SafetyS
                                              plan_arrays)
 from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper,
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
-from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
+from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
 from pickassist.robot.model import ARM_JOINT_NAMES
@@ -317,6 +317,11 @@ class ExecutorCore(OwnMoves):
         self.held_object = obj
         self.held_orientation = self._tcp_o.copy()
         self._event("grasped", f"holding {obj}", now)
+        if obj in LAID_ON_OBSTACLE:
+            self.scene.hold(None)
+            self._diag("info", "held_laid_on_box", f"holding {obj}: laid on the box by the task, "
+                                                   f"not checked against it", now)
+            return
         ext = self.extents.get(obj)
         gap = None if ext is None else float(ext.distance(self._tcp[None])[0])
         if gap is None or gap > self.cfg.held_extent_tolerance:
@@ -1098,13 +1103,16 @@ class ExecutorCore(OwnMoves):
         if subtask == "PD":
             place = self.cell.on_table(self.cell.tool_return_xy, cfg.put_down_height)
             return [
-                _Move("carry", lambda c: (place + cfg.approach_height * up, down_quat()), settle=False),
+                # from the hand, which may rest beside the box (a fetched tool 17-19 mm from
+                # it): a move away, and over the box if the straight one is not clear
+                _Move("carry", lambda c: (place + cfg.approach_height * up, down_quat()), settle=False,
+                      leaving=True, rises=cfg.connect_lifts),
                 _Move("place", lambda c: (place, down_quat())),
             ]
         if subtask == "CO-R":
             release = [_Gripper("release", lambda c: c.arm.model.max_opening, release=True),
                        _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back), leaving=True,
-                             settle=False),
+                             settle=False, rises=cfg.connect_lifts),
                        _Move("home", home)]
             if task.startswith("OHTH"):
                 return [_WaitHand("wait_hand", lambda c: c._tcp, meet=True)] + release

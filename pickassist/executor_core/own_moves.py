@@ -122,12 +122,87 @@ class OwnMoves:
                 diagonal = away + up
                 targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
         targets.append(hand + cfg.meet_side * up)
+        targets = self._clear_meeting_points(targets + self._meeting_ring(hand), hand)
+        if not targets:
+            self._no_meeting_point(hand)
         # straight there, else over the top: the straight line from the object's place to a
         # hand beside the box passes low over the box's corner (fingers 17-20 mm from it)
         base_z = top[2] if on_course else self._tcp[2]
         over = np.array([top[0], top[1], max(top[2], max(base_z, hand[2]) + cfg.meet_lift)])
         lifted = [((top,) if rise > 0.0 else ()), (over,)]
-        return [(target, [*lead, *via], k == 1) for k, via in enumerate(lifted) for target in targets]
+        routes = [(target, [*lead, *via], k == 1) for k, via in enumerate(lifted) for target in targets]
+        # over the top and down onto the point from above it: the slanting last leg of the
+        # route over the top brings what the gripper holds across the box's corner
+        return routes + [(t, [*lead, over, np.array([t[0], t[1], over[2]])], True) for t in targets]
+
+    RING_AZIMUTHS = (22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 90.0, -90.0, 135.0, -135.0, 180.0)
+    RING_ELEVATIONS = (0.0, 30.0, 60.0)
+
+    def _meeting_ring(self, hand: np.ndarray) -> list[np.ndarray]:
+        """More meeting points ``meet_side`` from the hand, after :meth:`_meet_routes`'
+        own: around it at ``RING_AZIMUTHS`` (degrees from its side away from the box, or
+        from the robot when there is no box) and ``RING_ELEVATIONS``.  What the gripper
+        holds hangs under it and reaches along the jaws (a screw box 4.5 cm under the TCP,
+        12 cm long): by a hand that rests at the box's corner, the few points beside and
+        above it left it within the margin of the box, or in it."""
+        box = self.scene.obstacle
+        if box is not None:
+            lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
+            away = (hand - np.clip(hand, lo, hi))[:2]
+        else:
+            away = (hand - self._tcp)[:2]
+        if np.linalg.norm(away) < 1e-6:
+            away = np.array([1.0, 0.0])
+        a0 = float(np.arctan2(away[1], away[0]))
+        out = []
+        # at meet_side, then as far as CO-R's release allows (5 mm inside it)
+        for r in (self.cfg.meet_side, self.cfg.release_distance - 0.005):
+            for el in np.radians(self.RING_ELEVATIONS):
+                for az in a0 + np.radians(self.RING_AZIMUTHS):
+                    d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+                    out.append(hand + r * d)
+            out.append(hand + r * np.array([0.0, 0.0, 1.0]))
+        return out
+
+    MEETING_POINTS = 4
+    """How many meeting points :meth:`_clear_meeting_points` gives at most."""
+
+    def _clear_meeting_points(self, targets: list, hand: np.ndarray) -> list:
+        """The first ``MEETING_POINTS`` of the targets whose end pose (the held
+        orientation, solved from where the arm is) keeps the plan checks' margin, in their
+        order: a refused end costs its route a control step of planning, and by a hand at
+        the box's corner most points end in the margin (the route's own check still
+        decides).  Points the arm cannot reach stay (its check says why).  Checking all 72
+        took 26 ms (median; 47 at most) of a control step in replayed runs; the first few
+        clear ones are found after a handful."""
+        safety = self.cfg.safety
+        q0 = self.follower.q
+        keep = []
+        try:
+            for t in targets:
+                if len(keep) >= self.MEETING_POINTS:
+                    break
+                r = self.arm.ik(t, self._tcp_o, seed=q0, pos_tol=safety.reach_tol, rot_tol=safety.rot_tol)
+                if not r.ok or pose_clearance(self.scene, r.q, safety) is None:
+                    keep.append(t)
+        finally:
+            self.arm.set_joints(q0)
+        return keep
+
+    _unmet_hand: np.ndarray | None = None  # the hand last reported with no meeting point
+
+    def _no_meeting_point(self, hand: np.ndarray) -> None:
+        """Say that no point near ``hand`` keeps the margin, once for a hand that stays
+        (within 2 cm) where it was: the arm waits, holding what it holds."""
+        if self._unmet_hand is not None and np.linalg.norm(hand - self._unmet_hand) < 0.02:
+            return
+        self._unmet_hand = np.asarray(hand, float).copy()
+        what = f"the held {self.scene.held.name}" if self.scene.held is not None else "the gripper"
+        r = self.cfg.release_distance - 0.005
+        self._diag("warning", "no_meeting_point",
+                   f"no point within {r * 100:.1f} cm of the resting hand keeps {what} "
+                   f"{self.cfg.safety.min_clearance * 100:.0f} cm from the box and the table: "
+                   f"waiting for the hand to move", self._now)
 
     def _connected(self, traj: JointTrajectory, now: int) -> tuple[JointTrajectory | None, dict]:
         """Prefix ``traj`` with a move from the current joints to its first point.

@@ -78,8 +78,11 @@ class _Move(_Stage):
     """Time-optimal straight-line move of the TCP to a target pose computed at start."""
 
     def __init__(self, label: str, target, wait_ns: int = 0, after_gripper: bool = False,
-                 on_start=None, leaving: bool = False, settle: bool = True):
+                 on_start=None, leaving: bool = False, settle: bool = True, rises: tuple = ()):
         self.label = label
+        self.rises = tuple(rises)
+        """Heights (m): if the straight move is refused, up this far first, then there
+        (each tried in turn)."""
         self.settle = settle
         """Done once the arm has settled at rest on the target; False: once it is within
         the follower's ``settle_tol`` of it (the arm ends a time-optimal move 5-7 mrad
@@ -106,15 +109,24 @@ class _Move(_Stage):
                 if now - self.t0 > self.wait_ns:
                     raise _Failed(f"{self.label}: target not known after {self.wait_ns / 1e9:.1f} s")
                 return False
-            core._move_to(tgt[0], tgt[1], now, self.label, leaving=self.leaving)
+            self._move(core, tgt, now)
             self.started, self.goal = True, tgt
             if self.on_start is not None:
                 self.on_start(core)
             return False
         return core.follower.done(now) if self.settle else core.follower.reached(now)
 
+    def _move(self, core, tgt, now) -> None:
+        for k, via in enumerate([()] + [(core._tcp + np.array([0.0, 0.0, h]),) for h in self.rises]):
+            try:
+                core._move_to(tgt[0], tgt[1], now, self.label, via=via, leaving=self.leaving)
+                return
+            except _Failed:
+                if k == len(self.rises):
+                    raise
+
     def resume(self, core, now):
-        core._move_to(self.goal[0], self.goal[1], now, self.label, leaving=self.leaving)
+        self._move(core, self.goal, now)
 
 
 class _ApproachDescend(_Stage):

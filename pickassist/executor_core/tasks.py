@@ -13,7 +13,7 @@ CO-R cooperation-release.
 
 from __future__ import annotations
 
-__all__ = ["OBJECTS", "TASKS", "TASK_OBJECT", "subtasks_of"]
+__all__ = ["LAID_ON_OBSTACLE", "OBJECTS", "TASKS", "TASK_OBJECT", "subtasks_of"]
 
 TASKS: dict[str, tuple[str, ...]] = {
     "OHTH_screwdriver": ("PUO", "HO", "CO-R"),
@@ -31,6 +31,11 @@ TASK_OBJECT: dict[str, str] = {
 
 OBJECTS: tuple[str, ...] = ("screwdriver", "screw_box", "cloth")
 """Names of the objects the robot handles (grasp/pose ``object``, sim/truth ``objects``)."""
+
+LAID_ON_OBSTACLE: tuple[str, ...] = ("cloth",)
+"""Objects a task lays on the obstacle box (OCWC covers it with the cloth): held, they are
+not checked against the box (the cloth touches it by design; the corner the gripper holds
+is cloth, which the world draws as a 5.9 cm handle)."""
 
 
 def subtasks_of(task: str) -> tuple[str, ...]:
