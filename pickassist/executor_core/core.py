@@ -38,7 +38,9 @@ Sequences (DESIGN section 5, the paper's Tables 3-4):
   then retreat (lift, back to home).
 
 Every motion, the executor's own as well as the predictor's, passes
-:func:`~pickassist.executor_core.safety.check_plan` before any of it is executed; a
+:func:`~pickassist.executor_core.safety.check_plan` before any of it is executed, with the
+fingers at the gripper's opening and the held object, as ``grasp/pose`` saw it, in the
+checks (:meth:`ExecutorCore._grasped`); a
 rejected plan is reported on ``diag/executor`` with its reason and nothing moves for it.
 While a plan is being followed (before its last waypoint's time) the watchdog requires
 fresh plans and hand observations; if either goes stale the arm stops smoothly (mode

@@ -69,8 +69,10 @@ class OwnMoves:
 
         Tried in turn (:meth:`_meet_routes`): ``meet_gap`` short of the hand on the line
         from the tool; then ``meet_side`` from the hand on its side away from the obstacle
-        box, diagonally away and up, and straight above it; each straight there, then over
-        the top.  A hand resting beside the box (hand-overs of the screw box: 5-6 cm from
+        box, diagonally away and up, and straight above it; then points around it
+        (:meth:`_meeting_ring`); the first four whose end pose is clear
+        (:meth:`_clear_meeting_points`), each straight there, then over the top, then over
+        the top and down onto it.  A hand resting beside the box (hand-overs of the screw box: 5-6 cm from
         its corner) is reached only from there: the direct approach brings the gripper's
         fingers within the 2 cm margin (17.9 mm in a cell run).  Any point within
         ``release_distance`` of the hand serves CO-R's release rule.  ``rise``: the move

@@ -29,7 +29,10 @@
     ``min_self_clearance`` (1 cm) apart: ``against="self"``, ``link`` and ``other_link``
     the two links.  Their distance changes by no more than the same bound (in one link's
     frame only the joints between them move the other, no farther than any point of the
-    arm: :meth:`UR5eArm.pair_reach`), so it vouches too.
+    arm: :meth:`UR5eArm.pair_reach`), so it vouches too.  The fingers are where the
+    gripper is (:attr:`UR5eArm.gripper_width`, set by the executor), and the object the
+    gripper holds (:meth:`SafetyScene.hold`) is checked with the arm against the box,
+    its radius from the TCP added to the reach bound (:meth:`SafetyScene.joint_reach`).
 
 :class:`Watchdog` and :class:`ProtectiveStop` are pure state machines driven by the times
 passed in (DESIGN section 3: logic uses stamps, never the wall clock).
