@@ -313,9 +313,12 @@ class ExecutorCore(OwnMoves):
 
     def _grasped(self, obj: str, now: int) -> None:
         """The gripper has closed on ``obj``: it is held, and from now on checked with the
-        arm (against the obstacle box) as the box it was last seen to fill, fixed to the TCP
-        where it is now (:class:`~pickassist.executor_core.safety.HeldObject`).  An object never seen, or seen away from the gripper (its box more than
-        ``held_extent_tolerance`` from the TCP), is held unchecked, and said so."""
+        arm (against the obstacle box) as the box it was last seen to fill, fixed to the
+        TCP where it is now (:class:`~pickassist.executor_core.safety.HeldObject`).  An
+        object never seen, or seen away from the gripper (its box more than
+        ``held_extent_tolerance`` from the TCP), is held unchecked, and said so; one the
+        task lays on the box (:data:`~pickassist.executor_core.tasks.LAID_ON_OBSTACLE`) is
+        not checked against it."""
         self.held_object = obj
         self.held_orientation = self._tcp_o.copy()
         self._event("grasped", f"holding {obj}", now)

@@ -72,9 +72,10 @@ class OwnMoves:
         box, diagonally away and up, and straight above it; then points around it
         (:meth:`_meeting_ring`); the first four whose end pose is clear
         (:meth:`_clear_meeting_points`), each straight there, then over the top, then over
-        the top and down onto it.  A hand resting beside the box (hand-overs of the screw box: 5-6 cm from
-        its corner) is reached only from there: the direct approach brings the gripper's
-        fingers within the 2 cm margin (17.9 mm in a cell run).  Any point within
+        the top and down onto it.  A hand resting beside the box (hand-overs of the screw
+        box: 5-6 cm from its corner) is reached only from there: the direct approach
+        brings the gripper's fingers within the 2 cm margin (17.9 mm in a cell run), and
+        the held screw box into the box.  Any point within
         ``release_distance`` of the hand serves CO-R's release rule.  ``rise``: the move
         first lifts the tool this far straight up (PUO's lift going on to the hand,
         :class:`_Lift`).  From rest the stages try the routes one per control step instead
@@ -141,9 +142,10 @@ class OwnMoves:
     RING_ELEVATIONS = (0.0, 30.0, 60.0)
 
     def _meeting_ring(self, hand: np.ndarray) -> list[np.ndarray]:
-        """More meeting points ``meet_side`` from the hand, after :meth:`_meet_routes`'
-        own: around it at ``RING_AZIMUTHS`` (degrees from its side away from the box, or
-        from the robot when there is no box) and ``RING_ELEVATIONS``.  What the gripper
+        """More meeting points, after :meth:`_meet_routes`' own: ``meet_side`` from the
+        hand and 5 mm inside ``release_distance``, around it at ``RING_AZIMUTHS`` (degrees
+        from its side away from the box, or from the robot when there is no box) and
+        ``RING_ELEVATIONS``, and straight above it.  What the gripper
         holds hangs under it and reaches along the jaws (a screw box 4.5 cm under the TCP,
         12 cm long): by a hand that rests at the box's corner, the few points beside and
         above it left it within the margin of the box, or in it."""
