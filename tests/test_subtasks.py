@@ -1244,8 +1244,9 @@ def test_a_held_screw_box_is_not_brought_into_the_box_for_a_hand_at_its_corner(a
     cm under its top: with nothing held the arm meets it (the test above); holding the 12
     cm box, closed across its 6 cm side, no point within CO-R's release distance of the
     hand keeps the box and the gripper 2 cm from the obstacle (the box is long along the
-    face the hand is at, the gripper's knuckles wide along the other).  The arm does not
-    bring it there: it waits, holding it clear of the box, and says so, once."""
+    face the hand is at, the gripper's knuckles wide along the other), nor with the box
+    turned a quarter either way.  The arm does not bring it there: it waits, holding it
+    clear of the box, and says so, once."""
     import pybullet as pb
 
     least = []

@@ -90,10 +90,13 @@ class OwnMoves:
                  ) -> JointTrajectory | None:
         """The first of ``routes`` (:meth:`_meet_routes`) that passes the checks, started
         (or only returned, ``dry``); None if none does."""
-        for target, via, over in routes:
+        for route in routes:
+            target, via, over = route[:3]
+            quat = route[3] if len(route) > 3 else self._tcp_o  # (a meeting point turned about the vertical)
+            turn_at = route[4] if len(route) > 4 else None
             try:
-                traj = self._move_to(target, self._tcp_o, now, "meet_hand", via=via, dry=dry,
-                                     start_speed=start_speed)
+                traj = self._move_to(target, quat, now, "meet_hand", via=via, dry=dry,
+                                     start_speed=start_speed, turn_at=turn_at)
             except _Failed:
                 continue  # each rejection is on diag/executor
             if over and not dry:
@@ -125,18 +128,34 @@ class OwnMoves:
                 diagonal = away + up
                 targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
         targets.append(hand + cfg.meet_side * up)
-        targets = self._clear_meeting_points(targets + self._meeting_ring(hand), hand)
-        if not targets:
+        ring = self._meeting_ring(hand)
+        points = self._clear_meeting_points([(t, self._tcp_o) for t in targets + ring])
+        if not points and self.scene.held is not None:
+            # the held object turned a quarter about the vertical: a screw box long along
+            # the box's face the hand rests at lies across it then
+            points = self._clear_meeting_points([(t, q) for q in self._turned(self._tcp_o) for t in ring])
+        if not points:
             self._no_meeting_point(hand)
         # straight there, else over the top: the straight line from the object's place to a
         # hand beside the box passes low over the box's corner (fingers 17-20 mm from it)
         base_z = top[2] if on_course else self._tcp[2]
         over = np.array([top[0], top[1], max(top[2], max(base_z, hand[2]) + cfg.meet_lift)])
         lifted = [((top,) if rise > 0.0 else ()), (over,)]
-        routes = [(target, [*lead, *via], k == 1) for k, via in enumerate(lifted) for target in targets]
-        # over the top and down onto the point from above it: the slanting last leg of the
-        # route over the top brings what the gripper holds across the box's corner
-        return routes + [(t, [*lead, over, np.array([t[0], t[1], over[2]])], True) for t in targets]
+        routes = [(t, [*lead, *via], k == 1, q) for k, via in enumerate(lifted) for t, q in points]
+        # over the top and down onto the point from above it, turned by the time it is
+        # above it: the slanting last leg of the route over the top brings what the gripper
+        # holds across the box's corner, and so does turning it on the way down
+        return routes + [(t, [*lead, over, np.array([t[0], t[1], over[2]])], True, q, len(lead) + 1)
+                         for t, q in points]
+
+    @staticmethod
+    def _turned(quat) -> list[np.ndarray]:
+        """``quat`` turned +90 and -90 degrees about the world's vertical."""
+        import pybullet as pb
+
+        return [np.array(pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler((0.0, 0.0, a)),
+                                               [0, 0, 0], list(map(float, quat)))[1])
+                for a in (np.pi / 2.0, -np.pi / 2.0)]
 
     RING_AZIMUTHS = (22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 90.0, -90.0, 135.0, -135.0, 180.0)
     RING_ELEVATIONS = (0.0, 30.0, 60.0)
@@ -171,24 +190,24 @@ class OwnMoves:
     MEETING_POINTS = 4
     """How many meeting points :meth:`_clear_meeting_points` gives at most."""
 
-    def _clear_meeting_points(self, targets: list, hand: np.ndarray) -> list:
-        """The first ``MEETING_POINTS`` of the targets whose end pose (the held
-        orientation, solved from where the arm is) keeps the plan checks' margin, in their
-        order: a refused end costs its route a control step of planning, and by a hand at
-        the box's corner most points end in the margin (the route's own check still
-        decides).  Points the arm cannot reach stay (its check says why).  Checking all 72
-        took 26 ms (median; 47 at most) of a control step in replayed runs; the first few
-        clear ones are found after a handful."""
+    def _clear_meeting_points(self, poses: list) -> list:
+        """The first ``MEETING_POINTS`` of the (target, orientation) ``poses`` whose end
+        pose (solved from where the arm is) keeps the plan checks' margin, in their order:
+        a refused end costs its route a control step of planning, and by a hand at the
+        box's corner most points end in the margin (the route's own check still decides).
+        Points the arm cannot reach stay (its check says why).  Checking all 72 took 26 ms
+        (median; 47 at most) of a control step in replayed runs; the first few clear ones
+        are found after a handful."""
         safety = self.cfg.safety
         q0 = self.follower.q
         keep = []
         try:
-            for t in targets:
+            for t, q in poses:
                 if len(keep) >= self.MEETING_POINTS:
                     break
-                r = self.arm.ik(t, self._tcp_o, seed=q0, pos_tol=safety.reach_tol, rot_tol=safety.rot_tol)
+                r = self.arm.ik(t, q, seed=q0, pos_tol=safety.reach_tol, rot_tol=safety.rot_tol)
                 if not r.ok or pose_clearance(self.scene, r.q, safety) is None:
-                    keep.append(t)
+                    keep.append((t, q))
         finally:
             self.arm.set_joints(q0)
         return keep
