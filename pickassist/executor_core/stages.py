@@ -78,8 +78,11 @@ class _Move(_Stage):
     """Time-optimal straight-line move of the TCP to a target pose computed at start."""
 
     def __init__(self, label: str, target, wait_ns: int = 0, after_gripper: bool = False,
-                 on_start=None, leaving: bool = False, settle: bool = True):
+                 on_start=None, leaving: bool = False, settle: bool = True, rises: tuple = ()):
         self.label = label
+        self.rises = tuple(rises)
+        """Heights (m): if the straight move is refused, up this far first, then there
+        (each tried in turn)."""
         self.settle = settle
         """Done once the arm has settled at rest on the target; False: once it is within
         the follower's ``settle_tol`` of it (the arm ends a time-optimal move 5-7 mrad
@@ -106,15 +109,24 @@ class _Move(_Stage):
                 if now - self.t0 > self.wait_ns:
                     raise _Failed(f"{self.label}: target not known after {self.wait_ns / 1e9:.1f} s")
                 return False
-            core._move_to(tgt[0], tgt[1], now, self.label, leaving=self.leaving)
+            self._move(core, tgt, now)
             self.started, self.goal = True, tgt
             if self.on_start is not None:
                 self.on_start(core)
             return False
         return core.follower.done(now) if self.settle else core.follower.reached(now)
 
+    def _move(self, core, tgt, now) -> None:
+        for k, via in enumerate([()] + [(core._tcp + np.array([0.0, 0.0, h]),) for h in self.rises]):
+            try:
+                core._move_to(tgt[0], tgt[1], now, self.label, via=via, leaving=self.leaving)
+                return
+            except _Failed:
+                if k == len(self.rises):
+                    raise
+
     def resume(self, core, now):
-        core._move_to(self.goal[0], self.goal[1], now, self.label, leaving=self.leaving)
+        self._move(core, self.goal, now)
 
 
 class _ApproachDescend(_Stage):
@@ -217,7 +229,7 @@ class _Lift(_Stage):
                 self.search = _RouteSearch(core._meet_routes(core.fresh_hand(now), rise=self.height))
                 self.lifted_z = float(core._tcp[2]) + self.height - core.cfg.corner_radius
             else:
-                core._move_to(self.top, core._tcp_o, now, "lift")
+                core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
                 return False
         if self.search is not None:
             if self.search.planned_this_step(core):
@@ -228,7 +240,7 @@ class _Lift(_Stage):
             self.search = None
             if traj is _RouteSearch.EXHAUSTED:  # none passed, or the person moved on
                 self.lifted_z = None
-                core._move_to(self.top, core._tcp_o, now, "lift")
+                core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
                 return False
             core._meeting_from_lift = core.follower.traj
             core._event("meet_hand", f"the person is done: lifting and meeting the resting hand "
@@ -258,7 +270,7 @@ class _Lift(_Stage):
     def resume(self, core, now):
         # on up as far as the lift goes (HO then meets the hand, if it was on its way there)
         self.lifted_z, core._meeting_from_lift, self.search = None, None, None
-        core._move_to(self.top, core._tcp_o, now, "lift")
+        core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
 
 
 class _Gripper(_Stage):
@@ -307,13 +319,9 @@ class _Gripper(_Stage):
         if abs(core.gripper_width - core.gripper_target) > 1e-4:
             return False
         if self.attach:
-            core.held_object = self.attach
-            core.held_orientation = core._tcp_o.copy()
-            core._event("grasped", f"holding {self.attach}", now)
+            core._grasped(self.attach, now)
         if self.release and core.held_object is not None:
-            core._event("released", f"released {core.held_object}", now)
-            core.held_object = None
-            core._released_ns = now
+            core._let_go(now)
         return True
 
 
