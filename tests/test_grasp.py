@@ -7,6 +7,7 @@ import pybullet as pb
 import pytest
 
 from pickassist.bus.codec import check
+from pickassist.geometry import CELL
 from pickassist.perception.frames import decode_frame
 from pickassist.perception.grasp import GraspDetector
 from pickassist.perception.lift import lift_trial, lift_trials, render_scene_frame, scene_boxes
@@ -137,6 +138,9 @@ def test_each_object_comes_with_the_box_it_was_seen_to_fill(detector, scene, fra
         long_axis = np.array([c, s_]) if e["size"][0] > e["size"][1] else np.array([-s_, c])
         assert abs(long_axis[0]) > 0.99, (name, e)
         assert np.allclose(sorted(e["size"][:2])[::-1] + [e["size"][2]], true_size, atol=0.01), (name, e)
+    # the box stands on the table: its extent reaches down to it (the camera sees no bottom)
+    assert ext["screw_box"]["center"][2] - ext["screw_box"]["size"][2] / 2 == pytest.approx(CELL.table_top_z)
+    assert ext["screw_box"]["size"][2] == pytest.approx(0.06, abs=0.003)
 
 
 def test_an_objects_extent_holds_its_points():

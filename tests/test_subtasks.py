@@ -16,7 +16,7 @@ from pickassist.executor_core.core import ExecutorCore
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import check_plan
 from pickassist.executor_core.stages import _Lift
-from pickassist.geometry import CELL, obstacle_box
+from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.robot import down_quat, quat_angle
 
 T0 = 1_000_000_000_000
@@ -1292,6 +1292,30 @@ def test_the_checks_hold_the_object_seen_and_let_it_go(arm):
     core._grasped("cloth", T0)
     diags = [m for k, m in core.drain() if k == "diagnostic"]
     assert core.scene.held is None and diags[-1]["code"] == "held_laid_on_box"
+
+
+def test_a_tool_last_seen_in_the_hand_is_held_where_the_hand_took_it(arm):
+    """A fetched tool's extent is seen before the hand brings it to the gripper (0.5-1.15
+    s before the close in a live series): moved with the hand since, it is where the
+    gripper closes, and checked; a tool seen away from both stays unchecked."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    hand_then, hand_now = np.array([0.35, 0.10, 0.95]), np.array([0.30, 0.02, 1.00])
+    core.on_hand(_hand_msg(T0, hand_then), T0)
+    seen = (hand_then + [0.0, 0.0, -0.02], (0.20, 0.032, 0.032), 0.0)
+    core.on_grasp(dict(_grasp_msg("screwdriver", hand_then, 0.03, extent=seen), stamp_ns=T0), T0)
+    t = T0 + 800_000_000
+    core.on_hand(_hand_msg(t, hand_now), t)
+    core._tcp = hand_now + [0.0, 0.0, -0.02]
+    core._grasped("screwdriver", t)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert core.scene.held is not None, diags
+    assert diags[-1]["code"] == "held_extent_moved"
+    assert np.allclose(core.scene.held.position, 0.0, atol=1e-6)  # the extent's centre at the TCP
+    core._let_go(t)
+    core.extents["screwdriver"] = Box(np.array([-0.2, 0.4, 0.8]), np.array([0.2, 0.032, 0.032]), 0.0)
+    core._grasped("screwdriver", t)
+    diags = [m for k, m in core.drain() if k == "diagnostic"]
+    assert core.scene.held is None and diags[-1]["code"] == "held_object_unchecked"
 
 
 def test_the_checks_fingers_are_where_the_gripper_closes_to(arm):

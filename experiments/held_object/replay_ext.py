@@ -1,5 +1,8 @@
 """Replay every run of a series through ExecutorCore with grasp/pose extents made from the
-run's sim/truth object poses (the recordings predate the extent); one JSON line per run."""
+run's sim/truth object poses (the recordings predate the extent); one JSON line per run.
+
+    PYTHONPATH=. python experiments/held_object/replay_ext.py SERIES_DIR > out.jsonl
+"""
 import bisect, collections, glob, json, sys
 import numpy as np, pybullet as pb
 from pickassist.bus.keys import key_for
@@ -24,9 +27,20 @@ def local_points(name):
     (hr, hl), (sr, sl) = s["handle"], s["shaft"]
     return np.vstack([circle(hr, -hl/2), circle(hr, hl/2), circle(sr, hl/2), circle(sr, hl/2 + sl)])
 
-TRUTH = []
+TRUTH = []  # (stamp_ns, objects) of the run being replayed (load_truth)
+
+
+def load_truth(path):
+    """The run's sim/truth object poses, for the patched on_grasp."""
+    TRUTH[:] = [(m.message["stamp_ns"], m.message["objects"])
+                for m in iter_messages(path, keys=(key_for("sim_truth"),), skip_invalid=True)]
+
+
 orig = ExecutorCore.on_grasp
+
+
 def on_grasp(self, msg, now):
+    """ExecutorCore.on_grasp with each object's extent made from its truth pose then."""
     i = bisect.bisect_right([t[0] for t in TRUTH], msg["stamp_ns"]) - 1
     if i >= 0:
         objs = TRUTH[i][1]
@@ -40,11 +54,17 @@ def on_grasp(self, msg, now):
     return orig(self, msg, now)
 ExecutorCore.on_grasp = on_grasp
 
-for p in sorted(glob.glob(sys.argv[1] + "/*/run.mcap")):
-    TRUTH[:] = [(m.message["stamp_ns"], m.message["objects"]) for m in iter_messages(p, keys=(key_for("sim_truth"),), skip_invalid=True)]
-    r = replay_executor(p)
-    diag = collections.Counter(d.get("code") for d in r.diagnostics)
-    st = [(s["task"], s["subtask"], s["state"], s.get("stamp_ns")) for s in r.statuses]
-    print(json.dumps({"run": p.split("/")[-2], "statuses": st, "diag": dict(sorted(diag.items())),
-                      "held": [d["message"][:240] for d in r.diagnostics if "held" in d.get("message", "")][:12],
-                      "min_box": None if r.min_box_distance is None else round(r.min_box_distance, 4)}), flush=True)
+
+def main():
+    for p in sorted(glob.glob(sys.argv[1] + "/*/run.mcap")):
+        load_truth(p)
+        r = replay_executor(p)
+        diag = collections.Counter(d.get("code") for d in r.diagnostics)
+        st = [(s["task"], s["subtask"], s["state"], s.get("stamp_ns")) for s in r.statuses]
+        print(json.dumps({"run": p.split("/")[-2], "statuses": st, "diag": dict(sorted(diag.items())),
+                          "held": [d["message"][:240] for d in r.diagnostics if "held" in d.get("message", "")][:12],
+                          "min_box": None if r.min_box_distance is None else round(r.min_box_distance, 4)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

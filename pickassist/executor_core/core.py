@@ -140,6 +140,7 @@ class ExecutorCore(OwnMoves):
         self.last_verdict: Verdict | None = None
         self.grasps: dict[str, dict] = {}
         self.extents: dict[str, Box] = {}  # per object, the box it was last seen to fill (grasp/pose)
+        self.extent_stamps: dict[str, int] = {}  # ... and the stamp of the frame it was seen in
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
@@ -310,6 +311,7 @@ class ExecutorCore(OwnMoves):
             if ext is not None:
                 self.extents[obj["object"]] = Box(np.asarray(ext["center"], float), np.asarray(ext["size"], float),
                                                   float(ext["yaw"]))
+                self.extent_stamps[obj["object"]] = int(msg["stamp_ns"])
 
     def _grasped(self, obj: str, now: int) -> None:
         """The gripper has closed on ``obj``: it is held, and from now on checked with the
@@ -327,14 +329,16 @@ class ExecutorCore(OwnMoves):
             self._diag("info", "held_laid_on_box", f"holding {obj}: laid on the box by the task, "
                                                    f"not checked against it", now)
             return
-        ext = self.extents.get(obj)
+        ext, how = self._extent_now(obj, now)
         gap = None if ext is None else float(ext.distance(self._tcp[None])[0])
         if gap is None or gap > self.cfg.held_extent_tolerance:
             self.scene.hold(None)
-            why = "never seen" if gap is None else f"its last extent {gap * 100:.0f} cm from the TCP"
+            why = how if gap is None else f"its last extent ({how}) {gap * 100:.0f} cm from the TCP"
             self._diag("warning", "held_object_unchecked",
                        f"holding {obj}: {why}; the checks model the arm and fingers only", now)
             return
+        if how != "seen":
+            self._diag("info", "held_extent_moved", f"holding {obj}: its last extent {how}", now)
         self.scene.hold(HeldObject.seen(obj, ext, self._tcp, self._tcp_o))
 
     def _let_go(self, now: int) -> None:
@@ -343,6 +347,31 @@ class ExecutorCore(OwnMoves):
         self.held_object = None
         self._released_ns = now
         self.scene.hold(None)
+
+    HAND_HISTORY_NS = 3_000_000_000
+    """How long the hand samples are kept: :meth:`hand_resting`'s window
+    (``release_hold_ns``) and the hand's move since a held tool was last seen in it
+    (:meth:`_extent_now`: a fetched tool's extent was 0.5-1.15 s old at the close)."""
+
+    def _extent_now(self, obj: str, now: int) -> tuple[Box | None, str]:
+        """``obj``'s last extent, and where it came from: a tool last seen in the
+        person's hand, farther than ``held_extent_tolerance`` from the TCP now, is moved
+        with the hand since (by the hand samples' difference; a turn of the hand is not
+        seen).  In a live series the fetched tool's extent was 2-12 cm from the TCP at the
+        close, 0.5-1.15 s old: seen before the hand carried it to the gripper."""
+        ext = self.extents.get(obj)
+        if ext is None:
+            return None, "never seen"
+        if float(ext.distance(self._tcp[None])[0]) <= self.cfg.held_extent_tolerance:
+            return ext, "seen"
+        stamp, hist = self.extent_stamps.get(obj), self._hand_history
+        if stamp is None or self.hand is None or not hist or hist[0][0] > stamp:
+            return ext, "seen"
+        then = [p for t, p in hist if t <= stamp][-1]
+        if float(np.linalg.norm(np.asarray(ext.center) - then)) > self.cfg.release_distance + 0.5 * float(
+                np.linalg.norm(ext.size)):
+            return ext, "seen"  # it was not in the hand then
+        return Box(np.asarray(ext.center) + (self.hand - then), ext.size, ext.yaw), "moved with the hand"
 
     def on_obstacle(self, msg: dict, now_ns: int) -> None:
         """env/obstacle: the box for the clearance checks (:meth:`_take_obstacle`); the first
@@ -509,7 +538,7 @@ class ExecutorCore(OwnMoves):
             self.hand = np.asarray(msg["position"], float)
         self.hand_stamp = stamp
         self._hand_history.append((stamp, self.hand))
-        while len(self._hand_history) > 2 and stamp - self._hand_history[1][0] > 2 * self.cfg.release_hold_ns:
+        while len(self._hand_history) > 2 and stamp - self._hand_history[1][0] > self.HAND_HISTORY_NS:
             self._hand_history.popleft()
         self.watchdog.feed("hand", stamp)
 

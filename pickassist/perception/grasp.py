@@ -284,14 +284,22 @@ class ObjectExtent:
                 "yaw": float(self.yaw)}
 
 
-def object_extent(points: np.ndarray) -> ObjectExtent:
+ON_TABLE = 0.01
+"""An object whose lowest point is within this (m) of the table top stands on it."""
+
+
+def object_extent(points: np.ndarray, table_z: float | None = None) -> ObjectExtent:
     """The smallest upright box holding ``points`` (N, 3): the least-area rectangle of their
     horizontal projection (OpenCV's rotating calipers, ``cv2.minAreaRect``), over their
     height.  Given the completed cloud (observed + mirrored), it holds the object's unseen
-    side too."""
+    side too; with ``table_z``, an object standing on the table (its lowest point within
+    ``ON_TABLE`` of it) reaches down to it: the camera sees no bottom, and the screw box's
+    cloud ended 4 mm above the table (5.6 cm tall for 6)."""
     p = np.asarray(points, float)
     (cx, cy), (w, d), deg = cv2.minAreaRect(p[:, :2].astype(np.float32))
     z0, z1 = float(p[:, 2].min()), float(p[:, 2].max())
+    if table_z is not None and z0 - table_z < ON_TABLE:
+        z0 = min(z0, float(table_z))
     return ObjectExtent(np.array([cx, cy, (z0 + z1) / 2.0]), np.array([w, d, z1 - z0]), float(np.radians(deg)))
 
 
@@ -728,7 +736,7 @@ class GraspDetector:
                     drop |= m.reshape(-1)
             env = scene[~drop[scene_px]]
             out[spec.name] = DetectedObject(self.candidates(frame, obj, spec, env, task, hand_arr, glove),
-                                            object_extent(obj.full_points))
+                                            object_extent(obj.full_points, self.config.table_z))
         return out
 
     @staticmethod
