@@ -15,6 +15,7 @@ import contextlib
 from dataclasses import replace
 
 import numpy as np
+import pybullet as pb
 
 from pickassist.executor_core.follower import JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
@@ -118,15 +119,12 @@ class OwnMoves:
         d = hand - top
         dist = float(np.linalg.norm(d))
         targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
-        box = self.scene.obstacle
-        if box is not None:
-            lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
-            away = hand - np.clip(hand, lo, hi)
-            if np.linalg.norm(away) > 1e-6:
-                away = away / np.linalg.norm(away)
-                targets.append(hand + cfg.meet_side * away)
-                diagonal = away + up
-                targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
+        away = self._off_the_box(hand)
+        if away is not None and np.linalg.norm(away) > 1e-6:
+            away = away / np.linalg.norm(away)
+            targets.append(hand + cfg.meet_side * away)
+            diagonal = away + up
+            targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
         targets.append(hand + cfg.meet_side * up)
         ring = self._meeting_ring(hand)
         points = self._clear_meeting_points([(t, self._tcp_o) for t in targets + ring])
@@ -151,11 +149,18 @@ class OwnMoves:
     @staticmethod
     def _turned(quat) -> list[np.ndarray]:
         """``quat`` turned +90 and -90 degrees about the world's vertical."""
-        import pybullet as pb
-
         return [np.array(pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler((0.0, 0.0, a)),
                                                [0, 0, 0], list(map(float, quat)))[1])
                 for a in (np.pi / 2.0, -np.pi / 2.0)]
+
+    def _off_the_box(self, point: np.ndarray) -> np.ndarray | None:
+        """``point`` less its nearest point of the obstacle box's axis-aligned bounds (zero
+        inside them); None without a box."""
+        box = self.scene.obstacle
+        if box is None:
+            return None
+        lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
+        return point - np.clip(point, lo, hi)
 
     RING_AZIMUTHS = (22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 90.0, -90.0, 135.0, -135.0, 180.0)
     RING_ELEVATIONS = (0.0, 30.0, 60.0)
@@ -168,12 +173,8 @@ class OwnMoves:
         holds hangs under it and reaches along the jaws (a screw box 4.5 cm under the TCP,
         12 cm long): by a hand that rests at the box's corner, the few points beside and
         above it left it within the margin of the box, or in it."""
-        box = self.scene.obstacle
-        if box is not None:
-            lo, hi = box.center - box.size / 2.0, box.center + box.size / 2.0
-            away = (hand - np.clip(hand, lo, hi))[:2]
-        else:
-            away = (hand - self._tcp)[:2]
+        off = self._off_the_box(hand)
+        away = (hand - self._tcp if off is None else off)[:2]
         if np.linalg.norm(away) < 1e-6:
             away = np.array([1.0, 0.0])
         a0 = float(np.arctan2(away[1], away[0]))

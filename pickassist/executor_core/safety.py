@@ -291,6 +291,8 @@ class SafetyScene:
 
     def hold(self, held: HeldObject | None) -> None:
         """The object now in the gripper (None: nothing); the clearances remembered go."""
+        if held is None and self.held is None:
+            return  # (nothing held before either: the scene is the same)
         self.memory.clear()
         self._holds += 1
         if self._held_body is not None:
