@@ -98,10 +98,11 @@ def figures(calls) -> dict:
 
 def slowest(calls, n: int) -> list[dict]:
     """The ``n`` slowest calls, each with what it planned (and the recording it came from,
-    for calls that carry one)."""
+    for calls that carry one); calls as slow to the 0.1 ms printed in the order they
+    ended (sorted on the unrounded times, the clock's float error ordered them)."""
     return [{"ms": round(c[0], 1), "call": c[1], "planned": dict(Counter(c[2])),
              **({"recording": c[3]} if len(c) > 3 else {})}
-            for c in sorted(calls, key=lambda c: -c[0])[:n]]
+            for c in sorted(calls, key=lambda c: -round(c[0], 1))[:n]]
 
 
 def main(argv=None) -> int:

@@ -98,6 +98,13 @@ class CellGeometry:
     """The person's hand sweeps the cloth along y at this x, over the box."""
     covering_robot_offset: tuple[float, float, float] = (-0.26, 0.0, 0.0)
     """The robot holds the cloth's far edge: its gripper is the hand shifted by this (§5.3)."""
+    handover_robot_offset: tuple[float, float, float] = (0.0, 0.0, 0.055)
+    """A hand-over presents the tool over the person's open palm: the gripper goes to the
+    hand (the palm's centre) shifted by this.  The palm is 3 cm thick and lies flat; the
+    2F-85's pads reach 2.1 cm under the TCP (closed), so they keep 1.9 cm above the palm,
+    and the screw box (6 cm tall, its centre 0.7 cm under the TCP) comes down to 3 mm above
+    it.  At the hand itself the pads went 9-37 mm into the glove in every hand-over of a
+    40-run series (bc63e09, :mod:`pickassist.evaluation.glove`)."""
     covering_y_span: tuple[float, float] = (-0.36, 0.36)
     """Shared start and end of the covering sweep in y (the paper's Assumption 2)."""
     covering_rest_height: float = 0.05

@@ -10,11 +10,15 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
 * ``prediction_error_at_start``: at that moment, the latest ``predict/human``'s endpoint
   against where the hand really ended (m);
 * ``endpoint_error``: where the robot's tool ended relative to where it should have
-  (handover: the person's hand; covering: the hand shifted by the cloth's width),
+  (fetch: the person's hand; hand-over: over it, ``CELL.handover_robot_offset``; covering:
+  the hand shifted by the cloth's width),
   at the end of the person's motion (m); ``endpoint_error_at_done`` the same when the
   robot's matching subtask ended (a hand-over's arm reaches the hand after the person);
 * ``min_obstacle_distance``: the smallest distance of the tool centre point to the
   obstacle box over the run (m; the executor checks the whole arm, this is the TCP);
+* ``robot_to_hand``: the robot's least distance (m) to the person's glove in the world,
+  the link there, and how long some link was inside it (:mod:`pickassist.evaluation.glove`;
+  the object held is not measured: a hand-over puts it in the hand);
 * ``collisions``: ``diag/executor`` reports of a collision or protective stop;
 * ``subtasks``: start and end of each subtask from ``task/status``;
 * ``control_gaps``: the intervals between ``robot/state`` messages while the task ran
@@ -37,7 +41,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from pickassist.executor_core.tasks import TASK_OBJECT
+from pickassist.evaluation.glove import robot_to_glove
+from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 from pickassist.geometry import CELL, Box
 
 __all__ = ["MATCHING_SUBTASKS", "analyse_run", "person_span"]
@@ -68,9 +73,12 @@ def _truth_phase_at(truths: list[dict], stamp: int) -> float | None:
 
 def _tool_error(task: str, states: list[dict], stamp_ns: int, hand: np.ndarray) -> float:
     """The TCP's distance (m) at ``stamp_ns`` (nearest ``robot/state``) from where the tool
-    should be: the hand, or for covering the hand shifted by the cloth's width."""
+    should be: the hand (a fetch), over it (a hand-over, ``CELL.handover_robot_offset``: the
+    object over the open palm), or for covering the hand shifted by the cloth's width."""
     at = min(states, key=lambda s: abs(s["stamp_ns"] - stamp_ns))
-    target = hand + (np.array(CELL.covering_robot_offset) if task == "OCWC" else 0.0)
+    offset = {"OCWC": CELL.covering_robot_offset}.get(task, CELL.handover_robot_offset if "HO" in TASKS.get(task, ())
+                                                       else (0.0, 0.0, 0.0))
+    target = hand + np.asarray(offset, float)
     return float(np.linalg.norm(np.array(at["ee_pose"]["position"]) - target))
 
 
@@ -220,6 +228,8 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
         report["min_obstacle_distance"] = float(box.distance(tcps).min())
     else:
         report["min_obstacle_distance"] = None
+    glove = robot_to_glove(states, truths)
+    report["robot_to_hand"] = None if glove is None else glove.as_dict()
     report["collisions"] = [d.get("message", "") for d in diags
                             if any(w in (d.get("code", "") + d.get("message", "")).lower()
                                    for w in ("collision", "protective"))]

@@ -54,9 +54,15 @@ class _Core:
     def _meet_at_routes(self, target, course=None):
         return self._meet_routes(target)
 
-    def _meet_by(self, routes, now, dry=False, start_speed=0.0):
+    def _meet_by(self, routes, now, dry=False, start_speed=0.0, hand=None):
         self.tried += routes
         return None  # refused
+
+    def meeting_point(self, hand):
+        return np.asarray(hand, float)  # (nothing presented: a hand-over holding nothing)
+
+    def release_distance(self):
+        return self.cfg.release_distance
 
     def _event(self, *args):
         pass

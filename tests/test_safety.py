@@ -7,6 +7,7 @@ from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import (
     HeldObject,
+    PersonHand,
     ProtectiveStop,
     SafetyConfig,
     SafetyScene,
@@ -375,6 +376,47 @@ def test_a_held_object_is_checked_against_the_box_with_the_arm(arm):
     finally:
         scene.hold(None)
         scene.set_obstacle(None)
+
+
+def test_the_persons_hand_is_checked_inside_its_block_only_and_not_against_the_held_object(arm):
+    """Fingers 5 mm over the hand's disc are refused against it with its own 1 cm margin
+    (naming the link), 1.5 cm over it pass; outside ``person_hand`` the hand is not there
+    (the live check and the plans' checks do not model it).  A held object down in the
+    palm is not checked against it (the person takes it).  The sweep's verdict is that of
+    measuring every sample, and what was remembered with the hand is not used without it."""
+    scene = SafetyScene(arm, None)
+    cfg = SafetyConfig()
+    try:
+        tcp = np.array([0.30, 0.02, 1.00])
+        q = arm.ik(tcp, down_quat(), seed=HOME_Q).q
+        arm.set_gripper(0.03)
+        pads = tcp[2] - 0.0197  # (the pads' lowest point 19.7 mm under the TCP at 3 cm)
+        hand = lambda gap: PersonHand(np.array([0.30, 0.02, pads - gap - 0.015]), 0.13, 0.015)  # noqa: E731
+        with scene.person_hand(hand(0.005)):
+            v = pose_clearance(scene, q, cfg)
+            assert v is not None and v.details["against"] == "hand" and v.details["link"].startswith("gripper")
+            assert v.details["distance_mm"] == pytest.approx(5.0, abs=1.0)
+        assert scene.hand is None and pose_clearance(scene, q, cfg) is None
+        with scene.person_hand(hand(0.015)):
+            assert pose_clearance(scene, q, cfg) is None
+        # the screw box held down into the palm: not the hand's concern
+        scene.hold(HeldObject("screw_box", np.array([0.12, 0.06, 0.06]), np.array([0.0, 0.0, 0.03]),
+                              np.array([0.0, 0.0, 0.0, 1.0])))
+        with scene.person_hand(hand(0.015)):
+            assert pose_clearance(scene, q, cfg) is None
+        scene.hold(None)
+        # a path down onto the hand: the sweep's verdict with and without it
+        path = np.array([arm.ik(tcp + [0.0, 0.0, dz], down_quat(), seed=q).q for dz in np.linspace(0.08, 0.0, 17)])
+        samples = sweep_samples(arm, path, cfg)
+        assert _sweep_measured(scene, samples, cfg, range(len(samples)))[0] is None
+        with scene.person_hand(hand(0.005)):
+            every = _verdict_of_each(scene, samples, cfg)
+            verdict = _sweep_measured(scene, samples, cfg, range(len(samples)))[0]
+            assert every is not None and verdict is not None
+            assert {f: verdict.details[f] for f in ("against", "link", "distance_mm")} == every.details
+        assert _sweep_measured(scene, samples, cfg, range(len(samples)))[0] is None
+    finally:
+        scene.hold(None)
 
 
 def test_a_held_object_seen_is_fixed_to_the_tcp_where_it_was_grasped(arm):

@@ -5,11 +5,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from pickassist.geometry import CELL
 from pickassist.scenario_report import analyse_run
 
 S = 1_000_000_000
 T0 = 1000 * S
 HAND_END = [0.3, 0.02, 0.98]
+OVER_PALM = (np.array(HAND_END) + CELL.handover_robot_offset).tolist()
+"""Where a hand-over's tool should be: over the palm."""
 
 
 def _m(kind, msg):
@@ -26,7 +29,7 @@ def _recording(decisions=(("OHTH_screwdriver", 0.3),), diag=None, robot_moves_at
                                      "obstacle": {"center": [0.1, 0.0, 0.83], "size": [0.3, 0.14, 0.185]}}))
         moving = t >= T0 + S + robot_moves_at * S
         q = [0.02 + 0.05 * (t - T0 - S - robot_moves_at * S) / S if moving else 0.0] + [0.0] * 5
-        tcp = [0.3, 0.02, 0.98] if t >= T0 + 2 * S + S // 2 else [-0.1, 0.3, 0.9]
+        tcp = OVER_PALM if t >= T0 + 2 * S + S // 2 else [-0.1, 0.3, 0.9]
         msgs.append(_m("robot_state", {"stamp_ns": t, "joints": {"positions": q}, "ee_pose": {"position": tcp}}))
     for task, phase in decisions:
         msgs.append(_m("task_intent", {"stamp_ns": T0 + S + int(phase * S), "decided": task}))
@@ -49,8 +52,8 @@ def test_measures_of_a_successful_handover():
     assert r["person"]["duration_s"] == pytest.approx(1.0, abs=0.011)
     # the matching subtask (HO) ended 0.5 s after the person; CO-R's end is not it
     assert r["finished_after_person_s"] == pytest.approx(0.5, abs=0.011)
-    assert r["endpoint_error"] == pytest.approx(np.linalg.norm(np.subtract([-0.1, 0.3, 0.9], HAND_END)), abs=1e-9)
-    assert r["endpoint_error_at_done"] == pytest.approx(0.0, abs=1e-9)  # at the hand when HO ended
+    assert r["endpoint_error"] == pytest.approx(np.linalg.norm(np.subtract([-0.1, 0.3, 0.9], OVER_PALM)), abs=1e-9)
+    assert r["endpoint_error_at_done"] == pytest.approx(0.0, abs=1e-9)  # over the palm when HO ended
     assert r["completed"] and r["success"] and not r["wrong_decisions"]
     # robot/state every 10 ms from the task's first status (1.35 s) to its last (2.9 s)
     assert r["control_gaps"] == pytest.approx({"median_ms": 10.0, "p99_ms": 10.0, "max_ms": 10.0, "long": 0,

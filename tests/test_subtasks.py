@@ -23,6 +23,8 @@ T0 = 1_000_000_000_000
 DT = 10_000_000
 TOP = CELL.table_top_z
 HO_POINT = np.array(CELL.handover_xyz)
+PRESENTED = np.array(CELL.handover_robot_offset)
+"""A hand-over takes the tool here from the hand: over the palm."""
 
 
 @pytest.fixture
@@ -117,11 +119,15 @@ def _hand_towards(goal, start, t_start_s, dur_s):
     return fn
 
 
-@pytest.mark.parametrize("task,obj,grasp_h,width", [
+HANDOVERS = pytest.mark.parametrize("task,obj,grasp_h,width", [
     ("OHTH_screwdriver", "screwdriver", 0.055, 0.030),
     ("OHTH_screw", "screw_box", 0.045, 0.060),
 ])
-def test_handover_PUO_HO_COR(arm, task, obj, grasp_h, width):
+
+
+def _scripted_handover(arm, task, obj, grasp_h, width):
+    """The tool from its place over the box to the hand-over point, the hand there at 9 s:
+    (core, events, diags)."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     place = CELL.screwdriver_xy if obj == "screwdriver" else CELL.screw_box_xy
     core.on_grasp(_grasp_msg(obj, CELL.on_table(place, grasp_h), width), T0)
@@ -130,7 +136,13 @@ def test_handover_PUO_HO_COR(arm, task, obj, grasp_h, width):
     # to the hand-over point passes 19 mm from its top edge (the check rejects it)
     plan_fn = lambda t0, p0: _waypoint_plan([p0, via, HO_POINT], t0, [1.6, 1.6])  # noqa: E731
     hand = _hand_towards(HO_POINT, CELL.on_table(CELL.hand_rest_xy, 0.03), 5.0, 4.0)
-    events, diags, sim_s = run(core, task, "HO", plan_fn, hand)
+    events, diags, _ = run(core, task, "HO", plan_fn, hand)
+    return core, events, diags
+
+
+@HANDOVERS
+def test_handover_PUO_HO_COR(arm, task, obj, grasp_h, width):
+    core, events, diags = _scripted_handover(arm, task, obj, grasp_h, width)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], (events, diags)
     names = [e["event"] for e in events]
     assert names.index("grasped") < names.index("released")
@@ -143,13 +155,71 @@ def test_handover_PUO_HO_COR(arm, task, obj, grasp_h, width):
     assert not [d for d in diags if d["level"] == "error"], diags
 
 
+@HANDOVERS
+def test_a_handover_keeps_the_fingers_out_of_the_glove_and_lets_go_over_the_palm(arm, monkeypatch, task, obj,
+                                                                                 grasp_h, width):
+    """Measured against the world's glove at the hand (pickassist.evaluation.glove), the
+    gripper keeps 1 cm or more from it through the hand-over (at the hand itself, the pads
+    went 9-37 mm into it in every hand-over of a live series), and lets go with the TCP
+    over the palm."""
+    from pickassist.evaluation.glove import robot_to_glove
+
+    states, truths, released = [], [], []
+    real_step, real_on_hand = ExecutorCore.step, ExecutorCore.on_hand
+
+    def step(self, now):
+        held = self.held_object
+        real_step(self, now)
+        states.append({"stamp_ns": now, "joints": {"positions": list(self.follower.q)},
+                       "gripper": {"width": self.gripper_width}})
+        if held is not None and self.held_object is None:
+            released.append(self.tcp_position.copy())
+
+    def on_hand(self, msg, now):
+        truths.append({"stamp_ns": msg["stamp_ns"], "hand": msg["position"]})  # (the scripted hand is the truth)
+        return real_on_hand(self, msg, now)
+
+    monkeypatch.setattr(ExecutorCore, "step", step)
+    monkeypatch.setattr(ExecutorCore, "on_hand", on_hand)
+    core, events, diags = _scripted_handover(arm, task, obj, grasp_h, width)
+    assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
+    glove = robot_to_glove(states[::2], truths)
+    assert glove.least_m >= 0.01 and glove.inside_s == 0.0, glove
+    (tcp,) = released
+    assert np.linalg.norm(tcp - (HO_POINT + PRESENTED)) < core.cfg.present_release_distance
+
+
+def test_the_handover_plans_take_the_presentation_in_from_HOs_start(arm):
+    """HO's plans (ending at the hand, as the demonstrations did) are shifted over the palm
+    by w(t) offset, w rising smoothly from 0 at HO's start to 1 ``handover_offset_ramp_ns``
+    later, the same for every plan; nothing is shifted for a fetch, or with nothing held."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    ramp = core.cfg.handover_offset_ramp_ns
+    t = T0 + np.arange(0, 1_000_000_001, 100_000_000)
+    p = np.tile(HO_POINT, (len(t), 1))
+    plan = plan_message(t, p, np.tile(down_quat(), (len(t), 1)), stamp_ns=T0, seq=1, task="OHTH_screwdriver",
+                        subtask="HO")
+    core.task, core.subtask, core.held_object = "OHTH_screwdriver", "HO", "screwdriver"
+    core._handover_from_ns = T0 + 100_000_000
+    shifted = np.asarray(core._presented(plan)["positions"]) - p
+    w = shifted[:, 2] / PRESENTED[2]
+    assert np.allclose(shifted[:, :2], 0.0) and np.allclose(w[:2], 0.0) and np.allclose(w[t >= T0 + 100_000_000 + ramp], 1.0)
+    assert np.all(np.diff(w) >= 0.0) and 0.0 < w[3] < 1.0
+    assert w[3] == pytest.approx(0.5, abs=1e-9)  # (halfway up the ramp: 0.2 s of 0.4)
+    core.held_object = None
+    assert core._presented(plan) is plan and not core.presentation().any()
+    core.task, core.subtask, core.held_object = "OHTR_screwdriver", "FO", "screwdriver"
+    assert core._presented(plan) is plan and not core.presentation().any()
+
+
 def test_an_occluded_hand_is_taken_where_it_was_last_seen_clearly(arm):
     """Cell run OHTH_screw seed 3: with the tool at the resting hand the tracker's samples
     had confidence 0-0.5 and were 2.6-6.7 cm off, and CO-R met that "hand" over and over
     until a protective stop (the glove's confidence fell once it was 3.8-5.8 cm from the
-    tool).  Here every sample of a hand within 4.5 cm of the tool is 7 cm off with
-    confidence 0: the hand is kept where it was last seen clearly, by the tool, and the
-    tool is released to it."""
+    tool).  Here every sample of a hand within 2 cm of the point under the tool (5 mm
+    inside CO-R's release distance there; 4.5 cm of the tool when the tool went to the hand
+    itself) is 7 cm off with confidence 0: the hand is kept where it was last seen clearly,
+    by the tool, and the tool is released to it."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_grasp(_grasp_msg("screwdriver", CELL.on_table(CELL.screwdriver_xy, 0.055), 0.030), T0)
     via = np.array([0.0, 0.1, obstacle_box(0.14, 0.185).top_z + 0.2])
@@ -159,7 +229,7 @@ def test_an_occluded_hand_is_taken_where_it_was_last_seen_clearly(arm):
 
     def hand(t, core):
         true = reach(t, core)
-        if np.linalg.norm(true - core.tcp_position) > 0.045:
+        if np.linalg.norm(true + PRESENTED - core.tcp_position) > core.cfg.present_release_distance - 0.005:
             return true
         occluded.append(t)
         core.on_hand(_hand_msg(t, HO_POINT + [0.07, 0.0, 0.0], confidence=0.0), t)
@@ -797,7 +867,7 @@ def test_handover_meets_a_hand_that_rests_off_the_predicted_end(arm):
             released_at = t
         t += DT
     assert released_at is not None
-    assert np.linalg.norm(core.tcp_position - hand) < core.cfg.release_distance
+    assert np.linalg.norm(core.tcp_position - (hand + PRESENTED)) < core.cfg.present_release_distance
 
 
 def test_a_late_control_step_is_made_up_in_sub_steps(arm):
@@ -1186,7 +1256,7 @@ def test_a_meeting_move_stopped_by_the_watchdog_is_not_taken_for_done(arm):
     ev = [(e["subtask"], e["event"]) for e in events]
     assert any(d["code"] == "watchdog" for d in diags), diags
     # HO ended with the tool at the hand (CO-R's release distance), not where it was stopped
-    assert tcp_at_ho_end is not None and np.linalg.norm(tcp_at_ho_end - HO_POINT) < core.cfg.release_distance
+    assert tcp_at_ho_end is not None and np.linalg.norm(tcp_at_ho_end - (HO_POINT + PRESENTED)) < core.cfg.present_release_distance
     i = ev.index(("HO", "meet_interrupted"))
     assert ("HO", "meet_hand") in ev[i:]  # met again
     assert _sequence(events) == ["PUO", "HO", "CO-R"], ev
@@ -1212,12 +1282,12 @@ def test_a_hand_resting_beside_the_box_is_met_from_its_side_away_from_the_box(ar
     assert released["subtask"] == "CO-R"
 
 
-def _hand_over_at_the_box_corner(arm, cfg=None, seen=False, core_out=None):
+def _hand_over_at_the_box_corner(arm, cfg=None, seen=False, core_out=None, below=0.0):
     """OHTH_screw with the person's hand resting at the box's corner (cell run OHTH_screw
-    seed 3: 6 mm past its +x face, 14 mm beside it, below its top) and plans that never
-    reach it: (events, diags).  ``seen``: the grasp comes with the screw box's extent
-    (held, it is checked)."""
-    hand_end = np.array([0.256, -0.084, 0.918])
+    seed 3: 6 mm past its +x face, 14 mm beside it, 1.7 cm below its top; ``below``: this
+    much lower) and plans that never reach it: (events, diags).  ``seen``: the grasp comes
+    with the screw box's extent (held, it is checked)."""
+    hand_end = np.array([0.256, -0.084, 0.918 - below])
     core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
     if core_out is not None:
         core_out.append(core)
@@ -1230,23 +1300,39 @@ def _hand_over_at_the_box_corner(arm, cfg=None, seen=False, core_out=None):
     return events, diags
 
 
-def test_a_hand_at_the_box_corner_is_met_over_the_top(arm):
+def test_a_hand_at_the_box_corner_is_met_over_its_palm(arm, monkeypatch):
     """Every straight approach from the screw box's place to a hand at the box's corner
-    passes low over the corner; the meeting move rises over it first."""
+    passed low over the corner, and the meeting move rose over it first; the point over the
+    palm is 3.8 cm over the box's top, and the move there keeps the margin of the box and
+    of the hand.  The tool is let go over the palm."""
+    released = []
+    real_step = ExecutorCore.step
+
+    def step(self, now):
+        held = self.held_object
+        real_step(self, now)
+        if held is not None and self.held_object is None:
+            released.append((self.tcp_position.copy(), self.hand.copy()))
+
+    monkeypatch.setattr(ExecutorCore, "step", step)
     events, diags = _hand_over_at_the_box_corner(arm)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
-    assert any(e["event"] == "meet_over" for e in events)
+    assert any(e["event"] == "meet_hand" for e in events)
     assert not any(d["code"] == "protective_stop" for d in diags)
+    (tcp, hand), = released
+    assert np.linalg.norm(tcp - (hand + PRESENTED)) < ExecutorConfig().present_release_distance
 
 
-def test_a_held_screw_box_is_not_brought_into_the_box_for_a_hand_at_its_corner(arm, monkeypatch):
+@pytest.mark.parametrize("below", [0.0, 0.03])
+def test_a_held_screw_box_is_not_brought_into_the_box_for_a_hand_at_its_corner(arm, monkeypatch, below):
     """The screw box held (its extent seen) and the hand resting at the box's corner, 1.7
-    cm under its top: with nothing held the arm meets it (the test above); holding the 12
-    cm box, closed across its 6 cm side, no point within CO-R's release distance of the
-    hand keeps the box and the gripper 2 cm from the obstacle (the box is long along the
-    face the hand is at, the gripper's knuckles wide along the other), nor with the box
-    turned a quarter either way.  The arm does not bring it there: it waits, holding it
-    clear of the box, and says so, once."""
+    cm under its top: over the palm the held box's bottom (3.7 cm under the TCP) is only
+    1 mm over the box's top, but 2 cm higher (within CO-R's release distance there) it
+    keeps the margin, and it is handed over there.  With the hand 3 cm lower, no point
+    over it keeps the box and the gripper 2 cm from the obstacle, nor with the box turned
+    a quarter either way (it is long along the face the hand is at, the gripper's knuckles
+    wide along the other).  The arm does not bring it there: it waits, holding it clear of
+    the box, and says so, once."""
     import pybullet as pb
 
     least = []
@@ -1261,11 +1347,15 @@ def test_a_held_screw_box_is_not_brought_into_the_box_for_a_hand_at_its_corner(a
             least.append(min((p[8] for p in pts), default=0.1))
 
     monkeypatch.setattr(ExecutorCore, "step", step)
-    events, diags = _hand_over_at_the_box_corner(arm, seen=True)
-    assert _sequence(events) == ["PUO"], [(e["subtask"], e["event"]) for e in events]
+    events, diags = _hand_over_at_the_box_corner(arm, seen=True, below=below)
     assert not any(d["code"] in ("protective_stop", "held_object_unchecked") for d in diags), diags
     unmet = [d for d in diags if d["code"] == "no_meeting_point"]
-    assert len(unmet) == 1 and "held screw_box" in unmet[0]["message"], unmet
+    if below:
+        assert _sequence(events) == ["PUO"], [(e["subtask"], e["event"]) for e in events]
+        assert len(unmet) == 1 and "held screw_box" in unmet[0]["message"], unmet
+    else:
+        assert _sequence(events) == ["PUO", "HO", "CO-R"], [(e["subtask"], e["event"]) for e in events]
+        assert not unmet, unmet
     assert least and min(least) >= 0.02, min(least)
 
 
@@ -1364,7 +1454,7 @@ def test_meeting_routes_refused_for_clearance_are_not_timed(arm, monkeypatch):
     events, diags = _hand_over_at_the_box_corner(arm)
     assert _sequence(events) == ["PUO", "HO", "CO-R"], diags
     refused = [d for d in diags if d["message"].startswith("meet_hand: plan rejected: clearance")]
-    assert len(refused) >= 3, refused
+    assert len(refused) >= 1, refused
     # (the meeting points are checked at their end before any route to them is tried:
     # OwnMoves._clear_meeting_points; what is refused is on the way)
     assert not any("at=the move's end" in d["message"] for d in refused), refused
@@ -1424,7 +1514,7 @@ def test_the_lifts_routes_to_a_hand_at_the_box_corner_are_tried_one_per_control_
     # (the steps' own stamps: a late one's sub-step that tries the route is stamped before it)
     window = [(t, labels, rest) for t, labels, rest in per_step if lift <= t < met["stamp_ns"] + dt_ns]
     searching = [w for w in window if "meet_hand" in w[1]]
-    assert len(searching) >= 3, searching  # refused routes, then the one taken
+    assert len(searching) >= 2, searching  # refused routes, then the one taken
     first = window.index(searching[0])
     assert all(labels == ["meet_hand"] for _, labels, _ in window[first:]), window  # one a step, no gap
     assert all(rest for _, _, rest in searching[:-1]), searching  # held at rest until it starts
@@ -1453,12 +1543,20 @@ def test_when_no_route_to_the_hand_passes_the_lift_goes_straight_up_the_step_aft
     """Every route refused: one per step, then the straight lift alone the next step (not
     with the last refusal), and PUO ends at its top."""
     per_step = _own_moves_per_step(monkeypatch, refuse_meetings=True)
+    searched, real_routes = [], ExecutorCore._meet_routes
+
+    def meet_routes(self, *args, **kwargs):
+        routes = real_routes(self, *args, **kwargs)
+        searched.append(len(routes))
+        return routes
+
+    monkeypatch.setattr(ExecutorCore, "_meet_routes", meet_routes)
     events, _, _ = _screw_box_handed_to_the_box_corner(arm, t_max_s=4.0)
     lift = next(e["stamp_ns"] for e in events if (e["subtask"], e["event"]) == ("PUO", "lift"))
     labels = [lb for t, lb, _ in per_step if t >= lift and lb]
     n = labels.index(["lift"])
-    # 4 meeting points, each straight, over the top, and over and down onto it
-    assert n == 12 and labels[:n] == [["meet_hand"]] * n, labels[:n + 1]
+    # the meeting points over the palm the box leaves clear, each by its routes, one a step
+    assert searched and n == searched[0] >= 4 and labels[:n] == [["meet_hand"]] * n, (searched, labels[:n + 1])
     assert any(e["subtask"] == "PUO" and e["state"] == "done" for e in events)
 
 
@@ -1856,7 +1954,7 @@ def test_a_pick_up_after_the_person_is_done_lifts_on_to_the_hand_in_one_move(arm
     # moving all the way from the lift's start to the hand
     assert not any(rest for t, _, rest, _ in log if grasped + 100_000_000 < t < ho_done - 300_000_000)
     tcp_ho = next(p for t, _, _, p in log if t >= ho_done)
-    assert np.linalg.norm(tcp_ho - HO_POINT) < core.cfg.release_distance
+    assert np.linalg.norm(tcp_ho - (HO_POINT + PRESENTED)) < core.cfg.present_release_distance
 
 
 def test_a_person_done_during_the_lift_is_met_on_from_the_lifts_course(arm, monkeypatch):
@@ -1886,7 +1984,7 @@ def test_a_person_done_during_the_lift_is_met_on_from_the_lifts_course(arm, monk
     assert not any(rest for t, _, rest, _ in log
                    if stamp[("PUO", "grasped")] + 100_000_000 < t < stamp[("HO", "done")] - 300_000_000)
     tcp_ho = next(p for t, _, _, p in log if t >= stamp[("HO", "done")])
-    assert np.linalg.norm(tcp_ho - HO_POINT) < core.cfg.release_distance
+    assert np.linalg.norm(tcp_ho - (HO_POINT + PRESENTED)) < core.cfg.present_release_distance
     # the same person with the whole lift first: HO meets the hand from the lift's top
     monkeypatch.setattr(_Lift, "meets_on_course", False)
     events_up, _, _, _ = run()
@@ -1944,7 +2042,7 @@ def test_a_hand_over_meets_the_resting_hand_once_the_newest_plan_has_ended(arm, 
     assert ho[0]["stamp_ns"] - state["last"] < core.cfg.plans_gone_ns
     assert ho[0]["stamp_ns"] > state["last"] + 300_000_000
     assert len(met) == 1 and met[0]["stamp_ns"] == ho[0]["stamp_ns"], [(e["event"], e.get("detail")) for e in ho]
-    assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < 2.0
+    assert (ho[-1]["stamp_ns"] - ho[0]["stamp_ns"]) / 1e9 < 2.5  # (the detour: 4 s)
 
 
 def _idle_then_pick(arm, idle_s, regrasp=None):

@@ -15,7 +15,7 @@ from pickassist.robot import down_quat
 from pickassist.world_core.camera import KINECT_320x240
 from pickassist.world_core.scenario import load_scenario, scenario_from_dict
 from pickassist.world_core import scene as scene_module
-from pickassist.world_core.scene import HAND_PALM_SIZE, has_gpu_render_node, select_renderer
+from pickassist.world_core.scene import GLOVE_BOXES, has_gpu_render_node, select_renderer
 from pickassist.world_core.sim import WorldSim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,9 +33,9 @@ def world():
 def _hand_corners(w):
     """World corners of the glove's three boxes (palm, fingers, thumb)."""
     s = w.scene
-    pl, pw, pt = HAND_PALM_SIZE
-    boxes = [(s.hand_position, s.hand_orientation, (pl / 2, pw / 2, pt / 2))]
-    for link, half in ((0, (0.04, pw / 2 - 0.004, 0.011)), (1, (0.03, 0.011, 0.011))):
+    (_, palm_half, _, _), *links = GLOVE_BOXES
+    boxes = [(s.hand_position, s.hand_orientation, palm_half)]
+    for link, (_, half, _, _) in enumerate(links):
         st = pb.getLinkState(s.hand_body, link, computeForwardKinematics=True, physicsClientId=s.cid)
         boxes.append((np.array(st[4]), np.array(st[5]), half))
     pts = []

@@ -221,20 +221,27 @@ def _fmt(v, unit="", digits=3):
     return "–" if v is None else (f"{v:.{digits}f}{unit}" if isinstance(v, float) else str(v))
 
 
+def _hand_mm(report: dict) -> float | None:
+    """The robot's least distance to the person's glove (mm; negative: inside it)."""
+    g = report.get("robot_to_hand")
+    return None if not g else g["least_m"] * 1e3
+
+
 def _markdown(reports: list[dict]) -> str:
     from pickassist.scenario_report import services_died
 
     lines = ["| task | seed | success | recognised at phase | robot moved at phase | pred. error at start (m) "
-             "| endpoint error (m) | error when done (m) | min dist to box (m) | HO/FO/OC done after person (s) "
-             "| longest control gap (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| endpoint error (m) | error when done (m) | min dist to box (m) | robot to hand (mm) "
+             "| HO/FO/OC done after person (s) | longest control gap (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in reports:
         rec = r.get("recognised") or {}
         pro = r.get("proactivity") or {}
         lines.append(f"| {r['task']} | {r.get('seed')} | {'yes' if r.get('success') else '**no**'} | "
                      f"{_fmt(rec.get('phase'))} | {_fmt(pro.get('person_phase'))} | "
                      f"{_fmt(r.get('prediction_error_at_start'))} | {_fmt(r.get('endpoint_error'))} | "
-                     f"{_fmt(r.get('endpoint_error_at_done'))} | {_fmt(r.get('min_obstacle_distance'))} | {_fmt(r.get('finished_after_person_s'), digits=2)} | "
+                     f"{_fmt(r.get('endpoint_error_at_done'))} | {_fmt(r.get('min_obstacle_distance'))} | "
+                     f"{_fmt(_hand_mm(r), digits=1)} | {_fmt(r.get('finished_after_person_s'), digits=2)} | "
                      f"{_fmt((r.get('control_gaps') or {}).get('max_ms'), digits=0)} |")
     for r in reports:
         failed = [k for k, v in (r.get("checks") or {}).items() if not v]

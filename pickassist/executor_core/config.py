@@ -152,6 +152,29 @@ class ExecutorConfig:
     live_min_clearance: float = 0.01
     """Clearance (m) below which a protective stop latches during motion."""
     covering_offset: tuple[float, float, float] = CELL.covering_robot_offset
+    handover_offset: tuple[float, float, float] = CELL.handover_robot_offset
+    """A hand-over (HO, and CO-R until the release) takes the object to the hand shifted by
+    this: the plans' points (taken in over ``handover_offset_ramp_ns`` from HO's start),
+    the meeting moves to a resting hand, and CO-R's release rule (the hand within
+    ``release_distance`` of the TCP less this)."""
+    present_release_distance: float = 0.025
+    """CO-R's release distance (m) in a hand-over that presents its object (``handover_offset``):
+    the palm within this of the point under the object.  The world hands an object over
+    when its centre is within 8 cm of the palm's (``HANDOVER_ATTACH_DISTANCE``); at the point
+    the screw box's is 4.8 cm from it and the screwdriver's 5.8 (its grasp is 3.6 cm along
+    it), and the 5 cm of ``release_distance`` on top let the screw box be let go 8.4 cm
+    from it (a replayed run whose plan ended 4 cm off the resting hand).  Farther, CO-R
+    brings the object there first."""
+    hand_model_radius: float = 0.13
+    """The person's hand as a hand-over's meeting moves are checked against it
+    (:class:`~pickassist.executor_core.safety.PersonHand`): a flat disc this wide (m) round
+    the tracked palm centre, out to the fingertips whichever way they point (a glove: 12.5
+    cm) …"""
+    hand_model_half_thickness: float = 0.015
+    """… and half this thick (m): the palm, 3 cm."""
+    handover_offset_ramp_ns: int = 400_000_000
+    """HO's plans take ``handover_offset`` in over this long from HO's start, the same
+    function of time for every plan (consecutive plans agree where they overlap)."""
     min_obstacle_confidence: float = 0.5
     """An env/obstacle box below this confidence with the arm inside it is taken for the
     arm measured as an obstacle (see ``ExecutorCore.on_obstacle``)."""

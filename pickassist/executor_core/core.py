@@ -144,6 +144,7 @@ class ExecutorCore(OwnMoves):
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
+        self._handover_from_ns: int | None = None  # HO's start (_presented)
         self._blend: tuple[BlendCheck, _CheckedPlan] | None = None
         """A newer plan whose blend is being checked, and that check."""
         self._blend_next: _CheckedPlan | None = None
@@ -643,6 +644,46 @@ class ExecutorCore(OwnMoves):
             return None
         return self.hand
 
+    def presentation(self) -> np.ndarray:
+        """What a hand-over adds to the person's hand for where the held object goes
+        (``handover_offset``: over the open palm, the fingers clear of it): while a task
+        that hands over (HO) holds its object; zero otherwise (a fetch takes its tool from
+        the hand, a covering has its own offset)."""
+        if self.held_object is None or self.task is None or "HO" not in TASKS.get(self.task, ()):
+            return np.zeros(3)
+        return np.asarray(self.cfg.handover_offset, float)
+
+    def release_distance(self) -> float:
+        """CO-R's release rule: how near (m) the hand must be to the partner point
+        (``release_distance``; a hand-over presenting its object, ``present_release_distance``)."""
+        return self.cfg.present_release_distance if self.presentation().any() else self.cfg.release_distance
+
+    def meeting_point(self, hand) -> np.ndarray:
+        """Where the TCP meets ``hand``: the hand plus :meth:`presentation`."""
+        return np.asarray(hand, float) + self.presentation()
+
+    def _presented(self, msg: dict) -> dict:
+        """``msg`` (HO's plan) with its points shifted by :meth:`presentation`, taken in
+        from HO's start ``t_HO`` over ``T = handover_offset_ramp_ns``:
+
+            p_i' = p_i + w(t_i) offset,   w(t) = s^2 (3 - 2 s),  s = clip((t - t_HO) / T, 0, 1)
+
+        The predictor's plans end at the hand, as the demonstrations did.  As it is: not
+        HO, nothing to shift, or a malformed plan (its check refuses it)."""
+        off = self.presentation()
+        if self.subtask != "HO" or self._handover_from_ns is None or not off.any():
+            return msg
+        try:
+            t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
+            p = np.asarray(as_array(msg["positions"]), dtype=float).reshape(-1, 3)
+        except (KeyError, DecodeError, ValueError, TypeError):
+            return msg
+        if len(t) != len(p):
+            return msg
+        ramp = np.clip((t - self._handover_from_ns) / float(self.cfg.handover_offset_ramp_ns), 0.0, 1.0)
+        w = ramp * ramp * (3.0 - 2.0 * ramp)
+        return dict(msg, positions=(p + w[:, None] * off[None, :]).tolist())
+
     def state_message(self, now_ns: int) -> dict:
         """A ``robot/state`` message (without ``seq``; the publisher numbers it)."""
         return {
@@ -820,6 +861,8 @@ class ExecutorCore(OwnMoves):
 
     def _begin_subtask(self, now: int) -> None:
         self.subtask = self._sequence(self.task)[self.subtask_index]
+        if self.subtask == "HO":
+            self._handover_from_ns = int(now)  # (the plans' presentation ramps in from here)
         self._stages = self._stages_for(self.task, self.subtask)
         self._stage_i = 0
         self._status("running", now, event="started")
@@ -892,7 +935,7 @@ class ExecutorCore(OwnMoves):
         if self.paused and not self.follower.at_rest:
             self._plan_at_rest = msg
             return None
-        msg = self._at_held_orientation(msg)
+        msg = self._presented(self._at_held_orientation(msg))
         v = check_plan(msg, self.follower.q, self.scene, now, self.cfg.safety, from_ns=now)
         self.last_verdict = v
         stage = self._stage()
@@ -1149,7 +1192,8 @@ class ExecutorCore(OwnMoves):
                              settle=False, rises=cfg.connect_lifts),
                        _Move("home", home)]
             if task.startswith("OHTH"):
-                return [_WaitHand("wait_hand", lambda c: c._tcp, meet=True)] + release
+                # the hand under the presented object (presentation)
+                return [_WaitHand("wait_hand", lambda c: c._tcp - c.presentation(), meet=True)] + release
             if task == "OCWC":
                 off = np.asarray(cfg.covering_offset, float)
                 return [_WaitHand("wait_hand", lambda c: c._tcp - off)] + release

@@ -19,8 +19,8 @@ import pybullet as pb
 
 from pickassist.executor_core.follower import JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
-from pickassist.executor_core.safety import (Verdict, check_plan, dynamics_check, dynamics_stretch, pose_clearance,
-                                             sweep_clearance)
+from pickassist.executor_core.safety import (PersonHand, Verdict, check_plan, dynamics_check, dynamics_stretch,
+                                             pose_clearance, sweep_clearance)
 from pickassist.executor_core.stages import _Failed
 # at load, not in the control loop: importing toppra takes 1.2-1.5 s (it loads matplotlib),
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
@@ -85,12 +85,27 @@ class OwnMoves:
         (with ``rise``: the course is the lift's, on up to its top).
         """
         return self._meet_by(self._meet_routes(hand, rise, course), now, dry,
-                             0.0 if course is None else course[1])
+                             0.0 if course is None else course[1], hand=hand)
 
-    def _meet_by(self, routes, now: int, dry: bool = False, start_speed: float = 0.0
+    def _person_hand(self, hand) -> PersonHand | None:
+        """The resting ``hand`` as the meeting checks of a hand-over model it (the arm kept
+        ``min_hand_clearance`` from the palm, :meth:`SafetyScene.person_hand`); None when
+        not presenting (a fetch closes on the tool in the hand; a covering meets the hand's
+        partner point 26 cm off) or with no hand."""
+        if hand is None or not self.presentation().any():
+            return None
+        return PersonHand(np.asarray(hand, float).copy(), self.cfg.hand_model_radius,
+                          self.cfg.hand_model_half_thickness)
+
+    def _meet_by(self, routes, now: int, dry: bool = False, start_speed: float = 0.0, hand=None
                  ) -> JointTrajectory | None:
         """The first of ``routes`` (:meth:`_meet_routes`) that passes the checks, started
-        (or only returned, ``dry``); None if none does."""
+        (or only returned, ``dry``); None if none does.  ``hand``: the resting hand they go
+        to, checked against in a hand-over (:meth:`_person_hand`)."""
+        with self.scene.person_hand(self._person_hand(hand)):
+            return self._first_route(routes, now, dry, start_speed)
+
+    def _first_route(self, routes, now: int, dry: bool, start_speed: float) -> JointTrajectory | None:
         for route in routes:
             target, via, over = route[:3]
             quat = route[3] if len(route) > 3 else self._tcp_o  # (a meeting point turned about the vertical)
@@ -109,29 +124,47 @@ class OwnMoves:
     def _meet_routes(self, hand: np.ndarray, rise: float = 0.0,
                      course: tuple[np.ndarray, float] | None = None) -> list[tuple[np.ndarray, list, bool]]:
         """:meth:`_meet`'s routes to ``hand`` from where the arm is, in the order tried:
-        (target, via points, whether it goes over the top)."""
+        (target, via points, whether it goes over the top).
+
+        A hand-over (:meth:`presentation`) goes to the point over the palm or within 2 cm
+        of it (``PRESENT_POINTS``: the world hands an object over within 8 cm of the palm;
+        4 cm above the point, the screw box was 8.8 cm from it), with the resting hand in the checks
+        (:meth:`_person_hand`), straight, up to its height first, over the top, over and
+        down (the straight way from the lift, below the hand, went through the glove's
+        fingers), then the same with the held object turned."""
         cfg = self.cfg
+        person = self._person_hand(hand)
+        hand = self.meeting_point(hand)  # (a hand-over's object over the palm)
         up = np.array([0.0, 0.0, 1.0])
         on_course = course is not None and rise <= 0.0
         # where the move leaves the vertical, or the arm's course
         top = np.asarray(course[0], float) if on_course else self._tcp + rise * up
         lead = () if course is None else (np.asarray(course[0], float),)
-        d = hand - top
-        dist = float(np.linalg.norm(d))
-        targets = [hand - cfg.meet_gap * d / max(dist, 1e-9)]
         away = self._off_the_box(hand)
-        if away is not None and np.linalg.norm(away) > 1e-6:
-            away = away / np.linalg.norm(away)
-            targets.append(hand + cfg.meet_side * away)
-            diagonal = away + up
-            targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
-        targets.append(hand + cfg.meet_side * up)
-        ring = self._meeting_ring(hand)
-        points = self._clear_meeting_points([(t, self._tcp_o) for t in targets + ring])
-        if not points and self.scene.held is not None:
-            # the held object turned a quarter about the vertical: a screw box long along
-            # the box's face the hand rests at lies across it then
-            points = self._clear_meeting_points([(t, q) for q in self._turned(self._tcp_o) for t in ring])
+        away = None if away is None or np.linalg.norm(away) <= 1e-6 else away / np.linalg.norm(away)
+        if person is not None:
+            # the point, and a little above it or away from the box (as far as CO-R's
+            # release allows): turned as a last resort, as below
+            away_xy = np.zeros(3) if away is None else np.array([away[0], away[1], 0.0])
+            if np.linalg.norm(away_xy) > 1e-6:
+                away_xy /= np.linalg.norm(away_xy)
+            targets = ring = [hand + dz * up + dxy * away_xy for dz, dxy in self.PRESENT_POINTS
+                              if dxy == 0.0 or away is not None]
+        else:
+            d = hand - top
+            targets = [hand - cfg.meet_gap * d / max(float(np.linalg.norm(d)), 1e-9)]
+            if away is not None:
+                targets.append(hand + cfg.meet_side * away)
+                diagonal = away + up
+                targets.append(hand + cfg.meet_side * diagonal / np.linalg.norm(diagonal))
+            targets.append(hand + cfg.meet_side * up)
+            ring = self._meeting_ring(hand)
+        with self.scene.person_hand(person):
+            points = self._clear_meeting_points([(t, self._tcp_o) for t in targets + ring])
+            if not points and self.scene.held is not None:
+                # the held object turned a quarter about the vertical: a screw box long along
+                # the box's face the hand rests at lies across it then
+                points = self._clear_meeting_points([(t, q) for q in self._turned(self._tcp_o) for t in ring])
         if not points:
             self._no_meeting_point(hand)
         # straight there, else over the top: the straight line from the object's place to a
@@ -139,12 +172,39 @@ class OwnMoves:
         base_z = top[2] if on_course else self._tcp[2]
         over = np.array([top[0], top[1], max(top[2], max(base_z, hand[2]) + cfg.meet_lift)])
         lifted = [((top,) if rise > 0.0 else ()), (over,)]
-        routes = [(t, [*lead, *via], k == 1, q) for k, via in enumerate(lifted) for t, q in points]
         # over the top and down onto the point from above it, turned by the time it is
         # above it: the slanting last leg of the route over the top brings what the gripper
         # holds across the box's corner, and so does turning it on the way down
-        return routes + [(t, [*lead, over, np.array([t[0], t[1], over[2]])], True, q, len(lead) + 1)
-                         for t, q in points]
+        def down(t, q):
+            return (t, [*lead, over, np.array([t[0], t[1], over[2]])], True, q, len(lead) + 1)
+
+        if person is None:
+            routes = [(t, [*lead, *via], k == 1, q) for k, via in enumerate(lifted) for t, q in points]
+            return routes + [down(t, q) for t, q in points]
+        # out of the hand's reach first, then up and over to the point: a gripper that
+        # came to rest beside the hand at its height (its fingers under the palm's) passes
+        # the hand's disc every other way
+        side = top[:2] - hand[:2]
+        out = None
+        if np.linalg.norm(side) < person.radius + 0.03:
+            side = side / max(float(np.linalg.norm(side)), 1e-9) if np.linalg.norm(side) > 1e-6 else np.array([-1.0, 0.0])
+            out = np.array([*(hand[:2] + (person.radius + 0.03) * side), top[2]])
+        routes = []
+        for t, q in points:
+            level = [np.array([top[0], top[1], t[2]])] if t[2] > top[2] + 0.01 else []
+            routes += [(t, [*lead, *lifted[0]], False, q)]
+            if level:
+                routes += [(t, [*lead, *lifted[0], *level], False, q)]
+            routes += [(t, [*lead, *lifted[1]], True, q), down(t, q)]
+            if out is not None:
+                routes += [(t, [*lead, *lifted[0], out, np.array([out[0], out[1], over[2]])], True, q)]
+        return routes
+
+    PRESENT_POINTS = ((0.0, 0.0), (0.0, 0.02), (0.01, 0.0), (0.01, 0.015), (0.02, 0.0))
+    """A hand-over's meeting points: (up, away from the box) from the point over the palm
+    (m), each within 2 cm of it (``present_release_distance`` less 5 mm).  By a hand that
+    rests 1.7 cm under the box's top at its corner (cell run OHTH_screw seed 3), the held
+    screw box keeps 2 cm over the box only 1.9 cm above the point."""
 
     @staticmethod
     def _turned(quat) -> list[np.ndarray]:
@@ -222,9 +282,11 @@ class OwnMoves:
             return
         self._unmet_hand = np.asarray(hand, float).copy()
         what = f"the held {self.scene.held.name}" if self.scene.held is not None else "the gripper"
-        r = self.cfg.release_distance - 0.005
+        where = (f"within {max(np.hypot(*p) for p in self.PRESENT_POINTS) * 100:.0f} cm of the point over "
+                 f"the resting hand's palm" if self.presentation().any() else
+                 f"within {(self.cfg.release_distance - 0.005) * 100:.1f} cm of the resting hand")
         self._diag("warning", "no_meeting_point",
-                   f"no point within {r * 100:.1f} cm of the resting hand keeps {what} "
+                   f"no point {where} keeps {what} "
                    f"{self.cfg.safety.min_clearance * 100:.0f} cm from the box and the table: "
                    f"waiting for the hand to move", self._now)
 
@@ -334,6 +396,14 @@ class OwnMoves:
             if now_clear < safety.min_clearance:
                 safety = replace(safety, min_clearance=max(self.cfg.live_min_clearance + 0.002,
                                                            now_clear - 0.001))
+
+        if self.scene.hand is not None:
+            # an arm already inside the hand's margin, or its model (a hand that came to rest
+            # beside the gripper: the disc reaches round it) may move on, no deeper than it is
+            c = self.scene.clearances(self.follower.q, safety, max_distance=safety.min_hand_clearance + 0.01)
+            self.arm.set_joints(self.follower.q)
+            if c["hand"][0] < safety.min_hand_clearance:
+                safety = replace(safety, min_hand_clearance=c["hand"][0] - 0.001)
 
         points = [np.asarray(v, float) for v in via] + [np.asarray(pos, float)]
         turn_at = (0 if turn_first else len(points) - 1) if turn_at is None else int(turn_at)

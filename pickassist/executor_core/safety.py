@@ -40,6 +40,7 @@ passed in (DESIGN section 3: logic uses stamps, never the wall clock).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,6 +52,7 @@ from pickassist.robot.arm import UR5eArm, box_body
 __all__ = [
     "ClearanceMemory",
     "HeldObject",
+    "PersonHand",
     "PlanCheck",
     "dynamics_check",
     "ProtectiveStop",
@@ -113,6 +115,11 @@ class SafetyConfig:
     follower tracks set it, not a box a camera measured.  The plans of the replayed series
     came no nearer than 47 mm (the base and the upper arm, in every elbow-up posture); a
     plan back over the base ends with the knuckle 8 mm inside the upper arm."""
+    min_hand_clearance: float = 0.01
+    """Least distance (m) of the arm to the person's hand where the checks model it
+    (:meth:`SafetyScene.person_hand`: the executor's own moves to a resting hand in a
+    hand-over), under ``min_clearance``: the hand-over's point is over the palm, its
+    fingers 1.9 cm above it (``CELL.handover_robot_offset``)."""
     self_measured_below: float = 0.05
     """A link pair whose distance remembered bounds it at this (m) or more is not measured
     again (:meth:`UR5eArm.self_clearance`)."""
@@ -242,6 +249,21 @@ class HeldObject:
         return float(np.linalg.norm(self.position) + 0.5 * np.linalg.norm(self.size))
 
 
+@dataclass(frozen=True)
+class PersonHand:
+    """The person's hand as the checks see it: an open palm lying flat, a disc (a
+    vertical cylinder) at the tracked hand position, the palm's centre.  The tracker
+    gives no orientation, so the disc reaches as far as the fingertips every way."""
+
+    position: np.ndarray
+    radius: float
+    half_thickness: float
+
+    def key(self) -> tuple:
+        """What the clearances measured with it depend on (to the 0.1 mm)."""
+        return (tuple(np.round(np.asarray(self.position, float), 4)), self.radius, self.half_thickness)
+
+
 class SafetyScene:
     """What the checks test against: the executor's own pybullet arm, the table, the box.
 
@@ -271,6 +293,11 @@ class SafetyScene:
         """The object in the gripper, checked with the arm (:meth:`hold`)."""
         self._held_body: int | None = None
         self._holds = 0  # counts hold() calls: what clearances were measured with
+        self.hand: PersonHand | None = None
+        """The person's hand, checked against the arm (not the held object) while it is set
+        (:meth:`person_hand`)."""
+        self._hand_body: int | None = None
+        self._hand_shape: tuple | None = None
         self.set_obstacle(obstacle)
 
     def set_obstacle(self, box: Box | None, version: int | None = None) -> None:
@@ -304,10 +331,40 @@ class SafetyScene:
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=self.arm.cid)
             self._held_body = pb.createMultiBody(0.0, col, -1, physicsClientId=self.arm.cid)
 
+    @contextlib.contextmanager
+    def person_hand(self, hand: PersonHand | None):
+        """Check against ``hand`` inside the ``with`` block (None: no hand; nothing
+        changes).  Only there: a hand that moves would be checked where it was, and the
+        live check (each control step) does not model it."""
+        if hand is None:
+            yield
+            return
+        was = self.hand
+        self._place_hand(hand)
+        try:
+            yield
+        finally:
+            self._place_hand(was)
+
+    def _place_hand(self, hand: PersonHand | None) -> None:
+        self.hand = hand
+        if hand is None:
+            return
+        cid = self.arm.cid
+        shape = (hand.radius, hand.half_thickness)
+        if self._hand_body is None or self._hand_shape != shape:
+            if self._hand_body is not None:
+                pb.removeBody(self._hand_body, physicsClientId=cid)
+            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=hand.radius, height=2.0 * hand.half_thickness,
+                                          physicsClientId=cid)
+            self._hand_body, self._hand_shape = pb.createMultiBody(0.0, col, -1, physicsClientId=cid), shape
+        pb.resetBasePositionAndOrientation(self._hand_body, np.asarray(hand.position, float).tolist(),
+                                           [0.0, 0.0, 0.0, 1.0], physicsClientId=cid)
+
     @property
     def held_key(self) -> tuple:
         """What the clearances depend on besides the joints, the fingers and the box."""
-        return (self._holds,)
+        return (self._holds, None if self.hand is None else self.hand.key())
 
     def joint_reach(self) -> np.ndarray:
         """:meth:`UR5eArm.joint_reach` with the held object: its points lie within
@@ -318,12 +375,15 @@ class SafetyScene:
 
     def clearances(self, q, cfg: SafetyConfig, max_distance: float = 0.1) -> dict:
         """Distance (m) and nearest link (or ``held <name>``) to the table and the obstacle
-        at joints ``q``.  The held object counts against the obstacle box, not the table:
-        it is taken from the table and put down on it by design."""
+        at joints ``q``, and to the person's hand while one is set (:meth:`person_hand`).
+        The held object counts against the obstacle box, not the table: it is taken from
+        the table and put down on it by design; nor against the hand, which takes it."""
         self.arm.set_joints(q)
         bodies = {"table": self._table_body}
         if self._obstacle_body is not None:
             bodies["obstacle"] = self._obstacle_body
+        if self.hand is not None:
+            bodies["hand"] = self._hand_body
         out = self.arm.clearance(bodies, max_distance=max_distance,
                                  skip_links={"table": cfg.table_skip_links})
         if self._held_body is not None and self._obstacle_body is not None:
@@ -591,7 +651,7 @@ def sweep_steps(scene: SafetyScene, samples: np.ndarray, cfg: SafetyConfig, orde
     need = cfg.min_clearance + cfg.sweep_tolerance  # a lower bound above this vouches
     memory = scene.memory
     key = (scene.arm.gripper_width, tuple(cfg.table_skip_links), scene.held_key,
-           _self_offset(cfg))  # (_pose_check's least)
+           _self_offset(cfg), cfg.min_hand_clearance)  # (_pose_check's least)
     remembered = memory.bounds(key, samples[order], reach)
     lower = -np.inf  # the best lower bound on the current sample's clearance
     for i, k in enumerate(order):
@@ -626,9 +686,11 @@ def _pose_check(scene: SafetyScene, q, cfg: SafetyConfig, look: float) -> tuple[
     """
     c = scene.clearances(q, cfg, max_distance=look)
     for what, (d, link) in c.items():
-        if d < cfg.min_clearance:
+        if d < (cfg.min_hand_clearance if what == "hand" else cfg.min_clearance):
             return d, _reject("clearance", against=what, link=link, distance_mm=round(d * 1e3, 1))
-    least = min(d for d, _ in c.values())
+    # the hand's distance shifted like the self distance: one bound vouches for both margins
+    least = min(d + (cfg.min_clearance - cfg.min_hand_clearance if what == "hand" else 0.0)
+                for what, (d, _) in c.items())
     d, pair = scene.arm.self_clearance(look, exact_below=max(cfg.self_measured_below, cfg.min_self_clearance))
     if d < cfg.min_self_clearance:
         return d, _reject("clearance", against="self", link=pair[1], other_link=pair[0],

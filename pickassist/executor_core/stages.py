@@ -33,8 +33,9 @@ class _RouteSearch:
 
     EXHAUSTED = "exhausted"
 
-    def __init__(self, routes: list):
+    def __init__(self, routes: list, hand=None):
         self.routes = routes
+        self.hand = hand  # the resting hand the routes go to (checked against in a hand-over)
         self.next_route = 0
         self.tried_in: int | None = None
 
@@ -52,7 +53,7 @@ class _RouteSearch:
         self.tried_in = core.step_ns
         route = self.routes[self.next_route]
         self.next_route += 1
-        return core._meet_by([route], now)
+        return core._meet_by([route], now, hand=self.hand)
 
 
 # ----------------------------------------------------------------------------- stages
@@ -226,7 +227,8 @@ class _Lift(_Stage):
             self.started = True
             self.top = core._tcp + self.height * np.array([0.0, 0.0, 1.0])
             if self.on_to_hand and core.person_done(now):
-                self.search = _RouteSearch(core._meet_routes(core.fresh_hand(now), rise=self.height))
+                hand = core.fresh_hand(now)
+                self.search = _RouteSearch(core._meet_routes(hand, rise=self.height), hand)
                 self.lifted_z = float(core._tcp[2]) + self.height - core.cfg.corner_radius
             else:
                 core._move_to(self.top, core._tcp_o, now, "lift", leaving=True)
@@ -384,7 +386,7 @@ class _FollowPlans(_Stage):
         if self.meeting or not self.meet_resting_hand or not core.hand_resting(now):
             return False
         hand = core.fresh_hand(now)
-        if self.partner_offset is None and float(np.linalg.norm(hand - core.tcp_position)) <= core.cfg.meet_gap:
+        if self.partner_offset is None and float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) <= core.cfg.meet_gap:
             return False  # at the hand already: stopping there is all that is left
         course = core._course()
         if course is None:
@@ -446,8 +448,8 @@ class _FollowPlans(_Stage):
         if self.search is None and waited and ready:
             self.meet_tried = True
             hand = core.fresh_hand(now)
-            if self.partner_offset is not None or float(np.linalg.norm(hand - core.tcp_position)) > core.cfg.meet_gap:
-                self.search = _RouteSearch(self._meeting_routes(core, hand))
+            if self.partner_offset is not None or float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) > core.cfg.meet_gap:
+                self.search = _RouteSearch(self._meeting_routes(core, hand), hand)
             else:
                 self.t0 = now  # at the hand already: wait for plans again
         if self.search is not None:
@@ -529,11 +531,11 @@ class _WaitHand(_Stage):
         if self.search is None:
             if self.met_at is not None and np.linalg.norm(hand - self.met_at) < cfg.meet_rest:
                 return  # met this hand already (or tried to)
-            dist = float(np.linalg.norm(hand - core.tcp_position))
-            if not cfg.release_distance <= dist <= cfg.meet_distance:
+            dist = float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position))
+            if not core.release_distance() <= dist <= cfg.meet_distance:
                 return
             self.met_at = hand.copy()
-            self.search = _RouteSearch(core._meet_routes(hand))
+            self.search = _RouteSearch(core._meet_routes(hand), hand)
         traj = self.search.next(core, now)
         if traj is None:
             return  # refused (on diag/executor): the next route at the next step
@@ -551,7 +553,7 @@ class _WaitHand(_Stage):
             raise _Failed(f"{self.label}: the hand did not come within "
                           f"{core.cfg.release_distance * 100:.0f} cm")
         hand = core.fresh_hand(now)
-        near = hand is not None and np.linalg.norm(hand - self.partner(core)) < core.cfg.release_distance
+        near = hand is not None and np.linalg.norm(hand - self.partner(core)) < core.release_distance()
         if not near:
             self.near_since = None
             if self.meet and hand is not None:

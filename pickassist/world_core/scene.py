@@ -33,7 +33,7 @@ import pybullet as pb
 from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.robot.arm import UR5eArm, box_body
 
-__all__ = ["GLOVE_RGBA", "HAND_PALM_SIZE", "WorldScene", "has_gpu_render_node", "select_renderer"]
+__all__ = ["GLOVE_BOXES", "GLOVE_RGBA", "HAND_PALM_SIZE", "HAND_YAW", "WorldScene", "has_gpu_render_node", "select_renderer"]
 
 
 def has_gpu_render_node(dri: Path = Path("/dev/dri")) -> bool:
@@ -83,6 +83,16 @@ GLOVE_RGBA = (0.12, 0.35, 0.90, 1.0)
 """The person's glove: saturated blue (no other object in the cell has this hue)."""
 HAND_PALM_SIZE = (0.09, 0.085, 0.03)
 """Palm box (length along the fingers, width, thickness), m; the hand position is its centre."""
+GLOVE_BOXES = (
+    ("palm", (HAND_PALM_SIZE[0] / 2, HAND_PALM_SIZE[1] / 2, HAND_PALM_SIZE[2] / 2), (0.0, 0.0, 0.0), 0.0),
+    ("fingers", (0.04, HAND_PALM_SIZE[1] / 2 - 0.004, 0.011), (HAND_PALM_SIZE[0] / 2 + 0.04, 0.0, -0.004), 0.0),
+    ("thumb", (0.03, 0.011, 0.011), (0.01, HAND_PALM_SIZE[1] / 2 + 0.01, -0.004), 0.6),
+)
+"""The glove's parts: (name, half extents, centre in the hand's frame, yaw about its z), m
+and rad.  The world draws them (they have no collision: the person is not simulated);
+:mod:`pickassist.evaluation.glove` measures the robot against them."""
+HAND_YAW = np.pi
+"""The hand's turn about the vertical: the fingers point towards -x, the palm lies flat."""
 TABLE_RGBA = (0.45, 0.33, 0.22, 1.0)
 OBSTACLE_RGBA = (0.78, 0.62, 0.42, 1.0)
 CLOTH_RGBA = (0.92, 0.82, 0.30, 1.0)
@@ -179,7 +189,7 @@ class WorldScene:
         self.hand_body = self._hand()
         self.hand_position = np.asarray(hand_start if hand_start is not None
                                         else cell.on_table(cell.hand_rest_xy, 0.03), float)
-        self.hand_orientation = np.array(pb.getQuaternionFromEuler((0.0, 0.0, np.pi)))  # fingers towards -x
+        self.hand_orientation = np.array(pb.getQuaternionFromEuler((0.0, 0.0, HAND_YAW)))  # fingers towards -x
         self.set_hand(self.hand_position)
         self.update_cloth()
 
@@ -206,20 +216,18 @@ class WorldScene:
 
     def _hand(self) -> int:
         c = self.cid
-        pl, pw, pt = HAND_PALM_SIZE
-        palm = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[pl / 2, pw / 2, pt / 2], rgbaColor=GLOVE_RGBA,
+        (_, palm_half, _, _), *links = GLOVE_BOXES
+        palm = pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(palm_half), rgbaColor=GLOVE_RGBA,
                                     physicsClientId=c)
-        fingers = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.04, pw / 2 - 0.004, 0.011],
-                                       rgbaColor=GLOVE_RGBA, physicsClientId=c)
-        thumb = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.03, 0.011, 0.011], rgbaColor=GLOVE_RGBA,
-                                     physicsClientId=c)
+        shapes = [pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(half), rgbaColor=GLOVE_RGBA,
+                                       physicsClientId=c) for _, half, _, _ in links]
         return pb.createMultiBody(
-            0.0, -1, palm, [0, 0, 0], linkMasses=[0.0, 0.0], linkCollisionShapeIndices=[-1, -1],
-            linkVisualShapeIndices=[fingers, thumb],
-            linkPositions=[[pl / 2 + 0.04, 0, -0.004], [0.01, pw / 2 + 0.01, -0.004]],
-            linkOrientations=[[0, 0, 0, 1], list(pb.getQuaternionFromEuler((0, 0, 0.6)))],
-            linkInertialFramePositions=[[0, 0, 0]] * 2, linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2,
-            linkParentIndices=[0, 0], linkJointTypes=[pb.JOINT_FIXED] * 2, linkJointAxis=[[0, 0, 1]] * 2,
+            0.0, -1, palm, [0, 0, 0], linkMasses=[0.0] * len(links), linkCollisionShapeIndices=[-1] * len(links),
+            linkVisualShapeIndices=shapes, linkPositions=[list(at) for _, _, at, _ in links],
+            linkOrientations=[list(pb.getQuaternionFromEuler((0, 0, yaw))) for _, _, _, yaw in links],
+            linkInertialFramePositions=[[0, 0, 0]] * len(links),
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * len(links), linkParentIndices=[0] * len(links),
+            linkJointTypes=[pb.JOINT_FIXED] * len(links), linkJointAxis=[[0, 0, 1]] * len(links),
             physicsClientId=c)
 
     def _place(self, name: str, pos, orn) -> None:
