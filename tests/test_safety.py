@@ -378,6 +378,42 @@ def test_a_held_object_is_checked_against_the_box_with_the_arm(arm):
         scene.set_obstacle(None)
 
 
+def test_a_held_object_is_kept_off_the_arms_own_links(arm):
+    """A rod held along the tool axis, reaching 40 cm up from the TCP, runs into the wrist:
+    refused as ``self``, naming it and the link, with the self margin; the screw box under
+    the TCP passes, and the gripper's links and those fixed to the TCP are not counted.
+    A bar across the fingers that the wrist turns into the arm: the sweep's verdict,
+    either way along the path, is that of measuring every sample."""
+    scene = SafetyScene(arm, None)
+    cfg = SafetyConfig()
+    try:
+        q = arm.ik(np.array([0.30, 0.02, 1.00]), down_quat(), seed=HOME_Q).q
+        up = np.array([0.0, 0.0, 0.0, 1.0])
+        scene.hold(HeldObject("screw_box", np.array([0.12, 0.06, 0.06]), np.array([0.0, 0.0, 0.0]), up))
+        assert pose_clearance(scene, q, cfg) is None
+        d, link = scene.held_self_clearance(0.5)
+        assert link is not None and not link.startswith("gripper") and link not in scene.HELD_SELF_SKIPPED
+        assert d > cfg.min_self_clearance
+        scene.hold(HeldObject("rod", np.array([0.02, 0.02, 0.40]), np.array([0.0, 0.0, -0.22]), up))
+        v = pose_clearance(scene, q, cfg)
+        assert v is not None and v.details["against"] == "self" and v.details["link"] == "held rod", v
+        assert v.details["other_link"].startswith("wrist"), v
+        # a 60 cm bar held across the fingers, the first wrist joint turning it into the forearm
+        scene.hold(HeldObject("bar", np.array([0.02, 0.60, 0.02]), np.array([0.0, 0.0, 0.02]), up))
+        path = np.array([q + [0.0, 0.0, 0.0, a, 0.0, 0.0] for a in np.linspace(0.0, 1.2, 13)])
+        samples = sweep_samples(arm, path, cfg)
+        assert pose_clearance(scene, samples[0], cfg) is None
+        every = _verdict_of_each(scene, samples, cfg)
+        assert every is not None and every.details["other_link"] in ("forearm_link", "upper_arm_link"), every
+        for order in (range(len(samples)), range(len(samples) - 1, -1, -1)):
+            verdict = _sweep_measured(scene, samples, cfg, order)[0]
+            first = next(v for k in order if (v := pose_clearance(scene, samples[k], cfg)) is not None)
+            assert verdict is not None and verdict.details["link"] == "held bar"
+            assert {f: verdict.details[f] for f in ("against", "link", "other_link", "distance_mm")} == first.details
+    finally:
+        scene.hold(None)
+
+
 def test_the_persons_hand_is_checked_inside_its_block_only_and_not_against_the_held_object(arm):
     """Fingers 5 mm over the hand's disc are refused against it with its own 1 cm margin
     (naming the link), 1.5 cm over it pass; outside ``person_hand`` the hand is not there

@@ -387,16 +387,42 @@ class SafetyScene:
         out = self.arm.clearance(bodies, max_distance=max_distance,
                                  skip_links={"table": cfg.table_skip_links})
         if self._held_body is not None and self._obstacle_body is not None:
-            cid, held = self.arm.cid, self.held
-            tcp_p, tcp_o = pb.getLinkState(self.arm.body, self.arm.tcp, computeForwardKinematics=True,
-                                           physicsClientId=cid)[4:6]
-            p, o = pb.multiplyTransforms(tcp_p, tcp_o, held.position.tolist(), held.orientation.tolist())
-            pb.resetBasePositionAndOrientation(self._held_body, p, o, physicsClientId=cid)
-            pts = pb.getClosestPoints(self._held_body, self._obstacle_body, max_distance, physicsClientId=cid)
+            self._place_held()
+            pts = pb.getClosestPoints(self._held_body, self._obstacle_body, max_distance, physicsClientId=self.arm.cid)
             d = min((float(pt[8]) for pt in pts), default=max_distance)
             if d < out["obstacle"][0]:
-                out["obstacle"] = (d, f"held {held.name}")
+                out["obstacle"] = (d, f"held {self.held.name}")
         return out
+
+    def _place_held(self) -> None:
+        """The held object's body where the arm (at its current joints) holds it."""
+        cid, held = self.arm.cid, self.held
+        tcp_p, tcp_o = pb.getLinkState(self.arm.body, self.arm.tcp, computeForwardKinematics=True,
+                                       physicsClientId=cid)[4:6]
+        p, o = pb.multiplyTransforms(tcp_p, tcp_o, held.position.tolist(), held.orientation.tolist())
+        pb.resetBasePositionAndOrientation(self._held_body, p, o, physicsClientId=cid)
+
+    HELD_SELF_SKIPPED = ("wrist_3_link", "flange", "tool0", "tcp")
+    """Links the held object is not checked against (with the gripper's): fixed to it."""
+
+    def held_self_clearance(self, max_distance: float = 0.1) -> tuple[float, str | None]:
+        """The held object's least distance (m) to the arm's own links at its current joints,
+        and the link (None: nothing held, or nothing within ``max_distance``).  Not the
+        gripper's links, nor those fixed to the TCP (``HELD_SELF_SKIPPED``): the object is
+        in the gripper.  Its points move with the TCP, so no faster relative to a link than
+        :meth:`joint_reach` bounds (the sweep's advancement holds)."""
+        if self._held_body is None:
+            return max_distance, None
+        self._place_held()
+        names = self.arm._link_names
+        best = (max_distance, None)
+        for pt in pb.getClosestPoints(self._held_body, self.arm.body, max_distance, physicsClientId=self.arm.cid):
+            name = names.get(pt[4])
+            if name is None or name.startswith("gripper") or name in self.HELD_SELF_SKIPPED:
+                continue
+            if pt[8] < best[0]:
+                best = (float(pt[8]), name)
+        return best
 
 
 def plan_arrays(plan: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -695,7 +721,12 @@ def _pose_check(scene: SafetyScene, q, cfg: SafetyConfig, look: float) -> tuple[
     if d < cfg.min_self_clearance:
         return d, _reject("clearance", against="self", link=pair[1], other_link=pair[0],
                           distance_mm=round(d * 1e3, 1))
-    return min(least, d + _self_offset(cfg)), None
+    # the held object against the arm's own links, with the self margin
+    h, link = scene.held_self_clearance(look)
+    if h < cfg.min_self_clearance:
+        return h, _reject("clearance", against="self", link=f"held {scene.held.name}", other_link=link,
+                          distance_mm=round(h * 1e3, 1))
+    return min(least, d + _self_offset(cfg), h + _self_offset(cfg)), None
 
 
 def _self_offset(cfg: SafetyConfig) -> float:
