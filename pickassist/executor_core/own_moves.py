@@ -187,7 +187,7 @@ class OwnMoves:
         side = top[:2] - hand[:2]
         out = None
         if np.linalg.norm(side) < person.radius + 0.03:
-            side = side / max(float(np.linalg.norm(side)), 1e-9) if np.linalg.norm(side) > 1e-6 else np.array([-1.0, 0.0])
+            side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-6 else np.array([-1.0, 0.0])
             out = np.array([*(hand[:2] + (person.radius + 0.03) * side), top[2]])
         routes = []
         for t, q in points:

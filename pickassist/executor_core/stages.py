@@ -386,7 +386,8 @@ class _FollowPlans(_Stage):
         if self.meeting or not self.meet_resting_hand or not core.hand_resting(now):
             return False
         hand = core.fresh_hand(now)
-        if self.partner_offset is None and float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) <= core.cfg.meet_gap:
+        at_hand = float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) <= core.cfg.meet_gap
+        if self.partner_offset is None and at_hand:
             return False  # at the hand already: stopping there is all that is left
         course = core._course()
         if course is None:
@@ -448,7 +449,8 @@ class _FollowPlans(_Stage):
         if self.search is None and waited and ready:
             self.meet_tried = True
             hand = core.fresh_hand(now)
-            if self.partner_offset is not None or float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) > core.cfg.meet_gap:
+            away = float(np.linalg.norm(core.meeting_point(hand) - core.tcp_position)) > core.cfg.meet_gap
+            if self.partner_offset is not None or away:
                 self.search = _RouteSearch(self._meeting_routes(core, hand), hand)
             else:
                 self.t0 = now  # at the hand already: wait for plans again

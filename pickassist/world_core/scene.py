@@ -33,7 +33,8 @@ import pybullet as pb
 from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.robot.arm import UR5eArm, box_body
 
-__all__ = ["GLOVE_BOXES", "GLOVE_RGBA", "HAND_PALM_SIZE", "HAND_YAW", "WorldScene", "has_gpu_render_node", "select_renderer"]
+__all__ = ["GLOVE_BOXES", "GLOVE_RGBA", "HAND_PALM_SIZE", "HAND_YAW", "WorldScene", "has_gpu_render_node",
+           "select_renderer"]
 
 
 def has_gpu_render_node(dri: Path = Path("/dev/dri")) -> bool:
