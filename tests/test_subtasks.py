@@ -481,6 +481,35 @@ def test_plans_that_stop_with_the_hand_at_rest_are_met_on_from_the_arms_course(a
     assert np.linalg.norm(tcp_close - hand) < core.cfg.release_distance
 
 
+def test_a_handover_meeting_on_from_the_arms_course_tries_two_routes_in_its_step(arm, monkeypatch):
+    """Replayed OHTH_screw seed 13 (seeds 10-19 on 9541df4): the plans stopped with the
+    hand at rest, and the meeting on from the arm's course tried all 12 routes in one
+    control step, none passing (295 ms; 347 ms live).  Every route refused here: the step
+    that goes on from the course plans two, and the arm is moving then; the rest come
+    from rest, one a step."""
+    per_step = _own_moves_per_step(monkeypatch, refuse_meetings=True)
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    start = HO_POINT + [-0.10, -0.30, 0.10]
+    core.follower.q = arm.ik(start, down_quat(), seed=core.follower.q).q.copy()
+    core.step(T0 - DT)
+    core.held_object = "screwdriver"
+    core.task, core.subtask, core.subtask_index = "OHTH_screwdriver", "HO", 1
+    core._begin_subtask(T0)
+    hand = HO_POINT + [0.0, 0.05, 0.0]
+    t = T0
+    tt, pp, oo, _ = segment(core.tcp_position, HO_POINT + [0.0, -0.05, 0.08], down_quat(), down_quat(), t, 1.2)
+    assert core.on_plan(plan_message(tt, pp, oo, stamp_ns=t, seq=1, task="OHTH_screwdriver", subtask="HO"), t).ok
+    for _ in range(150):
+        core.on_hand(_hand_msg(t, hand), t)
+        core.step(t)
+        core.drain()
+        t += DT
+    meetings = [(n, rest) for _, labels, rest in per_step if (n := labels.count("meet_hand"))]
+    assert meetings and max(n for n, _ in meetings) == core.ON_COURSE_PRESENT_ROUTES == 2, meetings
+    assert not next(rest for n, rest in meetings if n == 2)  # (on from the course: moving)
+    assert all(n == 1 for n, _ in meetings[1:]), meetings
+
+
 def test_protective_stop_latches(arm):
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTH_screwdriver"}, T0)

@@ -82,10 +82,21 @@ class OwnMoves:
         :class:`_Lift`).  From rest the stages try the routes one per control step instead
         (``stages._RouteSearch``).  ``course``: the arm
         is moving (:meth:`_course`), and each route goes on from its course at its speed
-        (with ``rise``: the course is the lift's, on up to its top).
+        (with ``rise``: the course is the lift's, on up to its top); all in this control
+        step, so a hand-over tries only its first ``ON_COURSE_PRESENT_ROUTES`` there.
         """
-        return self._meet_by(self._meet_routes(hand, rise, course), now, dry,
-                             0.0 if course is None else course[1], hand=hand)
+        routes = self._meet_routes(hand, rise, course)
+        if course is not None and self.presentation().any():
+            routes = routes[:self.ON_COURSE_PRESENT_ROUTES]
+        return self._meet_by(routes, now, dry, 0.0 if course is None else course[1], hand=hand)
+
+    ON_COURSE_PRESENT_ROUTES = 2
+    """A hand-over's meeting on from the arm's course tries this many routes, in one control
+    step (each is planned, timed and checked: ~25-30 ms).  Of the on-course meetings in
+    40 replayed hand-overs (two live series on 9541df4), two took the second route (up to
+    the point's height first) and one tried all 12 and none passed: 295 ms in one step
+    (347 ms live, OHTH_screw seed 13).  Refused, the arm stops smoothly and meets the hand
+    from rest, a route a step."""
 
     def _person_hand(self, hand) -> PersonHand | None:
         """The resting ``hand`` as the meeting checks of a hand-over model it (the arm kept
