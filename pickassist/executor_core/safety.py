@@ -293,6 +293,7 @@ class SafetyScene:
         """The object in the gripper, checked with the arm (:meth:`hold`)."""
         self._held_body: int | None = None
         self._holds = 0  # counts hold() calls: what clearances were measured with
+        self._held_self_links: list[int] | None = None  # (held_self_clearance's)
         self.hand: PersonHand | None = None
         """The person's hand, checked against the arm (not the held object) while it is set
         (:meth:`person_hand`)."""
@@ -415,13 +416,17 @@ class SafetyScene:
             return max_distance, None
         self._place_held()
         names = self.arm._link_names
+        if self._held_self_links is None:
+            self._held_self_links = [i for i, n in sorted(names.items())
+                                     if not n.startswith("gripper") and n not in self.HELD_SELF_SKIPPED]
         best = (max_distance, None)
-        for pt in pb.getClosestPoints(self._held_body, self.arm.body, max_distance, physicsClientId=self.arm.cid):
-            name = names.get(pt[4])
-            if name is None or name.startswith("gripper") or name in self.HELD_SELF_SKIPPED:
-                continue
-            if pt[8] < best[0]:
-                best = (float(pt[8]), name)
+        # link by link: against the whole arm, pybullet also measured the gripper's links
+        # round the object, to be dropped (189 us a check, against 35)
+        for i in self._held_self_links:
+            for pt in pb.getClosestPoints(self._held_body, self.arm.body, max_distance, linkIndexB=i,
+                                          physicsClientId=self.arm.cid):
+                if pt[8] < best[0]:
+                    best = (float(pt[8]), names[i])
         return best
 
 
