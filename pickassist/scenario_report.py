@@ -10,7 +10,7 @@ Pure: a list of recorded messages in, a report dict out.  The measures:
 * ``prediction_error_at_start``: at that moment, the latest ``predict/human``'s endpoint
   against where the hand really ended (m);
 * ``endpoint_error``: where the robot's tool ended relative to where it should have
-  (fetch: the person's hand; hand-over: over it, ``CELL.handover_robot_offset``; covering:
+  (fetch: the tool in the person's hand, by its pose; hand-over: over it, ``CELL.handover_robot_offset``; covering:
   the hand shifted by the cloth's width),
   at the end of the person's motion (m); ``endpoint_error_at_done`` the same when the
   robot's matching subtask ended (a hand-over's arm reaches the hand after the person);
@@ -71,14 +71,21 @@ def _truth_phase_at(truths: list[dict], stamp: int) -> float | None:
     return None if best is None or best.get("phase") is None else float(best["phase"])
 
 
-def _tool_error(task: str, states: list[dict], stamp_ns: int, hand: np.ndarray) -> float:
+def _tool_error(task: str, states: list[dict], stamp_ns: int, truth: dict) -> float:
     """The TCP's distance (m) at ``stamp_ns`` (nearest ``robot/state``) from where the tool
-    should be: the hand (a fetch), over it (a hand-over, ``CELL.handover_robot_offset``: the
-    object over the open palm), or for covering the hand shifted by the cloth's width."""
+    should be, in ``truth`` (the world's ``sim/truth`` then): at the tool in the hand (a
+    fetch: the object's pose, the screwdriver's handle centre, where the world has it;
+    the hand in older recordings), over the hand (a hand-over,
+    ``CELL.handover_robot_offset``: the object over the open palm), or for covering the
+    hand shifted by the cloth's width."""
     at = min(states, key=lambda s: abs(s["stamp_ns"] - stamp_ns))
+    hand = np.asarray(truth["hand"], float)
     offset = {"OCWC": CELL.covering_robot_offset}.get(task, CELL.handover_robot_offset if "HO" in TASKS.get(task, ())
                                                        else (0.0, 0.0, 0.0))
     target = hand + np.asarray(offset, float)
+    tool = (truth.get("objects") or {}).get(TASK_OBJECT.get(task), {}).get("position")
+    if "FO" in TASKS.get(task, ()) and tool is not None:
+        target = np.asarray(tool, float)
     return float(np.linalg.norm(np.array(at["ee_pose"]["position"]) - target))
 
 
@@ -217,7 +224,8 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
 
     # Where the tool should be at the end of the person's motion.
     if end_ns is not None and states and hand_end is not None:
-        report["endpoint_error"] = _tool_error(task, states, end_ns, hand_end)
+        report["endpoint_error"] = _tool_error(task, states, end_ns,
+                                               min(truths, key=lambda t: abs(t["stamp_ns"] - end_ns)))
     else:
         report["endpoint_error"] = None
 
@@ -260,8 +268,8 @@ def analyse_run(messages: Iterable, task: str, expected_subtasks: tuple[str, ...
                                            main_end)
     report["finished_after_person_s"] = None if not (main_end and end_ns) else (main_end - end_ns) * 1e-9
     if main_end and states:
-        hand = min(truths, key=lambda t: abs(t["stamp_ns"] - main_end))["hand"]
-        report["endpoint_error_at_done"] = _tool_error(task, states, main_end, np.asarray(hand, float))
+        report["endpoint_error_at_done"] = _tool_error(task, states, main_end,
+                                                       min(truths, key=lambda t: abs(t["stamp_ns"] - main_end)))
     else:
         report["endpoint_error_at_done"] = None
     report["released_at_ns"] = last_end

@@ -116,7 +116,10 @@ def test_message_is_valid_and_deterministic(detector, frame):
     a = detector.message(detector.detect(frame, task="OHTH_screwdriver"), frame, inputs)
     b = detector.message(detector.detect(frame, task="OHTH_screwdriver"), frame, inputs)
     check("grasp_set", dict(a, seq=0, schema_version=1))
-    assert a == b
+    assert a == b and a["task"] is None  # (not said: the message was made without it)
+    c = detector.message(detector.detect(frame, task="OHTR_screwdriver"), frame, inputs, task="OHTR_screwdriver")
+    check("grasp_set", dict(c, seq=0, schema_version=1))
+    assert c["task"] == "OHTR_screwdriver"
     assert {o["object"] for o in a["objects"]} == {"screwdriver", "screw_box", "cloth"}
 
 
@@ -313,6 +316,14 @@ def test_service_publishes_at_once_then_only_on_change(scene, detector, monkeypa
     svc._on_frame(dict(msg, stamp_ns=s + 4_400_000_000, seq=78), key)
     assert len(sent) == 4 and all(c["part"] == "screw" for o_ in sent[3]["objects"] if o_["object"] == "screwdriver"
                                   for c in o_["candidates"])
+    assert sent[3]["task"] == "OHTH_screwdriver" and sent[2]["task"] is None  # what constrained them
+    # a fetch: only the tool it takes from the hand, as often as fetch_interval_s (0.2 s)
+    svc._on_intent({"seq": 2, "decided": "OHTR_screwdriver"}, "task/intent")
+    svc._on_frame(dict(msg, stamp_ns=s + 4_500_000_000, seq=79), key)  # (0.1 s after the last)
+    assert len(sent) == 4
+    svc._on_frame(dict(msg, stamp_ns=s + 4_600_000_000, seq=80), key)
+    assert len(sent) == 5 and sent[4]["task"] == "OHTR_screwdriver"
+    assert {o_["object"] for o_ in sent[4]["objects"]} <= {"screwdriver"}
 
 
 def test_gripper_model_cache_round_trip(detector, tmp_path, monkeypatch):

@@ -153,3 +153,19 @@ def test_no_truth_is_reported_not_raised():
     r = analyse_run([_m("robot_state", {"stamp_ns": T0, "joints": {"positions": [0.0] * 6}})],
                     "OCWC", ("PUO", "OC", "CO-R"))
     assert "error" in r and "sim/truth" in r["error"]
+
+
+def test_a_fetchs_tool_error_is_against_the_tool_in_the_hand():
+    """A fetch takes the tool by its handle, held out beside the palm: the TCP is measured
+    against the tool's pose in ``sim/truth`` (the hand itself in recordings without it)."""
+    from pickassist.scenario_report import _tool_error
+
+    states = [{"stamp_ns": 10, "ee_pose": {"position": [0.30, 0.13, 0.99]}}]
+    hand = [0.30, 0.02, 1.00]
+    truth = {"stamp_ns": 10, "hand": hand, "objects": {"screwdriver": {"position": [0.30, 0.13, 0.98]}}}
+    assert _tool_error("OHTR_screwdriver", states, 10, truth) == pytest.approx(0.01, abs=1e-9)
+    old = {"stamp_ns": 10, "hand": hand}
+    assert _tool_error("OHTR_screwdriver", states, 10, old) == pytest.approx(np.hypot(0.11, 0.01), abs=1e-9)
+    # a hand-over's is still over the palm, whatever the objects
+    assert _tool_error("OHTH_screwdriver", states, 10, truth) == pytest.approx(
+        np.linalg.norm(np.subtract([0.30, 0.13, 0.99], np.add(hand, CELL.handover_robot_offset))), abs=1e-9)

@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from pickassist.bus.codec import check
 from pickassist.executor_core.config import ExecutorConfig
@@ -17,6 +18,7 @@ from pickassist.executor_core.plans import plan_message, segment
 from pickassist.executor_core.safety import check_plan
 from pickassist.executor_core.stages import _Lift
 from pickassist.geometry import CELL, Box, obstacle_box
+from pickassist.perception.grasp import grasp_quaternion
 from pickassist.robot import down_quat, quat_angle
 
 T0 = 1_000_000_000_000
@@ -25,6 +27,9 @@ TOP = CELL.table_top_z
 HO_POINT = np.array(CELL.handover_xyz)
 PRESENTED = np.array(CELL.handover_robot_offset)
 """A hand-over takes the tool here from the hand: over the palm."""
+PLAIN_FO = ExecutorConfig(fetch_approach_height=0.0)
+"""FO's plans followed as they come, not raised over the hand to take the tool from above:
+the tests of plan following that use FO (its arm holds nothing)."""
 
 
 @pytest.fixture
@@ -200,7 +205,7 @@ def test_the_handover_plans_take_the_presentation_in_from_HOs_start(arm):
     plan = plan_message(t, p, np.tile(down_quat(), (len(t), 1)), stamp_ns=T0, seq=1, task="OHTH_screwdriver",
                         subtask="HO")
     core.task, core.subtask, core.held_object = "OHTH_screwdriver", "HO", "screwdriver"
-    core._handover_from_ns = T0 + 100_000_000
+    core._offset_from_ns = T0 + 100_000_000
     shifted = np.asarray(core._presented(plan)["positions"]) - p
     w = shifted[:, 2] / PRESENTED[2]
     assert np.allclose(shifted[:, :2], 0.0) and np.allclose(w[:2], 0.0) and np.allclose(w[t >= T0 + 100_000_000 + ramp], 1.0)
@@ -245,70 +250,165 @@ def test_an_occluded_hand_is_taken_where_it_was_last_seen_clearly(arm):
     assert any(e["event"] == "released" for e in cor)
 
 
-def test_fetch_FO_PD_COR(arm):
+FETCH_OFFSET = np.array([0.0, 0.115, -0.01])
+"""Where grasp/pose finds the screwdriver's handle held out in the hand (the world's
+``HELD_SCREWDRIVER``): 11.5 cm beside the palm's centre, closing across it along x."""
+FETCH_ORIENTATION = grasp_quaternion(np.array([1.0, 0.0, 0.0]))
+
+
+def _fetch_grasp_msg(stamp, position, task="OHTR_screwdriver", orientation=FETCH_ORIENTATION, width=0.028):
+    """grasp/pose of the screwdriver at ``position``, constrained for ``task`` (None: none)."""
+    msg = _grasp_msg("screwdriver", position, width, orientation=orientation)
+    return dict(msg, stamp_ns=int(stamp), task=task)
+
+
+def _seen_in_hand(hand_fn, period_ns=200_000_000, offset=FETCH_OFFSET, after_ns=0):
+    """``hand_fn`` with the grasp service looking on: every ``period_ns`` (from ``after_ns``
+    on) a fetch's grasp of the tool ``offset`` from the hand, stamped with the hand's sample."""
+    def fn(t, core):
+        h = hand_fn(t, core)
+        if h is not None and (t - T0) >= after_ns and (t - T0) % period_ns < 3 * DT:
+            core.on_hand(_hand_msg(t, h), t)
+            check("grasp_set", dict(_fetch_grasp_msg(t, h + offset), seq=0))
+            core.on_grasp(_fetch_grasp_msg(t, h + offset), t)
+        return h
+    return fn
+
+
+def _recording_tcp(hand_fn, log):
+    """``hand_fn`` that also logs (t, TCP, hand, subtask, gripper width, TCP orientation) at
+    each sample."""
+    def fn(t, core):
+        h = hand_fn(t, core)
+        if h is not None:
+            log.append((t, core.tcp_position.copy(), np.asarray(h, float).copy(), core.subtask, core.gripper_width,
+                        core._tcp_o.copy()))
+        return h
+    return fn
+
+
+def _over_the_palm(log, reach=0.07):
+    """The TCP's least height (m) over the hand while within ``reach`` of it horizontally in
+    FO (inf if never): the open pads reach 4.3 cm either side of the TCP and 1 cm below it."""
+    dz = [p[2] - h[2] for _, p, h, sub, *_ in log if sub == "FO" and np.hypot(*(p - h)[:2]) < reach]
+    return min(dz, default=np.inf)
+
+
+def test_fetch_takes_the_tool_by_its_seen_grasp_from_above(arm):
+    """FO follows the plans (which end at the hand, as the demonstrations did) raised over
+    the hand and shifted to above the handle grasp/pose finds beside the glove, then goes
+    down onto that grasp and closes; PD and CO-R follow.  The pads never come down over
+    the palm: followed to the hand, the cell's fetches closed them 28-40 mm inside it."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     target = HO_POINT + [-0.02, 0.08, 0.02]
     plan_fn = lambda t0, p0: _waypoint_plan([p0, target], t0, [3.0])  # noqa: E731
-    # the person holds the screwdriver out at the target from 2 s on
-    hand = _hand_towards(target, target + [0.25, 0, -0.1], 0.0, 2.0)
+    log = []
+    hand = _recording_tcp(_seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, 2.0)), log)
     events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand)
     assert _sequence(events) == ["FO", "PD", "CO-R"], (events, diags)
     grasped = next(e for e in events if e["event"] == "grasped")
-    released = next(e for e in events if e["event"] == "released")
-    assert grasped["subtask"] == "FO" and released["subtask"] == "CO-R"
-    assert core.held_object is None
+    assert grasped["subtask"] == "FO" and core.held_object is None
+    assert any(e["event"] == "fetch_grasp" and "11.5 cm from the palm" in e["detail"] for e in events)
+    closing = next(e["stamp_ns"] for e in events if e["subtask"] == "FO" and e["event"] == "close")
+    tcp = next(p for t, p, *_ in log if t >= closing)
+    assert np.linalg.norm(tcp - (target + FETCH_OFFSET)) < 0.005, tcp - target
+    assert _over_the_palm(log) > 0.06, _over_the_palm(log)
+    # the gripper closes across the handle (along x), as the grasp does, not along the hand
+    o = next(o for t, _, _, _, _, o in log if t >= closing)
+    assert abs(Rotation.from_quat(o).as_matrix()[0, 0]) > 0.99, Rotation.from_quat(o).as_matrix()
 
 
-def _fetch_closing(arm, plan_s, hand_s, cfg):
-    """FO on a plan of ``plan_s`` to where the person holds the tool out, their hand
-    coming there from 10 cm off in the first ``hand_s`` (within 5 cm after half of it):
-    (when the gripper starts to close,
-    s after FO began; the TCP's distance to the tool then, m)."""
+def test_fetch_turns_the_wrist_to_the_grasp_on_the_way(arm):
+    """Seen during the reach, the grasp's quarter turn comes into the plans
+    (``fetch_turn_ramp_ns``) and its offset too (``fetch_offset_ramp_ns``), from when it
+    came: the arm is turned before the take, the plans within the joint limits."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    target = HO_POINT + [-0.02, 0.08, 0.02]
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, target], t0, [3.0])  # noqa: E731
+    turns = []
+
+    def hand(t, core):
+        if core.subtask == "FO" and core.follower.traj is not None:
+            o = core.arm.fk(core.follower.q)[1]
+            core.arm.set_joints(core.follower.q)
+            turns.append((t, quat_angle(o, FETCH_ORIENTATION), core._stage().label))
+        return _seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, 3.0))(t, core)
+
+    events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand)
+    assert _sequence(events) == ["FO", "PD", "CO-R"], (events, diags)
+    assert not [d for d in diags if d["code"] == "plan_rejected"], diags
+    take = next(e["stamp_ns"] for e in events if e["event"] == "fetch_grasp")
+    start = turns[0][1]
+    at_take = min(turns, key=lambda x: abs(x[0] - take))[1]
+    twin = min(start, np.pi - start)  # (either way round: the gripper turned half is the same)
+    assert twin > 1.2  # a quarter turn away when FO began
+    assert min(at_take, np.pi - at_take) < 0.2, (start, at_take)
+
+
+def test_the_fetch_grasp_is_the_seen_one_moved_with_the_hand(arm):
+    """A grasp seen with the hand at A (its stamp between two hand samples: the hand there
+    interpolated), taken once the hand rests at B, the plans over: at B + (grasp - A); turned half if that
+    is nearer the TCP's orientation.  Not before the hand rests, nor a grasp not
+    constrained for this fetch, nor one too far from the hand to be of the tool it holds."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.task, core.subtask = "OHTR_screwdriver", "FO"
+    a = HO_POINT + [0.1, 0.0, 0.0]
+    core.on_hand(_hand_msg(T0, a), T0)
+    core.on_hand(_hand_msg(T0 + 40_000_000, a + [0.04, 0.0, 0.0]), T0 + 40_000_000)
+    seen_at = a + [0.01, 0.0, 0.0]  # the hand at T0 + 10 ms
+    grasp = seen_at + FETCH_OFFSET
+    for bad in (_fetch_grasp_msg(T0 + 10_000_000, grasp, task=None),
+                _fetch_grasp_msg(T0 + 10_000_000, grasp, task="OHTH_screwdriver"),
+                _fetch_grasp_msg(T0 + 10_000_000, seen_at + [0.0, 0.30, 0.0])):
+        core.on_grasp(bad, T0 + 50_000_000)
+        assert "screwdriver" not in core._fetch_seen
+    turned = (Rotation.from_quat(FETCH_ORIENTATION) * Rotation.from_euler("z", np.pi)).as_quat()
+    core.on_grasp(_fetch_grasp_msg(T0 + 10_000_000, grasp, orientation=turned), T0 + 50_000_000)
+    b = HO_POINT
+    t = T0 + 60_000_000
+    core.on_hand(_hand_msg(t, b), t)
+    core._newest_plan_path = (np.array([T0]), None)  # the predictor's plans ended at T0
+    assert core._fetch_grasp("screwdriver", t) is None  # the hand has not rested
+    while t < T0 + 60_000_000 + core.cfg.release_hold_ns + 50_000_000:
+        t += 30_000_000
+        core.on_hand(_hand_msg(t, b), t)
+    g = core._fetch_grasp("screwdriver", t)
+    np.testing.assert_allclose(g["pose"]["position"], b + FETCH_OFFSET, atol=1e-9)
+    assert quat_angle(g["pose"]["orientation"], core._tcp_o) <= quat_angle(turned, core._tcp_o) + 1e-9
+    assert core._fetch_grasp("screwdriver", t + DT) is g  # latched
+
+
+def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm):
+    """No grasp of the held tool constrained for the fetch (the grasp service's are for no
+    task): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``
+    it fails, saying why, and never closes the gripper on the hand."""
+    cfg = ExecutorConfig(grasp_timeout_ns=2_000_000_000)
     core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
     target = HO_POINT + [-0.02, 0.08, 0.02]
-    t = t0 = _enter(core, "OHTR_screwdriver", "FO", T0)
-    # the plan rests at its end until 4 s: the predicted hand slows down there
-    tt, pp, oo, _ = _waypoint_plan([core.tcp_position, target, target], t, [plan_s, max(4.0 - plan_s, 0.5)])
-    for seq in range(1, 1000):
-        if (t // DT) % 10 == 0:
-            keep = tt >= t - 100_000_000
-            if keep.sum() >= 2:
-                core.on_plan(plan_message(tt[keep], pp[keep], oo[keep], stamp_ns=t, seq=seq,
-                                          task="OHTR_screwdriver", subtask="FO"), t)
-        if (t // DT) % 3 == 0:
-            u = min((t - t0) / 1e9 / hand_s, 1.0) if hand_s else 1.0
-            core.on_hand(_hand_msg(t, target + (1.0 - u) * np.array([0.10, 0.0, 0.0])), t)
-        core.step(t)
-        if any(m.get("event") == "close" for kind, m in core.drain() if kind == "task_status"):
-            return (t - t0) / 1e9, float(np.linalg.norm(core.tcp_position - target))
-        t += DT
-    raise AssertionError("FO never closed the gripper")
+    plan_fn = lambda t0, p0: _waypoint_plan([p0, target], t0, [2.0])  # noqa: E731
+    reach = _hand_towards(target, target + [0.25, 0, -0.1], 0.0, 1.5)
+    log = []
 
+    def hand(t, core):
+        h = reach(t, core)
+        if (t - T0) % 200_000_000 < 3 * DT:
+            core.on_hand(_hand_msg(t, h), t)
+            core.on_grasp(_fetch_grasp_msg(t, h + FETCH_OFFSET, task=None), t)
+        return h
 
-@pytest.mark.parametrize("plan_s,hand_s,early", [(1.5, 4.0, True), (6.0, 0.0, False)])
-def test_fetch_closes_on_the_tool_once_the_arm_is_there(arm, plan_s, hand_s, early):
-    """FO closes the gripper once the hand has been near the TCP for ``fetch_hold_ns``
-    with the arm at the plan's end (``fetch_at_goal``), without the rest of CO-R's
-    ``release_hold_ns``: here the arm is at the tool when the hand comes in.  An arm
-    still on its way in (a slow plan's last 5 cm) waits for that whole hold, as before:
-    closing sooner then took the tool 1.2 cm off."""
-    cfg = ExecutorConfig()
-    rule, left = _fetch_closing(arm, plan_s, hand_s, cfg)
-    co_r_rule, co_r_left = _fetch_closing(arm, plan_s, hand_s, replace(cfg, fetch_hold_ns=cfg.release_hold_ns))
-    if early:
-        saved = (cfg.release_hold_ns - cfg.fetch_hold_ns) / 1e9
-        assert rule == pytest.approx(co_r_rule - saved, abs=0.035), (rule, co_r_rule)
-        assert left < 0.005 and co_r_left < 0.005, (left, co_r_left)
-    else:
-        assert rule == co_r_rule and left == co_r_left, (rule, co_r_rule, left, co_r_left)
-        assert left > cfg.fetch_at_goal  # the arm was not there when CO-R's hold ran out
+    events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, _recording_tcp(hand, log), t_max_s=12)
+    failed = [e for e in events if e["state"] == "failed"]
+    assert failed and failed[0]["subtask"] == "FO", events
+    assert "was not seen to be grasped" in failed[0]["detail"], failed[0]
+    assert not any(e["event"] == "close" for e in events)
+    assert _over_the_palm(log) > 0.08
 
 
 def test_fetch_whose_plans_stopped_coming_meets_the_resting_hand(arm):
     """Cell run OHTR_screwdriver seed 1: the plans stopped while the arm was on its way to
     the person's hand, the watchdog stopped it smoothly, and FO waited for a plan that never
-    came.  Once the hand rests, holding the tool out, the arm goes to take it on its own
-    checked move, as a hand-over's HO brings the tool to a resting hand."""
+    came.  Once the hand rests, holding the tool out, the arm goes over it on its own
+    checked move, and takes the tool once its grasp is seen (here only then)."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     target = HO_POINT + [-0.02, 0.08, 0.02]
     calls = []
@@ -318,13 +418,20 @@ def test_fetch_whose_plans_stopped_coming_meets_the_resting_hand(arm):
         calls.append(t0)
         return (tt, pp, oo, g) if len(calls) == 1 else (tt[:0], pp[:0], oo[:0], g)
 
-    hand = _hand_towards(target, target + [0.25, 0, -0.1], 0.0, 2.0)
-    events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand, t_max_s=20)
+    log = []
+    hand = _recording_tcp(_seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, 2.0),
+                                        after_ns=8_000_000_000), log)
+    events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand, t_max_s=25)
     assert any(d["code"] == "watchdog" for d in diags), diags
     assert _sequence(events) == ["FO", "PD", "CO-R"], ([(e["subtask"], e["event"]) for e in events], diags)
-    assert any(e["event"] == "meet_hand" and e["subtask"] == "FO" for e in events)
+    met = next(e for e in events if e["event"] == "meet_hand" and e["subtask"] == "FO")
+    take = next(e for e in events if e["event"] == "fetch_grasp")
+    assert met["stamp_ns"] < T0 + 8_000_000_000 <= take["stamp_ns"]
+    at_met = [p - h for t, p, h, *_ in log if met["stamp_ns"] + 1_000_000_000 <= t < take["stamp_ns"]]
+    assert at_met and np.allclose(at_met[-1], [0.0, 0.0, core.cfg.fetch_approach_height], atol=0.02), at_met[-1]
     grasped = next(e for e in events if e["event"] == "grasped")
     assert grasped["subtask"] == "FO"
+    assert _over_the_palm(log) > 0.06
 
 
 def test_covering_PUO_OC_COR(arm):
@@ -385,7 +492,7 @@ def test_a_held_cloth_keeps_the_orientation_it_was_grasped_with(arm, hold):
 
 
 def test_rejected_plan_nothing_moves_and_reported(arm):
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
     t = T0
     for _ in range(30):  # open the gripper, enter FO
@@ -448,7 +555,7 @@ def test_plans_that_stop_with_the_hand_at_rest_are_met_on_from_the_arms_course(a
     the missing plans for a lost predictor, stopped the arm, and HO met the resting hand
     from rest 0.36 s later.  A fresh resting hand is the person done: the arm goes on to
     it from its course at its speed, without stopping, and stays on its reference."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)  # FO follows the plans first
     t = T0
     for _ in range(30):
@@ -460,6 +567,8 @@ def test_plans_that_stop_with_the_hand_at_rest_are_met_on_from_the_arms_course(a
     events, diags, lags, moving, t_plan = [], [], [], [], t
     for _ in range(400):
         core.on_hand(_hand_msg(t, hand), t)
+        if any(e["event"] == "meet_hand" for e in events):  # then the tool's grasp is seen
+            core.on_grasp(_fetch_grasp_msg(t, hand + [0.0, 0.0, -0.01], orientation=down_quat()), t)
         core.step(t)
         if core.follower.traj is not None:
             ref, _ = core.follower.reference(t)
@@ -540,7 +649,7 @@ def test_protective_stop_latches(arm):
 
 
 def test_stale_plan_dropped_unsafe_plan_stops(arm):
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
     t = T0
     for _ in range(30):
@@ -681,7 +790,7 @@ def test_first_plan_behind_its_connecting_move_is_followed_without_a_blend(arm):
 
 
 def _parked_beside_the_box(arm, box, depth):
-    core = ExecutorCore(arm=arm, obstacle=box)
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=box)
     t = _enter(core, "OHTR_screwdriver", "FO", T0)
     side = [box.center[0], box.center[1] - 0.25, box.top_z - depth]
     r = arm.ik(side, down_quat(), seed=core.follower.q)
@@ -726,7 +835,7 @@ def test_connecting_move_lifts_first_when_the_direct_one_is_not_clear(arm):
 
 
 def test_outdated_plan_is_caught_up_when_the_subtask_starts(arm):
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
     # the person was quick: the plan came and ended before FO began
     p0 = core.tcp_position
@@ -743,11 +852,12 @@ def test_outdated_plan_is_caught_up_when_the_subtask_starts(arm):
     assert any(d["code"] == "plan_caught_up" for d in diags), diags
     for _ in range(600):
         core.on_hand(_hand_msg(t, HO_POINT), t)
+        core.on_grasp(_fetch_grasp_msg(t, HO_POINT + FETCH_OFFSET), t)
         core.step(t)
         t += DT
         if core.subtask != "FO":
             break
-    assert core.subtask == "PD"  # reached the hand, closed on the tool
+    assert core.subtask == "PD"  # reached the hand, took the tool by its grasp
     assert core.held_object == "screwdriver"
 
 
@@ -929,7 +1039,7 @@ def test_slowed_plan_is_finished_after_the_plans_stop_at_its_own_end(arm):
     """A plan too fast for the joint limits is followed slowed down, so it outlasts the
     person's predicted motion; once its own (unslowed) end has passed, no newer plan is
     coming and the watchdog keeps watching the hand only."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     t = _enter(core, "OHTR_screwdriver", "FO", T0)
     target = HO_POINT
     tt, pp, oo, _ = segment(core.tcp_position, target, down_quat(), down_quat(), t, 0.8)
@@ -983,7 +1093,7 @@ def test_blend_into_a_plan_across_the_box_is_rejected_and_the_old_plan_goes_on(a
 def _following_towards_the_box_side(arm, box):
     """Fetching, the arm 0.2 s into a plan that ends 5 cm from the box's side towards the
     robot, 4 cm below its top (clear of it)."""
-    core = ExecutorCore(arm=arm, obstacle=box)
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=box)
     t = _enter(core, "OHTR_screwdriver", "FO", T0)
     face = box.center[0] - box.size[0] / 2
     start = np.array([face - 0.20, box.center[1] - 0.10, box.top_z - 0.04])
@@ -1126,7 +1236,7 @@ def test_a_new_box_drops_a_pending_blend_check_with_the_arm_at_rest(arm):
     """A newer plan's blend check finished against the old box while the arm rests at the
     end of the plan it followed; a box then comes on the new plan's path: the plan waiting
     for its check is dropped (it was checked against the old box), not taken into the box."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
     t = _enter(core, "OHTR_screwdriver", "FO", T0)
     here = core.tcp_position
     tt, pp, oo, _ = segment(here, here + [0.0, 0.0, 0.001], down_quat(), down_quat(), t, 3.0)

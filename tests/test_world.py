@@ -314,3 +314,30 @@ def test_auto_renders_with_tinyrenderer_where_there_is_no_gpu(monkeypatch):
     finally:
         pb.disconnect(cid)
 
+
+
+def test_a_fetchs_person_holds_the_screwdriver_out_handle_first():
+    """OHTR: the screwdriver starts in the hand, the fist round its shaft under the palm and
+    the handle out beyond the palm's edge on the little finger's side (world +y, the thumb
+    being on -y): the whole handle clear of the palm, moving with the hand."""
+    from pickassist.world_core.scene import HAND_PALM_SIZE, SCREWDRIVER_HANDLE
+
+    sc = scenario_from_dict({"task": "OHTR_screwdriver", "demo": {"source": "synth", "seed": 0, "index": 0},
+                             "start_delay_s": 0.0})
+    w = WorldSim(sc, 0, renderer="tiny")
+    try:
+        for t in (0, int(sc.hand.duration * 1e9)):
+            w.step(t)
+            truth = w.truth(t)
+            hand = np.asarray(truth["hand"])
+            tool = truth["objects"]["screwdriver"]
+            axis = np.array(pb.getMatrixFromQuaternion(tool["orientation"])).reshape(3, 3)[:, 2]
+            np.testing.assert_allclose(axis, [0.0, -1.0, 0.0], atol=1e-6)  # handle -> shaft: towards the palm
+            rel = np.asarray(tool["position"]) - hand
+            np.testing.assert_allclose(rel, [0.0, 0.11, -0.02], atol=1e-6)  # (pybullet keeps poses in float32)
+            near_end = rel[1] - SCREWDRIVER_HANDLE[1] / 2
+            assert near_end - HAND_PALM_SIZE[1] / 2 == pytest.approx(0.0175, abs=1e-6)
+            thumb = next(at for name, _, at, _ in GLOVE_BOXES if name == "thumb")
+            assert thumb[1] > 0  # in the hand's frame; turned by HAND_YAW it lies on world -y
+    finally:
+        w.close()

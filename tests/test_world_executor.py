@@ -8,10 +8,12 @@ subtask sequence must complete and leave the world as the task intends.
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from pickassist.executor_core.core import ExecutorCore
 from pickassist.executor_core.plans import concat_segments, plan_message, segment
 from pickassist.geometry import CELL
+from pickassist.perception.grasp import grasp_quaternion
 from pickassist.robot import down_quat
 from pickassist.world_core.scenario import scenario_from_dict
 from pickassist.world_core.sim import WorldSim
@@ -23,17 +25,25 @@ GRASP_WIDTH = {"screwdriver": 0.032, "screw_box": 0.060, "cloth": 0.024}
 PLAN_SUBTASK = {"OHTH_screwdriver": "HO", "OHTH_screw": "HO", "OHTR_screwdriver": "FO", "OCWC": "OC"}
 
 
-def _grasps(truth):
+def _grasps(truth, task):
+    """grasp/pose for ``task`` from the true poses: a top-down grasp at each object, closing
+    across the screwdriver's axis (along the stands, or held out in the hand across it)."""
     objs = []
     for name, width in GRASP_WIDTH.items():
         p = np.array(truth["objects"][name]["position"])
+        o = down_quat()
         if name == "screw_box":
             p = p + [0, 0, 0.015]  # 15 mm below the box's top
         if name == "cloth":
             p = p + [0, 0, 0.015]
+        if name == "screwdriver":
+            axis = Rotation.from_quat(truth["objects"][name]["orientation"]).as_matrix()[:, 2]
+            a = np.cross([0.0, 0.0, 1.0], axis)
+            o = grasp_quaternion(a if a[1] <= 1e-9 else -a)  # (as the home orientation closes, along -y)
         objs.append({"object": name, "candidates": [
-            {"pose": {"position": p.tolist(), "orientation": down_quat().tolist()}, "width": width, "score": 0.9}]})
-    return {"schema_version": 1, "stamp_ns": truth["stamp_ns"], "seq": 0, "inputs": SRC, "objects": objs}
+            {"pose": {"position": p.tolist(), "orientation": list(o)}, "width": width, "score": 0.9}]})
+    return {"schema_version": 1, "stamp_ns": truth["stamp_ns"], "seq": 0, "inputs": SRC, "task": task,
+            "objects": objs}
 
 
 def _legs(points, times_ns):
@@ -59,7 +69,7 @@ def run_task(task, delay_s, t_max_s=45.0):
             if (t // DT) % 3 == 0:
                 core.on_hand({"stamp_ns": t, "detected": True, "position": truth["hand"]}, t)
             if (t // DT) % 10 == 0:
-                core.on_grasp(_grasps(truth), t)
+                core.on_grasp(_grasps(truth, task), t)
                 core.on_intent({"decided": task}, t)
             if core.subtask == PLAN_SUBTASK[task] and (t // DT) % 10 == 0:
                 if not plan:

@@ -81,19 +81,24 @@ class ExecutorConfig:
     0.63 s later.  (The one run whose plan had 7.6 cm left recognised the wrong object.)"""
     release_distance: float = 0.05
     release_hold_ns: int = 300_000_000
-    fetch_hold_ns: int = 150_000_000
-    fetch_at_goal: float = 0.02
-    """FO closes the gripper once the hand has been within ``release_distance`` of the TCP
-    for ``release_hold_ns`` (CO-R's rule), or for ``fetch_hold_ns`` with the TCP within
-    ``fetch_at_goal`` (m) of the followed plan's end (:meth:`ExecutorCore.goal_distance`):
-    the arm is where the plan takes the tool, so the rest of CO-R's hold only waits.
-    Closing after the short hold while the arm still approached grasped the tool 1.2 cm
-    off (a slow plan in a test), so the shortcut needs the arm there.  Replayed over the
-    10 fetches of a 40-run series (with the 0.15 m/s gripper), FO ended a median 0.45 s
-    after the person instead of 0.57 s; the TCP's offset from the tool when the gripper
-    began to close was unchanged (3.9 cm median, 3 cm of it the grasp's height above the
-    handle centre; spread along x 2.1 cm against 2.0).  A 0.10 s hold ended FO at 0.41 s
-    but spread the offset to 2.4 cm; 1 cm for ``fetch_at_goal`` ended it at 0.49 s."""
+    fetch_approach_height: float = 0.10
+    """A fetch (FO) takes the tool from the person's hand as a pick-up takes it from the
+    table, by a grasp of ``grasp/pose`` constrained for the fetch (clear of the glove):
+    down onto it from this far (m) above it.  The plans and the meetings of a resting hand
+    take the TCP there (:meth:`ExecutorCore.hand_offset`).  The grasp service checks the
+    gripper's way down from 10 cm above the grasp against the glove's points; from 6 cm
+    above the handle's grasp the fingertips pass 4 cm or more over the palm."""
+    fetch_offset_ramp_ns: int = 600_000_000
+    fetch_turn_ramp_ns: int = 1_400_000_000
+    """FO's plans take the seen grasp's offset from the hand, and turn the TCP to its
+    orientation, over these from when the first grasp came (``w = s^2 (3 - 2 s)``).  The
+    handle's grasp closes across the hand's y: a quarter turn of wrist 3 from the plans'
+    orientation, whose smoothstep over T needs ``6 (pi / 2) / T^2`` rad/s^2 at its ends,
+    4.8 at 1.4 s (the limit is 5.0); turned over FO's 0.4 s ramp, the plans asked
+    5.9 rad/s of it and were refused."""
+    fetch_grasp_reach: float = 0.25
+    """A fetch's grasp is of the tool in the hand if it lies this near (m) the hand at its
+    frame's stamp (the screwdriver's handle: 11-12 cm from the palm's centre)."""
     release_timeout_ns: int = 30_000_000_000
     approach_height: float = 0.10
     lift_height: float = 0.12
@@ -145,8 +150,6 @@ class ExecutorConfig:
     """A grasped object's last seen extent (``grasp/pose``) is taken as the held object's
     volume only if the TCP is within this (m) of it (the gripper holds it): else it was
     seen elsewhere (a fetched tool moved with the hand since) and is not checked."""
-    fetch_close_width: float = 0.026
-    """Width the gripper closes to on a tool presented by the person (FO)."""
     put_down_height: float = 0.06
     """TCP height above the table top when putting the screwdriver down (PD)."""
     live_min_clearance: float = 0.01

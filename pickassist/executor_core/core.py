@@ -59,6 +59,7 @@ import contextlib
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pickassist.bus.arrays import as_array
 from pickassist.bus.codec import DecodeError
@@ -97,6 +98,23 @@ class _CheckedPlan:
     verdict: Verdict
     traj: JointTrajectory
     live: bool
+
+
+def _smoothstep(t: np.ndarray, t0: int, span: int) -> np.ndarray:
+    """``w(t) = s^2 (3 - 2 s)``, ``s = clip((t - t0) / span, 0, 1)``: a ramp from 0 to 1 with
+    no step in its rate at either end."""
+    s = np.clip((np.asarray(t, np.int64) - int(t0)) / float(span), 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def nearer_twin(q, ref) -> list[float]:
+    """``q`` or ``q`` turned half about the TCP's z (the approach): the one nearer ``ref``.
+    The 2F-85 is the same gripper turned so (its two fingers trade places)."""
+    q = Rotation.from_quat(q)
+    twin = q * Rotation.from_euler("z", np.pi)
+    here = Rotation.from_quat(ref)
+    near = twin if (here.inv() * twin).magnitude() < (here.inv() * q).magnitude() else q
+    return [float(v) for v in near.as_quat()]
 
 
 class ExecutorCore(OwnMoves):
@@ -144,7 +162,11 @@ class ExecutorCore(OwnMoves):
         self.hand: np.ndarray | None = None
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
-        self._handover_from_ns: int | None = None  # HO's start (_presented)
+        self._offset_from_ns: int | None = None  # HO's or FO's start (_presented)
+        self._fetch_seen: dict[str, tuple[str, dict, np.ndarray, int]] = {}
+        """Per object, the newest grasp of it in the person's hand constrained for a fetch:
+        (the task it was for, the candidate, its offset from the hand then, when the first
+        such grasp came) (:meth:`_see_fetch_grasp`)."""
         self._blend: tuple[BlendCheck, _CheckedPlan] | None = None
         """A newer plan whose blend is being checked, and that check."""
         self._blend_next: _CheckedPlan | None = None
@@ -308,12 +330,62 @@ class ExecutorCore(OwnMoves):
             if cands:
                 best = max(cands, key=lambda c: c["score"])
                 self.grasps[obj["object"]] = best
+                self._see_fetch_grasp(msg, obj["object"], best, now_ns)
             ext = obj.get("extent")
             if ext is not None:
                 self.extents[obj["object"]] = Box(np.asarray(ext["center"], float), np.asarray(ext["size"], float),
                                                   float(ext["yaw"]))
                 self.extent_stamps[obj["object"]] = int(msg["stamp_ns"])
 
+    def _see_fetch_grasp(self, msg: dict, obj: str, best: dict, now: int) -> None:
+        """Keep ``best`` as the grasp a fetch takes ``obj`` by (:meth:`_fetch_grasp`) if it
+        was constrained for a fetch of it (the message's ``task``: clear of the glove) and
+        lies within ``fetch_grasp_reach`` of the hand at the frame's stamp: held as its
+        offset from the hand then, as the tool moves with the hand."""
+        task = msg.get("task")
+        if not isinstance(task, str) or "FO" not in TASKS.get(task, ()) or TASK_OBJECT.get(task) != obj:
+            return
+        then = self._hand_at(int(msg["stamp_ns"]))
+        if then is None:
+            return
+        offset = np.asarray(best["pose"]["position"], float) - then
+        if float(np.linalg.norm(offset)) <= self.cfg.fetch_grasp_reach:
+            turned = nearer_twin(best["pose"]["orientation"], self._tcp_o)
+            best = dict(best, pose=dict(best["pose"], orientation=turned))
+            prior = self._fetch_seen.get(obj)
+            first = prior[3] if prior is not None and prior[0] == task else int(now)
+            self._fetch_seen[obj] = (task, best, offset, first)
+
+    def _hand_at(self, stamp: int) -> np.ndarray | None:
+        """The hand at ``stamp``, interpolated between the samples kept either side of it
+        (the last one before it if none is after; None if none is before)."""
+        hist = self._hand_history
+        if not hist or hist[0][0] > stamp:
+            return None
+        t = np.array([s for s, _ in hist], dtype=np.int64)
+        p = np.array([q for _, q in hist], dtype=float)
+        k = int(np.searchsorted(t, stamp, side="right"))
+        if k >= len(t) or t[k] == t[k - 1]:
+            return p[k - 1].copy()
+        w = (stamp - t[k - 1]) / float(t[k] - t[k - 1])
+        return (1.0 - w) * p[k - 1] + w * p[k]
+
+    def _fetch_grasp(self, obj: str, now: int) -> dict | None:
+        """FO's grasp of ``obj`` in the person's hand, latched once the person is done
+        (:meth:`person_done`: the hand rests, holding the tool out, and the plans are over;
+        a hand at rest before the reach began is not that): the newest one seen for this
+        task (:meth:`_see_fetch_grasp`), moved with the hand since it was seen.  None before."""
+        if self._pick is not None:
+            return self._pick
+        seen = self._fetch_seen.get(obj)
+        if seen is None or seen[0] != self.task or self.hand is None or not self.person_done(now):
+            return None
+        _, g, offset, _ = seen
+        pos = self.hand + offset
+        self._pick = dict(g, pose=dict(g["pose"], position=[float(v) for v in pos]))
+        self._event("fetch_grasp", f"taking {obj} from the hand by its {g.get('part', 'grasp')} part, "
+                                   f"{np.linalg.norm(offset[:2]) * 100:.1f} cm from the palm", now)
+        return self._pick
     def _grasped(self, obj: str, now: int) -> None:
         """The gripper has closed on ``obj``: it is held, and from now on checked with the
         arm (against the obstacle box) as the box it was last seen to fill, fixed to the
@@ -365,10 +437,10 @@ class ExecutorCore(OwnMoves):
             return None, "never seen"
         if float(ext.distance(self._tcp[None])[0]) <= self.cfg.held_extent_tolerance:
             return ext, "seen"
-        stamp, hist = self.extent_stamps.get(obj), self._hand_history
-        if stamp is None or self.hand is None or not hist or hist[0][0] > stamp:
+        stamp = self.extent_stamps.get(obj)
+        then = None if stamp is None else self._hand_at(stamp)
+        if then is None or self.hand is None:
             return ext, "seen"
-        then = [p for t, p in hist if t <= stamp][-1]
         if float(np.linalg.norm(np.asarray(ext.center) - then)) > self.cfg.release_distance + 0.5 * float(
                 np.linalg.norm(ext.size)):
             return ext, "seen"  # it was not in the hand then
@@ -658,20 +730,34 @@ class ExecutorCore(OwnMoves):
         (``release_distance``; a hand-over presenting its object, ``present_release_distance``)."""
         return self.cfg.present_release_distance if self.presentation().any() else self.cfg.release_distance
 
+    def hand_offset(self) -> np.ndarray:
+        """What the TCP adds to the person's hand where it goes to meet it: a hand-over's
+        :meth:`presentation`; in a fetch (FO, the tool not yet held) ``fetch_approach_height``
+        above the grasp of the tool in the hand (:meth:`_see_fetch_grasp`: its offset from
+        the hand), or above the palm before one is seen, from where FO takes the tool
+        (:meth:`_fetch_grasp`).  The predictor's plans end at the hand, as the demonstrations
+        did: a fetch that followed them closed the pads on the palm (28-40 mm into the glove)."""
+        if self.subtask == "FO" and self.held_object is None:
+            obj = TASK_OBJECT.get(self.task)
+            seen = self._fetch_seen.get(obj)
+            at = seen[2] if seen is not None and seen[0] == self.task else np.zeros(3)  # (its offset)
+            return at + np.array([0.0, 0.0, self.cfg.fetch_approach_height])
+        return self.presentation()
+
     def meeting_point(self, hand) -> np.ndarray:
-        """Where the TCP meets ``hand``: the hand plus :meth:`presentation`."""
-        return np.asarray(hand, float) + self.presentation()
+        """Where the TCP meets ``hand``: the hand plus :meth:`hand_offset`."""
+        return np.asarray(hand, float) + self.hand_offset()
 
     def _presented(self, msg: dict) -> dict:
-        """``msg`` (HO's plan) with its points shifted by :meth:`presentation`, taken in
-        from HO's start ``t_HO`` over ``T = handover_offset_ramp_ns``:
+        """``msg`` (HO's or FO's plan) with its points shifted by :meth:`hand_offset`,
+        taken in from the subtask's start ``t_0`` over ``T = handover_offset_ramp_ns``:
 
-            p_i' = p_i + w(t_i) offset,   w(t) = s^2 (3 - 2 s),  s = clip((t - t_HO) / T, 0, 1)
+            p_i' = p_i + w(t_i) offset,   w(t) = s^2 (3 - 2 s),  s = clip((t - t_0) / T, 0, 1)
 
         The predictor's plans end at the hand, as the demonstrations did.  As it is: not
-        HO, nothing to shift, or a malformed plan (its check refuses it)."""
-        off = self.presentation()
-        if self.subtask != "HO" or self._handover_from_ns is None or not off.any():
+        HO or FO, nothing to shift, or a malformed plan (its check refuses it)."""
+        parts = self._plan_offsets()
+        if self.subtask not in ("HO", "FO") or not parts:
             return msg
         try:
             t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
@@ -680,9 +766,48 @@ class ExecutorCore(OwnMoves):
             return msg
         if len(t) != len(p):
             return msg
-        ramp = np.clip((t - self._handover_from_ns) / float(self.cfg.handover_offset_ramp_ns), 0.0, 1.0)
-        w = ramp * ramp * (3.0 - 2.0 * ramp)
-        return dict(msg, positions=(p + w[:, None] * off[None, :]).tolist())
+        shift = sum(_smoothstep(t, t0, span)[:, None] * off[None, :] for off, t0, span in parts)
+        out = dict(msg, positions=(p + shift).tolist())
+        seen = self._fetch_seen.get(TASK_OBJECT.get(self.task)) if self.subtask == "FO" else None
+        if seen is not None and seen[0] == self.task and self.held_object is None:
+            turned = self._fetch_turned(msg, seen[1]["pose"]["orientation"],
+                                        _smoothstep(t, seen[3], self.cfg.fetch_turn_ramp_ns))
+            if turned is not None:
+                out["orientations"] = turned
+        return out
+
+    def _plan_offsets(self) -> list[tuple[np.ndarray, int, int]]:
+        """What :meth:`_presented` adds to a plan, as (offset, from, over) ramps: HO's
+        presentation from HO's start; FO's ``fetch_approach_height`` from FO's start, and
+        the seen grasp's offset from the hand (:meth:`_see_fetch_grasp`) from when the first
+        came, over ``fetch_offset_ramp_ns`` (11-12 cm sideways: taken in at once, the plans
+        jumped).  Together :meth:`hand_offset`."""
+        if self._offset_from_ns is None:
+            return []
+        if self.subtask == "FO" and self.held_object is None:
+            parts = [(np.array([0.0, 0.0, self.cfg.fetch_approach_height]), self._offset_from_ns,
+                      self.cfg.handover_offset_ramp_ns)]
+            seen = self._fetch_seen.get(TASK_OBJECT.get(self.task))
+            if seen is not None and seen[0] == self.task:
+                parts.append((seen[2], seen[3], self.cfg.fetch_offset_ramp_ns))
+            return parts
+        off = self.presentation()
+        return [(off, self._offset_from_ns, self.cfg.handover_offset_ramp_ns)] if off.any() else []
+
+    @staticmethod
+    def _fetch_turned(msg: dict, grasp_orientation, w: np.ndarray) -> list | None:
+        """FO's plan orientations turned toward the seen grasp's (``o_i' = slerp(o_i,
+        q_grasp, w_i)``), so the wrist turns on the way to the hand (turned only at the
+        take, the 90-degree turn over 5 mm of path took 1.6 s of a cell run); None with no
+        orientations to turn."""
+        try:
+            o = np.asarray(as_array(msg["orientations"]), dtype=float).reshape(-1, 4)
+        except (KeyError, DecodeError, ValueError, TypeError):
+            return None
+        if len(o) != len(w) or not np.all(np.isfinite(o)) or np.any(np.linalg.norm(o, axis=1) < 1e-9):
+            return None
+        rel = (Rotation.from_quat(o).inv() * Rotation.from_quat(grasp_orientation)).as_rotvec()
+        return (Rotation.from_quat(o) * Rotation.from_rotvec(w[:, None] * rel)).as_quat().tolist()
 
     def state_message(self, now_ns: int) -> dict:
         """A ``robot/state`` message (without ``seq``; the publisher numbers it)."""
@@ -861,8 +986,8 @@ class ExecutorCore(OwnMoves):
 
     def _begin_subtask(self, now: int) -> None:
         self.subtask = self._sequence(self.task)[self.subtask_index]
-        if self.subtask == "HO":
-            self._handover_from_ns = int(now)  # (the plans' presentation ramps in from here)
+        if self.subtask in ("HO", "FO"):
+            self._offset_from_ns = int(now)  # (the plans' hand offset ramps in from here)
         self._stages = self._stages_for(self.task, self.subtask)
         self._stage_i = 0
         self._status("running", now, event="started")
@@ -894,6 +1019,7 @@ class ExecutorCore(OwnMoves):
     def _end_task(self) -> None:
         self.task, self.subtask, self._stages, self._stage_i = None, None, [], 0
         self._meeting_from_lift = None
+        self._fetch_seen.clear()
         self.paused = False
         self._pending_plan = self._plan_at_rest = None
 
@@ -1148,16 +1274,18 @@ class ExecutorCore(OwnMoves):
             return core._tcp + h * up + np.array([-back, 0.0, 0.0]), core._tcp_o
 
         def home(core):
-            return core.home_pose
+            # turned half if that is nearer: after a fetch's put-down turned so, the quarter
+            # turns back to the home orientation's brought a finger 8.6 mm from the forearm
+            return core.home_pose[0], nearer_twin(core.home_pose[1], core._tcp_o)
+
+        def open_for_pick(core):
+            core.gripper_target = core._pick_width(core._pick)
 
         if subtask == "PUO" and self.held_object == obj:
             return [_Holding()]
         if subtask == "PUO":
             self._pick = None
             # the gripper opens while the arm approaches; the descent waits for it
-            def open_for_pick(core):
-                core.gripper_target = core._pick_width(core._pick)
-
             return [
                 _ApproachDescend(obj, above_grasp, lambda c: above_grasp(c, 0.0), cfg.grasp_timeout_ns,
                                  open_for_pick),
@@ -1170,21 +1298,35 @@ class ExecutorCore(OwnMoves):
         if subtask == "OC":
             return [_FollowPlans("follow", meet_resting_hand=True, partner_offset=cfg.covering_offset)]
         if subtask == "FO":
+            self._pick = None
+
+            def above_fetch(core, h=cfg.fetch_approach_height):
+                g = core._pick
+                return None if g is None else (np.asarray(g["pose"]["position"], float) + h * up,
+                                               np.asarray(g["pose"]["orientation"], float))
+
             return [
                 _Gripper("open", lambda c: c.arm.model.max_opening),
-                # meets the resting hand too: plans that stop before the arm is at the hand
-                # (cell run OHTR_screwdriver seed 1) would otherwise leave FO waiting for good
-                _FollowPlans("follow", finish_on_hand=True, meet_resting_hand=True),
-                _Gripper("close", lambda c: cfg.fetch_close_width, attach=obj),
+                # the plans, shifted to above the tool's grasp (hand_offset), until the hand
+                # rests with the tool's grasp known; they may stop before the arm is there
+                # (cell run OHTR_screwdriver seed 1): a resting hand is met there too
+                _FollowPlans("follow", meet_resting_hand=True, until=lambda c, t: c._fetch_grasp(obj, t) is not None),
+                # then from above the grasp down onto it, as a pick-up from the table
+                _ApproachDescend(obj, above_fetch, lambda c: above_fetch(c, 0.0), cfg.grasp_timeout_ns,
+                                 open_for_pick),
+                _Gripper("close", lambda c: c._pick["width"] - cfg.grasp_squeeze, attach=obj),
             ]
         if subtask == "PD":
             place = self.cell.on_table(self.cell.tool_return_xy, cfg.put_down_height)
             return [
                 # from the hand, which may rest beside the box (a fetched tool 17-19 mm from
                 # it): a move away, and over the box if the straight one is not clear
-                _Move("carry", lambda c: (place + cfg.approach_height * up, down_quat()), settle=False,
-                      leaving=True, rises=cfg.connect_lifts),
-                _Move("place", lambda c: (place, down_quat())),
+                # the tool along its stands, the gripper turned half if that is nearer (a
+                # fetch's grasp closes across a handle held out along y: IK for the other
+                # turn put the upper arm 11 mm into the table at the carry's end)
+                _Move("carry", lambda c: (place + cfg.approach_height * up, nearer_twin(down_quat(), c._tcp_o)),
+                      settle=False, leaving=True, rises=cfg.connect_lifts),
+                _Move("place", lambda c: (place, c._tcp_o)),
             ]
         if subtask == "CO-R":
             release = [_Gripper("release", lambda c: c.arm.model.max_opening, release=True),

@@ -545,7 +545,9 @@ class OwnMoves:
         moving, had to be stopped first (started only, not ``dry``)."""
         pos = np.asarray(grasp["pose"]["position"], float)
         quat = np.asarray(grasp["pose"]["orientation"], float)
-        above = pos + np.array([0.0, 0.0, self.cfg.approach_height])
+        # (a fetch's from lower: FO's plans end there, over the person's hand)
+        h = self.cfg.fetch_approach_height if self.subtask == "FO" else self.cfg.approach_height
+        above = pos + np.array([0.0, 0.0, h])
         # out of a replaced pick-up's descent straight up first (_replace_task)
         up = [] if self._withdraw_z is None or self._tcp[2] >= self._withdraw_z - 1e-3 \
             else [np.array([self._tcp[0], self._tcp[1], self._withdraw_z])]

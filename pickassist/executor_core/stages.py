@@ -332,10 +332,12 @@ class _FollowPlans(_Stage):
 
     needs_plans = True
 
-    def __init__(self, label: str, finish_on_hand: bool = False, meet_resting_hand: bool = False,
-                 partner_offset=None):
+    def __init__(self, label: str, meet_resting_hand: bool = False, partner_offset=None, until=None):
         self.label = label
-        self.finish_on_hand = finish_on_hand
+        self.until = until
+        """callable(core, now) -> bool: the stage ends as soon as it is true, the arm moving
+        or not (FO: the tool's grasp is known and the hand rests; the take goes on from the
+        arm's course)."""
         self.meet_resting_hand = meet_resting_hand
         """With no plan being followed for ``meet_after_ns`` (none acceptable, or stopped by
         the watchdog and none since), a resting hand is met on the executor's own checked
@@ -347,7 +349,7 @@ class _FollowPlans(_Stage):
     def start(self, core, now):
         super().start(core, now)
         self.accepted = 0
-        self.near_since: int | None = None
+        self.unmet_since: int | None = None  # (until) the arm at rest by a resting hand, until false
         self.meeting = False
         self.meet_tried = False  # a failed meeting move is tried again after meet_after_ns
         self.stalled_since: int | None = None
@@ -422,9 +424,18 @@ class _FollowPlans(_Stage):
                                  f"the outdated plan caught up {(caught_ns - now) / 1e9:.1f} s", now)
 
     def update(self, core, now):
+        if self.until is not None and not core.paused:
+            if self.until(core, now):
+                return True
+            idle = core.follower.done(now) and core.hand_resting(now)
+            self.unmet_since = (self.unmet_since or now) if idle else None
+            if idle and now - self.unmet_since > core.cfg.grasp_timeout_ns:
+                raise _Failed(f"{self.label}: the hand rested {core.cfg.grasp_timeout_ns / 1e9:.0f} s "
+                              f"and what it holds was not seen to be grasped")
         if self.meeting:
             if not core.paused:  # CO-R's release waits for the hand to be near anyway
-                return core.follower.reached(now)
+                # (FO: over the hand, waiting there for the tool's grasp, ``until``)
+                return core.follower.reached(now) and self.until is None
             # stopped on the way (the watchdog: the hand samples went stale): the arm is not
             # at the hand, so the subtask is not done (cell run OCWC seed 0: the covering
             # counted as laid 57 cm short, and CO-R waited for good); the hand is met again
@@ -473,18 +484,9 @@ class _FollowPlans(_Stage):
                 raise _Failed(f"{self.label}: no acceptable plan within "
                               f"{core.cfg.plan_wait_timeout_ns / 1e9:.0f} s")
             return False
-        if self.finish_on_hand:
-            hand = core.fresh_hand(now)
-            near = hand is not None and np.linalg.norm(hand - core.tcp_position) < core.cfg.release_distance
-            self.near_since = (self.near_since or now) if near else None
-            held = now - self.near_since if near else -1
-            if held >= core.cfg.release_hold_ns or (
-                    held >= core.cfg.fetch_hold_ns and core.goal_distance() < core.cfg.fetch_at_goal):
-                core.follower.stop()
-                return core.follower.at_rest
-        if not self.finish_on_hand and not core.paused and core.at_plan_goal(now):
-            return True  # (FO grasps the tool at the hand: it ends on the hand or settled)
-        return not core.paused and core.follower.done(now)
+        if self.until is None and not core.paused and core.at_plan_goal(now):
+            return True  # (FO ends on its own rule, not at the plan's goal)
+        return self.until is None and not core.paused and core.follower.done(now)
 
 
 class _Holding(_Stage):

@@ -740,9 +740,11 @@ class GraspDetector:
         return out
 
     @staticmethod
-    def message(result: dict, frame: Frame, inputs: list[dict]) -> dict:
+    def message(result: dict, frame: Frame, inputs: list[dict], task: str | None = None) -> dict:
         """The ``grasp_set`` message (``grasp/pose``) of :meth:`detect_objects`'s result (or
-        :meth:`detect`'s: candidates only, no extents)."""
+        :meth:`detect`'s: candidates only, no extents); ``task``: the decided task the
+        candidates were constrained for (None: none), said so in the message (a fetch takes
+        only a grasp kept clear of the hand)."""
         objects = []
         for name, found in result.items():
             cands = found.candidates if isinstance(found, DetectedObject) else found
@@ -753,4 +755,4 @@ class GraspDetector:
             if isinstance(found, DetectedObject):
                 entry["extent"] = found.extent.message()
             objects.append(entry)
-        return {"stamp_ns": int(frame.stamp_ns), "inputs": inputs[:64], "objects": objects}
+        return {"stamp_ns": int(frame.stamp_ns), "inputs": inputs[:64], "task": task, "objects": objects}

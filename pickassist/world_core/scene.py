@@ -33,8 +33,8 @@ import pybullet as pb
 from pickassist.geometry import CELL, Box, obstacle_box
 from pickassist.robot.arm import UR5eArm, box_body
 
-__all__ = ["GLOVE_BOXES", "GLOVE_RGBA", "HAND_PALM_SIZE", "HAND_YAW", "WorldScene", "has_gpu_render_node",
-           "select_renderer"]
+__all__ = ["GLOVE_BOXES", "GLOVE_RGBA", "HAND_PALM_SIZE", "HAND_YAW", "HELD_SCREWDRIVER", "WorldScene",
+           "has_gpu_render_node", "select_renderer"]
 
 
 def has_gpu_render_node(dri: Path = Path("/dev/dri")) -> bool:
@@ -94,6 +94,13 @@ and rad.  The world draws them (they have no collision: the person is not simula
 :mod:`pickassist.evaluation.glove` measures the robot against them."""
 HAND_YAW = np.pi
 """The hand's turn about the vertical: the fingers point towards -x, the palm lies flat."""
+HELD_SCREWDRIVER = ((0.0, -0.11, -0.02), (-np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)))
+"""How the person holds the screwdriver out to be fetched: its pose (the handle's centre,
+the handle -> shaft axis its local z) in the hand's frame.  The fist closes on the shaft
+under the palm, across it (along the hand's y), and the handle sticks out on the little
+finger's side, the side away from the thumb, as a tool is offered handle first: its near
+end 1.75 cm beyond the palm's edge, its centre 11 cm from the palm's.  (Held by the handle
+along the fingers, the handle lay under the palm and a grasp of it closed on the hand.)"""
 TABLE_RGBA = (0.45, 0.33, 0.22, 1.0)
 OBSTACLE_RGBA = (0.78, 0.62, 0.42, 1.0)
 CLOTH_RGBA = (0.92, 0.82, 0.30, 1.0)

@@ -18,11 +18,12 @@ fraction of the person's motion done, which reaches 1.0 when the motion ends).
 from __future__ import annotations
 
 import numpy as np
+import pybullet as pb
 
 from pickassist.bus.keys import key_for
 from pickassist.world_core.camera import Camera
 from pickassist.world_core.scenario import Scenario
-from pickassist.world_core.scene import WorldScene
+from pickassist.world_core.scene import HELD_SCREWDRIVER, WorldScene
 
 __all__ = ["WorldSim", "default_cameras"]
 
@@ -70,10 +71,11 @@ class WorldSim:
         self.events: list[tuple[int, str, str]] = []
         s = self.scene
         if scenario.task == "OHTR_screwdriver":
-            # the person holds the screwdriver out: it starts in the hand
+            # the person holds the screwdriver out, handle first: it starts in the hand
             s.set_hand(hand0)
-            p = hand0 + np.array([0.0, 0.0, -0.03])
-            s._place("screwdriver", p, s.attach["screwdriver"].rel_orn)
+            p, o = pb.multiplyTransforms(s.hand_position.tolist(), s.hand_orientation.tolist(),
+                                         *HELD_SCREWDRIVER)
+            s._place("screwdriver", p, o)
             s.attach_to("screwdriver", "hand")
         if scenario.task == "OCWC":
             # the person holds their edge of the cloth

@@ -19,7 +19,10 @@ When it detects (all on frame stamps, DESIGN section 3):
   changed, the hand moved during a fetch, or ``refresh_s`` passed - an unchanged scene
   costs the statistics, not a detection (the executor latches the grasp when its
   approach starts: stable results are what it needs);
-* while things move, detections are at least ``min_interval_s`` apart.
+* while things move, detections are at least ``min_interval_s`` apart; during a fetch
+  (a decided task that takes its tool from the hand, FO) only that tool is detected on,
+  at most every ``fetch_interval_s``: the executor turns the wrist to the tool's grasp on
+  the way to the hand, and a turn left to the end took a cell run's fetch 1.3 s.
 
 Bad frames are reported on ``diag/grasp`` and skipped.
 """
@@ -33,11 +36,17 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.cli.arg_types import camera_name
 from pickassist.errors import UserError
+from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
 from pickassist.perception.grasp import GraspConfig, GraspDetector
 from pickassist.perception.scene_gate import SceneGate
 
-__all__ = ["GraspService", "main"]
+__all__ = ["GraspService", "fetched_object", "main"]
+
+
+def fetched_object(task: str | None) -> str | None:
+    """The tool ``task`` takes from the person's hand (a fetch, FO), None for any other."""
+    return TASK_OBJECT.get(task) if task is not None and "FO" in TASKS.get(task, ()) else None
 
 
 class GraspService:
@@ -58,19 +67,22 @@ class GraspService:
         Least frame time between two detections after the first.
     refresh_s : float
         Most frame time between two detections of an unchanged scene.
+    fetch_interval_s : float
+        Least frame time between two detections during a fetch (of the fetched tool only).
     """
 
     def __init__(self, config=None, namespace: str | None = None, connect=None, camera: str = "scene",
                  period_s: float = 0.2, seed: int = 0, side: str = keys.TRACKED_SIDE, min_interval_s: float = 0.5,
-                 refresh_s: float = 5.0):
+                 refresh_s: float = 5.0, fetch_interval_s: float = 0.2):
         for name, v, hi in (("--period-s", period_s, 10.0), ("--min-interval-s", min_interval_s, 10.0),
-                            ("--refresh-s", refresh_s, 3600.0)):
+                            ("--refresh-s", refresh_s, 3600.0), ("--fetch-interval-s", fetch_interval_s, 10.0)):
             if not 0.0 <= v <= hi:
                 raise UserError(f"{name} {v} outside 0..{hi:g}")
         self.core = GraspDetector(GraspConfig(seed=seed))
         self.core.warm_up()
         self.gate = SceneGate(refresh_s=refresh_s)
         self.min_interval_ns = int(round(min_interval_s * 1e9))
+        self.fetch_interval_ns = int(round(fetch_interval_s * 1e9))
         self.task: str | None = None
         self.hand = None
         self.held: tuple[str, ...] = ()
@@ -103,7 +115,9 @@ class GraspService:
 
     def _on_frame(self, msg: dict, key: str) -> None:
         stamp = int(msg.get("stamp_ns", 0))
-        if self._last_ns is not None and 0 <= stamp - self._last_ns < self.min_interval_ns:
+        fetched = fetched_object(self.task)
+        interval = self.min_interval_ns if fetched is None else self.fetch_interval_ns
+        if self._last_ns is not None and 0 <= stamp - self._last_ns < interval:
             return  # too soon after the last detection: not even decoded
         frame = self.frames(msg, key)
         if frame is None:
@@ -114,9 +128,10 @@ class GraspService:
             return
         self.reasons[reason.split(":")[0]] = self.reasons.get(reason.split(":")[0], 0) + 1
         self._last_ns = frame.stamp_ns
-        result = self.core.detect_objects(frame, task=task, hand=hand)
+        result = self.core.detect_objects(frame, task=task, hand=hand,
+                                          names=None if fetched is None else (fetched,))
         inputs = [{"key": key, "seq": frame.seq}] + list(self._inputs.values())
-        self.pub.publish(self.core.message(result, frame, inputs))
+        self.pub.publish(self.core.message(result, frame, inputs, task=task))
 
     def run(self) -> int:
         return self.service.run()
@@ -131,10 +146,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="least frame time between detections while the scene changes (s)")
     ap.add_argument("--refresh-s", type=float, default=5.0,
                     help="detect again after this much frame time even if nothing changed (s)")
+    ap.add_argument("--fetch-interval-s", type=float, default=0.2,
+                    help="least frame time between detections of the fetched tool during a fetch (s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the candidate sampling")
     add_bus_arguments(ap)
     args = ap.parse_args(argv)
     return start("grasp", lambda: GraspService(args.config, args.namespace, args.connect, camera=args.camera,
                                                period_s=args.period_s, seed=args.seed,
-                                               min_interval_s=args.min_interval_s, refresh_s=args.refresh_s),
+                                               min_interval_s=args.min_interval_s, refresh_s=args.refresh_s,
+                                               fetch_interval_s=args.fetch_interval_s),
                  {"camera": args.camera})
