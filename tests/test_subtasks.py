@@ -378,6 +378,30 @@ def test_the_fetch_grasp_is_the_seen_one_moved_with_the_hand(arm):
     assert core._fetch_grasp("screwdriver", t + DT) is g  # latched
 
 
+def test_a_fetchs_take_keeps_off_the_palm_and_leaves_the_grasp_free(arm):
+    """The take is checked against the hand-over's disc at the resting hand narrowed to
+    ``fetch_hand_room`` inside the grasp (8.5 cm for the handle 11.5 cm from the palm's
+    centre): the gripper at the grasp is clear of it, pads over the palm are not."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    core.task, core.subtask = "OHTR_screwdriver", "FO"
+    assert core._fetch_hand() is None  # no hand, no take
+    core.on_hand(_hand_msg(T0, HO_POINT), T0)
+    assert core._fetch_hand() is None  # no grasp latched
+    core._pick = _fetch_grasp_msg(T0, HO_POINT + FETCH_OFFSET)["objects"][0]["candidates"][0]
+    hand = core._fetch_hand()
+    assert hand.radius == pytest.approx(0.115 - core.cfg.fetch_hand_room)
+    np.testing.assert_allclose(hand.position, HO_POINT)
+    safety = core.cfg.safety
+    with core.scene.person_hand(hand):
+        at_grasp = arm.ik(HO_POINT + FETCH_OFFSET, FETCH_ORIENTATION, seed=core.follower.q)
+        assert at_grasp.ok
+        assert core.scene.clearances(at_grasp.q, safety)["hand"][0] > safety.min_hand_clearance
+        over_palm = arm.ik(HO_POINT + [0.0, 0.0, 0.012], down_quat(), seed=core.follower.q)
+        assert core.scene.clearances(over_palm.q, safety)["hand"][0] < 0.0
+    assert core.scene.hand is None
+    arm.set_joints(core.follower.q)
+
+
 def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm):
     """No grasp of the held tool constrained for the fetch (the grasp service's are for no
     task): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``
@@ -835,7 +859,7 @@ def test_connecting_move_lifts_first_when_the_direct_one_is_not_clear(arm):
 
 
 def test_outdated_plan_is_caught_up_when_the_subtask_starts(arm):
-    core = ExecutorCore(arm=arm, config=PLAIN_FO, obstacle=obstacle_box(0.14, 0.185))
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.on_intent({"decided": "OHTR_screwdriver"}, T0)
     # the person was quick: the plan came and ended before FO began
     p0 = core.tcp_position

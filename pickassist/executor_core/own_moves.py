@@ -108,6 +108,24 @@ class OwnMoves:
         return PersonHand(np.asarray(hand, float).copy(), self.cfg.hand_model_radius,
                           self.cfg.hand_model_half_thickness)
 
+    def _fetch_hand(self) -> PersonHand | None:
+        """The person's hand as a fetch's take of the tool from it is checked against
+        (:meth:`SafetyScene.person_hand`): a hand-over's disc at the resting hand, narrowed
+        to leave the tool's grasp free, ``fetch_hand_room`` inside the grasp's horizontal
+        distance from the palm's centre (8.5 cm for the handle's 11.5; the pads reach 1.1 cm
+        either side of the TCP across the closing).  The grasp service has checked the
+        gripper at the grasp, and on its way down, against the glove's points; this keeps the
+        way there (from the arm's course, or over the palm) off the palm.  None out of a
+        fetch's take."""
+        if self.subtask != "FO" or self.held_object is not None or self.hand is None or self._pick is None:
+            return None
+        hand = np.asarray(self.hand, float)
+        reach = float(np.hypot(*(np.asarray(self._pick["pose"]["position"], float) - hand)[:2]))
+        radius = min(self.cfg.hand_model_radius, reach - self.cfg.fetch_hand_room)
+        if radius <= 0.0:
+            return None
+        return PersonHand(hand.copy(), radius, self.cfg.hand_model_half_thickness)
+
     def _meet_by(self, routes, now: int, dry: bool = False, start_speed: float = 0.0, hand=None
                  ) -> JointTrajectory | None:
         """The first of ``routes`` (:meth:`_meet_routes`) that passes the checks, started
@@ -638,6 +656,9 @@ class OwnMoves:
         still holds (shifted to start now), else planned now.  True if it goes on down;
         None if the arm is stopping first (:meth:`_first_move`)."""
         ready = self._ready_moves.pop(obj, None)
+        hand = self._fetch_hand()
+        if hand is not None:
+            ready = None  # (planned without the hand)
         try:
             if self._ready_move_holds(ready, self._pick) and ready[1] is not None:
                 _, traj, merged, planned_at, _ = ready
@@ -648,7 +669,8 @@ class OwnMoves:
                 self._live_plan = False
                 self.first_moves_prepared += 1
                 return merged
-            move = self._first_move(self._pick, now, dry=False)
+            with self.scene.person_hand(hand):
+                move = self._first_move(self._pick, now, dry=False)
             return None if move is None else move[1]
         finally:
             self._withdraw_z = None  # a replaced pick-up's withdrawal is made once

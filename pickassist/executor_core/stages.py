@@ -175,7 +175,8 @@ class _ApproachDescend(_Stage):
                 return False
             g = self.grasp(core)
             core._event("descend", "the gripper is open: descending onto the grasp", now)
-            core._move_to(g[0], g[1], now, "descend")
+            with core.scene.person_hand(core._fetch_hand()):  # (a fetch's: the hand beside it)
+                core._move_to(g[0], g[1], now, "descend")
             self.step = "descending"
             return False
         return core.follower.reached(now)
@@ -184,7 +185,8 @@ class _ApproachDescend(_Stage):
         if self.step == "waiting":
             return
         above = self.above(core)  # back above the grasp first, then down as from the approach
-        core._move_to(above[0], above[1], now, "approach")
+        with core.scene.person_hand(core._fetch_hand()):
+            core._move_to(above[0], above[1], now, "approach")
         self.step = "approaching"
 
 
