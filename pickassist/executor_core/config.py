@@ -96,6 +96,9 @@ class ExecutorConfig:
     orientation, whose smoothstep over T needs ``6 (pi / 2) / T^2`` rad/s^2 at its ends,
     4.8 at 1.4 s (the limit is 5.0); turned over FO's 0.4 s ramp, the plans asked
     5.9 rad/s of it and were refused."""
+    fetch_turn_first: float = 0.35
+    """A fetch's take turns to the grasp in place first while it is farther than this (rad)
+    from the TCP's orientation (``stages._ApproachDescend``)."""
     fetch_hand_room: float = 0.03
     """The hand a fetch's take is checked against reaches this much less far (m) than the
     grasp is from the palm's centre (``ExecutorCore._fetch_hand``)."""

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pickassist.robot.arm import quat_angle
+
 if TYPE_CHECKING:
     from pickassist.executor_core.core import ExecutorCore
 
@@ -164,11 +166,18 @@ class _ApproachDescend(_Stage):
                 return False
             if core.follower.stopping and not core.follower.at_rest:
                 return False  # stopping, to start from rest (ExecutorCore._first_move)
+            if self._turn_first(core, now):
+                return False
             merged = core._start_first_move(self.obj, now)
             if merged is None:
                 return False
             self.on_start(core)
             self.step = "descending" if merged else "approaching"
+            return False
+        if self.step == "turning":
+            if not core.follower.reached(now):
+                return False
+            self.step = "waiting"  # turned: on from rest, as from the start
             return False
         if self.step == "approaching":
             if not core.follower.reached(now) or abs(core.gripper_width - core.gripper_target) > 1e-4:
@@ -180,6 +189,28 @@ class _ApproachDescend(_Stage):
             self.step = "descending"
             return False
         return core.follower.reached(now)
+
+    def _turn_first(self, core, now) -> bool:
+        """A fetch whose grasp is still more than ``fetch_turn_first`` from the TCP's
+        orientation turns there first, in place, from rest (the arm stopped smoothly if it
+        moves), and then goes over and down onto the grasp.  Turned on the way, the route's
+        short first stretch carried the whole turn: TOPP-RA timed a 1.3 rad turn over 16 cm
+        of route at 2.0 s and the check stretched it to 3.6 s (replayed cell run).  True
+        while that is under way."""
+        if core.subtask != "FO" or self.step != "waiting":
+            return False
+        above = self.above(core)
+        if quat_angle(core._tcp_o, above[1]) <= core.cfg.fetch_turn_first:
+            return False
+        if not core.follower.at_rest:
+            core.follower.stop()
+            return True
+        with core.scene.person_hand(core._fetch_hand()):
+            core._move_to(core.tcp_position, above[1], now, "turn")
+        core._event("turn", f"turning {np.degrees(quat_angle(core._tcp_o, above[1])):.0f} degrees "
+                            f"to the grasp first", now)
+        self.step = "turning"
+        return True
 
     def resume(self, core, now):
         if self.step == "waiting":
