@@ -402,6 +402,29 @@ def test_a_fetchs_take_keeps_off_the_palm_and_leaves_the_grasp_free(arm):
     arm.set_joints(core.follower.q)
 
 
+def test_the_put_down_turns_the_gripper_the_way_that_is_clear(arm, monkeypatch):
+    """After a fetch the gripper is a quarter turn from both of the put-down's twin
+    orientations: the nearer is taken unless its pose at the carry's end is refused and the
+    other's is not (cell run OHTR seed 3: the nearer's IK put the upper arm into the table)."""
+    import pickassist.executor_core.own_moves as own_moves
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    at = CELL.on_table(CELL.tool_return_xy, core.cfg.put_down_height + core.cfg.approach_height)
+    near = core._clear_turn(at, down_quat())
+    assert quat_angle(near, down_quat()) < 1e-6  # at home: the home orientation itself
+    twin = (Rotation.from_quat(near) * Rotation.from_euler("z", np.pi)).as_quat()
+    real = own_moves.pose_clearance
+
+    def refuse_near(scene, q, cfg):
+        turned = quat_angle(core.arm.fk(q)[1], near) > 1.0
+        core.arm.set_joints(core.follower.q)
+        return None if turned else real(scene, q, replace(cfg, min_clearance=10.0))
+
+    monkeypatch.setattr(own_moves, "pose_clearance", refuse_near)
+    assert quat_angle(core._clear_turn(at, down_quat()), twin) < 1e-6
+    np.testing.assert_allclose(core.arm.q, core.follower.q)  # the model arm put back
+
+
 def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm):
     """No grasp of the held tool constrained for the fetch (the grasp service's are for no
     task): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``

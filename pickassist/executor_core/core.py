@@ -75,7 +75,7 @@ from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowP
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
 from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS
 from pickassist.geometry import CELL, Box
-from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat
+from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat, nearer_twin
 from pickassist.robot.model import ARM_JOINT_NAMES
 
 __all__ = ["DEFAULT_ACCELERATION_SCALE", "ExecutorConfig", "ExecutorCore", "PREPARE_PREFIX", "cell_config"]
@@ -105,16 +105,6 @@ def _smoothstep(t: np.ndarray, t0: int, span: int) -> np.ndarray:
     no step in its rate at either end."""
     s = np.clip((np.asarray(t, np.int64) - int(t0)) / float(span), 0.0, 1.0)
     return s * s * (3.0 - 2.0 * s)
-
-
-def nearer_twin(q, ref) -> list[float]:
-    """``q`` or ``q`` turned half about the TCP's z (the approach): the one nearer ``ref``.
-    The 2F-85 is the same gripper turned so (its two fingers trade places)."""
-    q = Rotation.from_quat(q)
-    twin = q * Rotation.from_euler("z", np.pi)
-    here = Rotation.from_quat(ref)
-    near = twin if (here.inv() * twin).magnitude() < (here.inv() * q).magnitude() else q
-    return [float(v) for v in near.as_quat()]
 
 
 class ExecutorCore(OwnMoves):
@@ -1321,10 +1311,11 @@ class ExecutorCore(OwnMoves):
             return [
                 # from the hand, which may rest beside the box (a fetched tool 17-19 mm from
                 # it): a move away, and over the box if the straight one is not clear
-                # the tool along its stands, the gripper turned half if that is nearer (a
-                # fetch's grasp closes across a handle held out along y: IK for the other
-                # turn put the upper arm 11 mm into the table at the carry's end)
-                _Move("carry", lambda c: (place + cfg.approach_height * up, nearer_twin(down_quat(), c._tcp_o)),
+                # the tool along its stands, the gripper turned half if that is nearer and
+                # clear (a fetch's grasp closes across a handle held out along y, a quarter
+                # turn from either: _clear_turn)
+                _Move("carry", lambda c: (place + cfg.approach_height * up,
+                                          c._clear_turn(place + cfg.approach_height * up, down_quat())),
                       settle=False, leaving=True, rises=cfg.connect_lifts),
                 _Move("place", lambda c: (place, c._tcp_o)),
             ]

@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 import pybullet as pb
+from scipy.spatial.transform import Rotation
 
 from pickassist.executor_core.follower import JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
@@ -26,6 +27,7 @@ from pickassist.executor_core.stages import _Failed
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
 from pickassist.executor_core.tcp_path import TcpPath
 from pickassist.executor_core.timing import joint_segment, path_joints, path_tail_joints, straight_leg, time_path
+from pickassist.robot.arm import nearer_twin
 
 __all__ = ["OwnMoves", "READY_Q_TOL"]
 
@@ -107,6 +109,23 @@ class OwnMoves:
             return None
         return PersonHand(np.asarray(hand, float).copy(), self.cfg.hand_model_radius,
                           self.cfg.hand_model_half_thickness)
+
+    def _clear_turn(self, pos, quat):
+        """``quat`` or ``quat`` turned half about the TCP's z, whichever is nearer the TCP's
+        orientation, unless its pose at ``pos`` is refused (no IK from the arm's joints, or
+        not clear) and the other's is not: the gripper is the same either way.  After a
+        fetch's grasp across the hand (a quarter turn from both), the nearer one's IK put
+        the upper arm 11 mm into the table at the put-down's carry (cell run OHTR seed 3)."""
+        near = nearer_twin(quat, self._tcp_o)
+        other = nearer_twin(quat, (Rotation.from_quat(near) * Rotation.from_euler("z", np.pi)).as_quat())
+        try:
+            for q in (near, other):
+                r = self.arm.ik(np.asarray(pos, float), q, seed=self.follower.q)
+                if r.ok and pose_clearance(self.scene, r.q, self.cfg.safety) is None:
+                    return q
+        finally:
+            self.arm.set_joints(self.follower.q)
+        return near
 
     def _fetch_hand(self) -> PersonHand | None:
         """The person's hand as a fetch's take of the tool from it is checked against

@@ -39,7 +39,7 @@ from pickassist.geometry import CELL, Box
 from pickassist.robot.model import ARM_JOINT_NAMES, TCP_LINK, RobotModel, robot_model
 from pickassist.robot.self_collision import checked_pairs, shape_points
 
-__all__ = ["HOME_Q", "IKResult", "UR5eArm", "box_body", "down_quat", "quat_angle",
+__all__ = ["HOME_Q", "IKResult", "UR5eArm", "box_body", "down_quat", "nearer_twin", "quat_angle",
            "robot_base_pose"]
 
 HOME_Q = np.array([0.0, -1.9, 1.9, -1.571, -1.571, 0.0])
@@ -92,6 +92,18 @@ def quat_angle(q1, q2) -> float:
     vz = aw * bz - bw * az - (ax * by - ay * bx)
     return 2.0 * float(np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), abs(w)))
 
+
+
+def nearer_twin(q, ref) -> list[float]:
+    """``q`` or ``q`` turned half about the TCP's z (the approach): the one nearer ``ref``.
+    The 2F-85 is the same gripper turned so (its two fingers trade places)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_quat(q)
+    twin = q * Rotation.from_euler("z", np.pi)
+    here = Rotation.from_quat(ref)
+    near = twin if (here.inv() * twin).magnitude() < (here.inv() * q).magnitude() else q
+    return [float(v) for v in near.as_quat()]
 
 def _rot_log(r: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle) of a rotation matrix."""
