@@ -446,7 +446,7 @@ def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm)
     events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, _recording_tcp(hand, log), t_max_s=12)
     failed = [e for e in events if e["state"] == "failed"]
     assert failed and failed[0]["subtask"] == "FO", events
-    assert "was not seen to be grasped" in failed[0]["detail"], failed[0]
+    assert "no grasp of what it holds came" in failed[0]["detail"], failed[0]
     assert not any(e["event"] == "close" for e in events)
     assert _over_the_palm(log) > 0.08
 

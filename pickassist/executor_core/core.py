@@ -376,6 +376,7 @@ class ExecutorCore(OwnMoves):
         self._event("fetch_grasp", f"taking {obj} from the hand by its {g.get('part', 'grasp')} part, "
                                    f"{np.linalg.norm(offset[:2]) * 100:.1f} cm from the palm", now)
         return self._pick
+
     def _grasped(self, obj: str, now: int) -> None:
         """The gripper has closed on ``obj``: it is held, and from now on checked with the
         arm (against the obstacle box) as the box it was last seen to fill, fixed to the
@@ -1297,8 +1298,8 @@ class ExecutorCore(OwnMoves):
 
             return [
                 _Gripper("open", lambda c: c.arm.model.max_opening),
-                # the plans, shifted to above the tool's grasp (hand_offset), until the hand
-                # rests with the tool's grasp known; they may stop before the arm is there
+                # the plans, shifted to above the tool's grasp (hand_offset), until the person
+                # is done with the tool's grasp known; they may stop before the arm is there
                 # (cell run OHTR_screwdriver seed 1): a resting hand is met there too
                 _FollowPlans("follow", meet_resting_hand=True, until=lambda c, t: c._fetch_grasp(obj, t) is not None),
                 # then from above the grasp down onto it, as a pick-up from the table

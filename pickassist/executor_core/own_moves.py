@@ -582,7 +582,7 @@ class OwnMoves:
         moving, had to be stopped first (started only, not ``dry``)."""
         pos = np.asarray(grasp["pose"]["position"], float)
         quat = np.asarray(grasp["pose"]["orientation"], float)
-        # (a fetch's from lower: FO's plans end there, over the person's hand)
+        # (a fetch's from its own height: FO's plans end there, over the person's hand)
         h = self.cfg.fetch_approach_height if self.subtask == "FO" else self.cfg.approach_height
         above = pos + np.array([0.0, 0.0, h])
         # out of a replaced pick-up's descent straight up first (_replace_task)

@@ -369,8 +369,8 @@ class _FollowPlans(_Stage):
         self.label = label
         self.until = until
         """callable(core, now) -> bool: the stage ends as soon as it is true, the arm moving
-        or not (FO: the tool's grasp is known and the hand rests; the take goes on from the
-        arm's course)."""
+        or not (FO: the tool's grasp is known and the person is done; the take goes on from
+        the arm's course)."""
         self.meet_resting_hand = meet_resting_hand
         """With no plan being followed for ``meet_after_ns`` (none acceptable, or stopped by
         the watchdog and none since), a resting hand is met on the executor's own checked
@@ -463,8 +463,8 @@ class _FollowPlans(_Stage):
             idle = core.follower.done(now) and core.hand_resting(now)
             self.unmet_since = (self.unmet_since or now) if idle else None
             if idle and now - self.unmet_since > core.cfg.grasp_timeout_ns:
-                raise _Failed(f"{self.label}: the hand rested {core.cfg.grasp_timeout_ns / 1e9:.0f} s "
-                              f"and what it holds was not seen to be grasped")
+                raise _Failed(f"{self.label}: the hand rested {core.cfg.grasp_timeout_ns / 1e9:.0f} s and "
+                              f"no grasp of what it holds came (grasp/pose constrained for this task)")
         if self.meeting:
             if not core.paused:  # CO-R's release waits for the hand to be near anyway
                 # (FO: over the hand, waiting there for the tool's grasp, ``until``)
