@@ -73,7 +73,7 @@ from pickassist.executor_core.safety import (HeldObject, ProtectiveStop, SafetyS
                                              plan_arrays)
 from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper,
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
-from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS
+from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS, fetched_object
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat, nearer_twin
 from pickassist.robot.model import ARM_JOINT_NAMES
@@ -333,7 +333,7 @@ class ExecutorCore(OwnMoves):
         lies within ``fetch_grasp_reach`` of the hand at the frame's stamp: held as its
         offset from the hand then, as the tool moves with the hand."""
         task = msg.get("task")
-        if not isinstance(task, str) or "FO" not in TASKS.get(task, ()) or TASK_OBJECT.get(task) != obj:
+        if fetched_object(task) != obj:
             return
         then = self._hand_at(int(msg["stamp_ns"]))
         if then is None:
@@ -360,6 +360,14 @@ class ExecutorCore(OwnMoves):
         w = (stamp - t[k - 1]) / float(t[k] - t[k - 1])
         return (1.0 - w) * p[k - 1] + w * p[k]
 
+    def _seen_fetch(self) -> tuple[str, dict, np.ndarray, int] | None:
+        """This fetch's seen grasp of its tool (:attr:`_fetch_seen`), None when not in FO
+        before the tool is held, or none seen for this task."""
+        if self.subtask != "FO" or self.held_object is not None:
+            return None
+        seen = self._fetch_seen.get(TASK_OBJECT.get(self.task))
+        return seen if seen is not None and seen[0] == self.task else None
+
     def _fetch_grasp(self, obj: str, now: int) -> dict | None:
         """FO's grasp of ``obj`` in the person's hand, latched once the person is done
         (:meth:`person_done`: the hand rests, holding the tool out, and the plans are over;
@@ -367,8 +375,8 @@ class ExecutorCore(OwnMoves):
         task (:meth:`_see_fetch_grasp`), moved with the hand since it was seen.  None before."""
         if self._pick is not None:
             return self._pick
-        seen = self._fetch_seen.get(obj)
-        if seen is None or seen[0] != self.task or self.hand is None or not self.person_done(now):
+        seen = self._seen_fetch()
+        if seen is None or TASK_OBJECT.get(self.task) != obj or self.hand is None or not self.person_done(now):
             return None
         _, g, offset, _ = seen
         pos = self.hand + offset
@@ -729,9 +737,8 @@ class ExecutorCore(OwnMoves):
         (:meth:`_fetch_grasp`).  The predictor's plans end at the hand, as the demonstrations
         did: a fetch that followed them closed the pads on the palm (28-40 mm into the glove)."""
         if self.subtask == "FO" and self.held_object is None:
-            obj = TASK_OBJECT.get(self.task)
-            seen = self._fetch_seen.get(obj)
-            at = seen[2] if seen is not None and seen[0] == self.task else np.zeros(3)  # (its offset)
+            seen = self._seen_fetch()
+            at = np.zeros(3) if seen is None else seen[2]  # (its offset)
             return at + np.array([0.0, 0.0, self.cfg.fetch_approach_height])
         return self.presentation()
 
@@ -759,8 +766,8 @@ class ExecutorCore(OwnMoves):
             return msg
         shift = sum(_smoothstep(t, t0, span)[:, None] * off[None, :] for off, t0, span in parts)
         out = dict(msg, positions=(p + shift).tolist())
-        seen = self._fetch_seen.get(TASK_OBJECT.get(self.task)) if self.subtask == "FO" else None
-        if seen is not None and seen[0] == self.task and self.held_object is None:
+        seen = self._seen_fetch()
+        if seen is not None:
             turned = self._fetch_turned(msg, seen[1]["pose"]["orientation"],
                                         _smoothstep(t, seen[3], self.cfg.fetch_turn_ramp_ns))
             if turned is not None:
@@ -778,8 +785,8 @@ class ExecutorCore(OwnMoves):
         if self.subtask == "FO" and self.held_object is None:
             parts = [(np.array([0.0, 0.0, self.cfg.fetch_approach_height]), self._offset_from_ns,
                       self.cfg.handover_offset_ramp_ns)]
-            seen = self._fetch_seen.get(TASK_OBJECT.get(self.task))
-            if seen is not None and seen[0] == self.task:
+            seen = self._seen_fetch()
+            if seen is not None:
                 parts.append((seen[2], seen[3], self.cfg.fetch_offset_ramp_ns))
             return parts
         off = self.presentation()

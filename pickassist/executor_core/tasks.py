@@ -13,7 +13,7 @@ CO-R cooperation-release.
 
 from __future__ import annotations
 
-__all__ = ["LAID_ON_OBSTACLE", "OBJECTS", "TASKS", "TASK_OBJECT", "subtasks_of"]
+__all__ = ["LAID_ON_OBSTACLE", "OBJECTS", "TASKS", "TASK_OBJECT", "fetched_object", "subtasks_of"]
 
 TASKS: dict[str, tuple[str, ...]] = {
     "OHTH_screwdriver": ("PUO", "HO", "CO-R"),
@@ -44,3 +44,8 @@ def subtasks_of(task: str) -> tuple[str, ...]:
         return TASKS[task]
     except KeyError:
         raise KeyError(f"unknown task {task!r}; known: {', '.join(TASKS)}") from None
+
+
+def fetched_object(task: str | None) -> str | None:
+    """The tool ``task`` takes from the person's hand (a fetch, FO), None for any other task."""
+    return TASK_OBJECT.get(task) if isinstance(task, str) and "FO" in TASKS.get(task, ()) else None

@@ -36,17 +36,12 @@ from pickassist.bus.runtime import Service
 from pickassist.bus.service_main import add_bus_arguments, start
 from pickassist.cli.arg_types import camera_name
 from pickassist.errors import UserError
-from pickassist.executor_core.tasks import TASK_OBJECT, TASKS
+from pickassist.executor_core.tasks import fetched_object
 from pickassist.perception.frames import BadFrameReporter, ThrottledFrames
 from pickassist.perception.grasp import GraspConfig, GraspDetector
 from pickassist.perception.scene_gate import SceneGate
 
-__all__ = ["GraspService", "fetched_object", "main"]
-
-
-def fetched_object(task: str | None) -> str | None:
-    """The tool ``task`` takes from the person's hand (a fetch, FO), None for any other."""
-    return TASK_OBJECT.get(task) if task is not None and "FO" in TASKS.get(task, ()) else None
+__all__ = ["GraspService", "main"]
 
 
 class GraspService:
