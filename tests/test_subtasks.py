@@ -425,6 +425,27 @@ def test_the_put_down_turns_the_gripper_the_way_that_is_clear(arm, monkeypatch):
     np.testing.assert_allclose(core.arm.q, core.follower.q)  # the model arm put back
 
 
+def test_the_move_home_goes_to_the_home_joints_however_the_wrist_was_turned(arm):
+    """CO-R's move home is a checked move in joint space to the home joints themselves: a
+    fetch leaves the wrist turned a quarter or half (its grasp across the hand, the
+    put-down's turn), and an arm left at pi on wrist 3 failed the next pick-up's approach
+    (into the table), or wound the wrist on to 2 pi over two more tasks."""
+    from pickassist.robot.arm import HOME_Q
+
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    turned = HOME_Q + np.array([0.05, 0.1, -0.1, 0.0, 0.0, np.pi])
+    core.follower.q = turned.copy()
+    core.step(T0)
+    t = T0 + DT
+    traj = core._move_joints(core.home_q, t, "home")
+    assert np.max(np.abs(np.diff(traj.q, axis=0))) < 0.2  # a straight line, sampled
+    while not core.follower.done(t):
+        core.step(t)
+        t += DT
+    np.testing.assert_allclose(core.follower.q, HOME_Q, atol=0.01)  # (settled within the follower's tolerance)
+    assert (t - T0) / 1e9 < 3.0
+
+
 def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm):
     """No grasp of the held tool constrained for the fetch (the grasp service's are for no
     task): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``

@@ -127,6 +127,7 @@ def test_ohtr_screwdriver_taken_back_and_put_on_its_place():
         p = np.array(world.truth()["objects"]["screwdriver"]["position"])
         np.testing.assert_allclose(p[:2], CELL.tool_return_xy, atol=0.01)
         assert abs(p[2] - (CELL.table_top_z + 0.055)) < 1e-6  # on the return place's stands
+        np.testing.assert_allclose(core.follower.q, core.home_q, atol=0.01)  # home, the wrist unturned
     finally:
         world.close()
 

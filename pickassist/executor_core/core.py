@@ -71,7 +71,7 @@ from pickassist.executor_core.own_moves import OwnMoves
 from pickassist.executor_core.plans import plan_message
 from pickassist.executor_core.safety import (HeldObject, ProtectiveStop, SafetyScene, Verdict, Watchdog, check_plan,
                                              plan_arrays)
-from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper,
+from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper, _JointMove,
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
 from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS, fetched_object
 from pickassist.geometry import CELL, Box
@@ -131,6 +131,7 @@ class ExecutorCore(OwnMoves):
         lim = self.arm.limits
         self.follower = JointFollower(q0, lim.velocity, lim.acceleration, self.cfg.follower)
         self.home_pose = self.arm.fk(q0)
+        self.home_q = np.array(q0, float)
         self.arm.set_joints(q0)
         self.watchdog = Watchdog({"plan": self.cfg.plan_timeout_ns, "hand": self.cfg.hand_timeout_ns})
         self.pstop = ProtectiveStop()
@@ -1271,11 +1272,6 @@ class ExecutorCore(OwnMoves):
         def lift(core, h=cfg.lift_height, back=0.0):
             return core._tcp + h * up + np.array([-back, 0.0, 0.0]), core._tcp_o
 
-        def home(core):
-            # turned half if that is nearer: after a fetch's put-down turned so, the quarter
-            # turns back to the home orientation's brought a finger 8.6 mm from the forearm
-            return core.home_pose[0], nearer_twin(core.home_pose[1], core._tcp_o)
-
         def open_for_pick(core):
             core.gripper_target = core._pick_width(core._pick)
 
@@ -1331,7 +1327,11 @@ class ExecutorCore(OwnMoves):
             release = [_Gripper("release", lambda c: c.arm.model.max_opening, release=True),
                        _Move("retreat", lambda c: lift(c, cfg.lift_height, cfg.retreat_back), leaving=True,
                              settle=False, rises=cfg.connect_lifts),
-                       _Move("home", home)]
+                       # home in joint space, to the home joints themselves: a fetch leaves the
+                       # wrist a quarter or half turned, and the straight TCP move back brought a
+                       # finger 8.6 mm from the forearm; turned to the nearer twin instead, the
+                       # wrist stayed at pi, and the next pick-up's approach went into the table
+                       _JointMove("home", lambda c: c.home_q)]
             if task.startswith("OHTH"):
                 # the hand under the presented object (presentation)
                 return [_WaitHand("wait_hand", lambda c: c._tcp - c.presentation(), meet=True)] + release

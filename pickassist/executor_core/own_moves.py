@@ -556,6 +556,26 @@ class OwnMoves:
             return traj
         return self._refused(v, label, now, report)
 
+    def _move_joints(self, q1, now: int, label: str) -> JointTrajectory:
+        """Start a checked rest-to-rest move along the straight joint-space line from the
+        arm's joints to ``q1``, time-optimal within ``limit_fraction`` of the joint limits
+        (:func:`~pickassist.executor_core.timing.joint_segment`) and swept for clearance like
+        any move; _Failed if refused (on diag/executor)."""
+        q0 = self.follower.q.copy()
+        vmax, amax = self._limits()
+        f = self.cfg.limit_fraction
+        t, q = joint_segment(q0, np.asarray(q1, float), now + 20_000_000, f * vmax, f * amax)
+        bad = sweep_clearance(self.scene, q, self.cfg.safety)
+        self.arm.set_joints(self.follower.q)
+        if bad is not None:
+            self._refused(bad, label, now, True)
+        q = q.copy()
+        q[0] = q0
+        traj = JointTrajectory(t, q)
+        self.follower.follow(traj, now, from_rest=True)
+        self._live_plan = False  # (an own move: no plan is coming for it)
+        return traj
+
     def _refused(self, v: Verdict, label: str, now: int, report: bool):
         """Raise _Failed for an own move refused by ``v`` (on diag/executor if ``report``)."""
         if report:

@@ -77,6 +77,25 @@ class _Stage:
         raise _Failed(f"{self.label}: stopped for a new obstacle box")
 
 
+class _JointMove(_Stage):
+    """A checked rest-to-rest move along the straight joint-space line to the joints
+    ``target(core)`` (:meth:`ExecutorCore._move_joints`); done once it has settled."""
+
+    def __init__(self, label: str, target):
+        self.label = label
+        self.target = target  # callable(core) -> joints (6,)
+
+    def start(self, core, now):
+        super().start(core, now)
+        core._move_joints(self.target(core), now, self.label)
+
+    def update(self, core, now):
+        return core.follower.done(now)
+
+    def resume(self, core, now):
+        core._move_joints(self.target(core), now, self.label)  # stopped on the way: again from there
+
+
 class _Move(_Stage):
     """Time-optimal straight-line move of the TCP to a target pose computed at start."""
 
