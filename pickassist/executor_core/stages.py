@@ -226,7 +226,6 @@ class _ApproachDescend(_Stage):
             return True
         with core.scene.person_hand(core._fetch_hand()):
             core._move_to(core.tcp_position, above[1], now, "turn")
-        self.on_start(core)  # the gripper narrows to the grasp as it turns: its pads nearer the TCP
         core._event("turn", f"turning {np.degrees(quat_angle(core._tcp_o, above[1])):.0f} degrees "
                             f"to the grasp first", now)
         self.step = "turning"
