@@ -16,7 +16,6 @@ from dataclasses import replace
 
 import numpy as np
 import pybullet as pb
-from scipy.spatial.transform import Rotation
 
 from pickassist.executor_core.follower import JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
@@ -27,7 +26,7 @@ from pickassist.executor_core.stages import _Failed
 # and a cell run's first move, importing it there, stopped robot/state for 1.7 s
 from pickassist.executor_core.tcp_path import TcpPath
 from pickassist.executor_core.timing import joint_segment, path_joints, path_tail_joints, straight_leg, time_path
-from pickassist.robot.arm import nearer_twin
+from pickassist.robot.arm import half_turned, nearer_twin
 
 __all__ = ["OwnMoves", "READY_Q_TOL"]
 
@@ -117,7 +116,7 @@ class OwnMoves:
         fetch's grasp across the hand (a quarter turn from both), the nearer one's IK put
         the upper arm 11 mm into the table at the put-down's carry (cell run OHTR seed 3)."""
         near = nearer_twin(quat, self._tcp_o)
-        other = nearer_twin(quat, (Rotation.from_quat(near) * Rotation.from_euler("z", np.pi)).as_quat())
+        other = half_turned(near)
         try:
             for q in (near, other):
                 r = self.arm.ik(np.asarray(pos, float), q, seed=self.follower.q)

@@ -39,7 +39,7 @@ from pickassist.geometry import CELL, Box
 from pickassist.robot.model import ARM_JOINT_NAMES, TCP_LINK, RobotModel, robot_model
 from pickassist.robot.self_collision import checked_pairs, shape_points
 
-__all__ = ["HOME_Q", "IKResult", "UR5eArm", "box_body", "down_quat", "nearer_twin", "quat_angle",
+__all__ = ["HOME_Q", "IKResult", "UR5eArm", "box_body", "down_quat", "half_turned", "nearer_twin", "quat_angle",
            "robot_base_pose"]
 
 HOME_Q = np.array([0.0, -1.9, 1.9, -1.571, -1.571, 0.0])
@@ -94,16 +94,18 @@ def quat_angle(q1, q2) -> float:
 
 
 
-def nearer_twin(q, ref) -> list[float]:
-    """``q`` or ``q`` turned half about the TCP's z (the approach): the one nearer ``ref``.
-    The 2F-85 is the same gripper turned so (its two fingers trade places)."""
+def half_turned(q) -> list[float]:
+    """``q`` turned half about the TCP's z (the approach): the same 2F-85 grasp, its two
+    fingers trading places."""
     from scipy.spatial.transform import Rotation
 
-    q = Rotation.from_quat(q)
-    twin = q * Rotation.from_euler("z", np.pi)
-    here = Rotation.from_quat(ref)
-    near = twin if (here.inv() * twin).magnitude() < (here.inv() * q).magnitude() else q
-    return [float(v) for v in near.as_quat()]
+    return [float(v) for v in (Rotation.from_quat(q) * Rotation.from_euler("z", np.pi)).as_quat()]
+
+
+def nearer_twin(q, ref) -> list[float]:
+    """``q`` or :func:`half_turned` ``q``: the one nearer ``ref``."""
+    twin = half_turned(q)
+    return twin if quat_angle(twin, ref) < quat_angle(q, ref) else [float(v) for v in q]
 
 def _rot_log(r: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle) of a rotation matrix."""
