@@ -9,7 +9,7 @@ import pytest
 from pickassist.bus.codec import check
 from pickassist.geometry import CELL
 from pickassist.perception.frames import decode_frame
-from pickassist.perception.grasp import GraspDetector
+from pickassist.perception.grasp import GraspConfig, GraspDetector
 from pickassist.perception.lift import lift_trial, lift_trials, render_scene_frame, scene_boxes
 from pickassist.world_core.scenario import scenario_from_dict
 from pickassist.world_core.scene import SCREWDRIVER_HANDLE, WorldScene
@@ -91,6 +91,10 @@ def test_candidates_fit_the_gripper_and_the_object(detector, scene, frame):
 
 
 def test_fetch_keeps_clear_of_the_hand(detector):
+    """A fetch's candidates keep ``hand_clearance`` from the glove; so do those of a tool
+    the person holds when no task is decided (``held_gap``: seen held, the message says
+    ``clear_of_hand``), while a detector that never takes an object as held grasps it
+    next to the glove."""
     sc = scenario_from_dict({"task": "OHTR_screwdriver", "demo": {"source": "synth", "seed": 0, "index": 0},
                              "start_delay_s": 0.0})
     w = WorldSim(sc, 0, renderer="tiny")
@@ -101,14 +105,26 @@ def test_fetch_keeps_clear_of_the_hand(detector):
         f = decode_frame(dict(w.camera_message("scene", w.render("scene"), t), seq=0))
     finally:
         w.close()
-    free = detector.detect(f, hand=hand).get("screwdriver", [])
-    fetch = detector.detect(f, task="OHTR_screwdriver", hand=hand).get("screwdriver", [])
-    assert free and fetch
-    near = min(np.linalg.norm(c.position - hand) for c in free)
+    never_held = GraspDetector(GraspConfig(held_gap=0.0))
+    free = never_held.detect_objects(f, hand=hand)["screwdriver"]
+    fetch = detector.detect_objects(f, task="OHTR_screwdriver", hand=hand)["screwdriver"]
+    held = detector.detect_objects(f, hand=hand)["screwdriver"]
+    assert free.candidates and fetch.candidates and held.candidates
+    assert not free.clear_of_hand and fetch.clear_of_hand and held.clear_of_hand
+    near = min(np.linalg.norm(c.position - hand) for c in free.candidates)
     assert near < 0.10  # unconstrained, the robot would grasp next to the glove
-    for c in fetch:
+    for c in fetch.candidates + held.candidates:
         assert np.linalg.norm(c.position - hand) >= 0.10, c.position
-    assert len(fetch) < len(free)
+    assert len(fetch.candidates) < len(free.candidates)
+    msg = detector.message({"screwdriver": held}, f, [{"key": "camera/scene/rgbd", "seq": 0}])
+    check("grasp_set", dict(msg, seq=0, schema_version=1))
+    assert msg["task"] is None and msg["objects"][0]["clear_of_hand"] is True
+
+
+def test_a_tool_on_the_table_is_not_held(detector, frame):
+    """No glove near the tools on the table: their grasps are not said to be kept clear of a hand."""
+    res = detector.detect_objects(frame)
+    assert res and not any(d.clear_of_hand for d in res.values())
 
 
 def test_message_is_valid_and_deterministic(detector, frame):

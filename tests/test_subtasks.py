@@ -256,10 +256,14 @@ FETCH_OFFSET = np.array([0.0, 0.115, -0.01])
 FETCH_ORIENTATION = grasp_quaternion(np.array([1.0, 0.0, 0.0]))
 
 
-def _fetch_grasp_msg(stamp, position, task="OHTR_screwdriver", orientation=FETCH_ORIENTATION, width=0.028):
-    """grasp/pose of the screwdriver at ``position``, constrained for ``task`` (None: none)."""
+def _fetch_grasp_msg(stamp, position, task="OHTR_screwdriver", orientation=FETCH_ORIENTATION, width=0.028,
+                     clear_of_hand=None):
+    """grasp/pose of the screwdriver at ``position``, constrained for ``task`` (None: none),
+    kept clear of the hand as the grasp service keeps a fetch's unless ``clear_of_hand``
+    says otherwise (True: the tool seen held by the person)."""
     msg = _grasp_msg("screwdriver", position, width, orientation=orientation)
-    return dict(msg, stamp_ns=int(stamp), task=task)
+    clear = task == "OHTR_screwdriver" if clear_of_hand is None else clear_of_hand
+    return dict(msg, stamp_ns=int(stamp), task=task, objects=[dict(msg["objects"][0], clear_of_hand=clear)])
 
 
 def _seen_in_hand(hand_fn, period_ns=200_000_000, offset=FETCH_OFFSET, after_ns=0):
@@ -322,7 +326,21 @@ def test_fetch_turns_the_wrist_to_the_grasp_on_the_way(arm):
     """Seen during the reach, the grasp's quarter turn comes into the plans
     (``fetch_turn_ramp_ns``) and its offset too (``fetch_offset_ramp_ns``), from when it
     came: the arm is turned before the take, the plans within the joint limits."""
-    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    _fetch_turn_test(arm, ExecutorConfig(), 3.0)
+
+
+def test_a_fetchs_take_turns_what_is_left_on_its_way_down(arm):
+    """A turn left for the take is made on the way down (wrist 3 on its own timing), done
+    ``fetch_turn_until`` above the grasp, and the take comes down without crawling: the
+    way down waits only as long as the turn needs (turned by the point above the grasp,
+    4 mm from the TCP, a cell run's take of 0.25 rad and 11 cm was timed at 2.5 s; this
+    one's 0.77 rad at 24 s)."""
+    cfg = ExecutorConfig(fetch_turn_ramp_ns=6_000_000_000)
+    _fetch_turn_test(arm, cfg, 3.0, left_for_the_take=True)
+
+
+def _fetch_turn_test(arm, cfg, reach_s, left_for_the_take=False):
+    core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
     target = HO_POINT + [-0.02, 0.08, 0.02]
     plan_fn = lambda t0, p0: _waypoint_plan([p0, target], t0, [3.0])  # noqa: E731
     turns = []
@@ -331,8 +349,9 @@ def test_fetch_turns_the_wrist_to_the_grasp_on_the_way(arm):
         if core.subtask == "FO" and core.follower.traj is not None:
             o = core.arm.fk(core.follower.q)[1]
             core.arm.set_joints(core.follower.q)
-            turns.append((t, quat_angle(o, FETCH_ORIENTATION), core._stage().label))
-        return _seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, 3.0))(t, core)
+            height = None if core._pick is None else core.tcp_position[2] - core._pick["pose"]["position"][2]
+            turns.append((t, quat_angle(o, FETCH_ORIENTATION), core._stage().label, height))
+        return _seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, reach_s))(t, core)
 
     events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand)
     assert _sequence(events) == ["FO", "PD", "CO-R"], (events, diags)
@@ -342,14 +361,25 @@ def test_fetch_turns_the_wrist_to_the_grasp_on_the_way(arm):
     at_take = min(turns, key=lambda x: abs(x[0] - take))[1]
     twin = min(start, np.pi - start)  # (either way round: the gripper turned half is the same)
     assert twin > 1.2  # a quarter turn away when FO began
-    assert min(at_take, np.pi - at_take) < 0.2, (start, at_take)
+    if not left_for_the_take:
+        assert min(at_take, np.pi - at_take) < 0.2, (start, at_take)
+        return
+    assert 0.5 < min(at_take, np.pi - at_take) < 1.2, (start, at_take)
+    assert not any(e["event"] == "turn" for e in events)  # (not in place: on the way down)
+    low = [min(a, np.pi - a) for t, a, _, h in turns if t > take and h is not None
+           and h < core.cfg.fetch_turn_until - 0.002]
+    assert low and max(low) < 0.01, low  # turned before the last of the way down
+    close = next(e["stamp_ns"] for e in events if e["event"] == "close")
+    # (the turn, 0.85 s rest to rest within the limits, the last 4 cm, the close: 1.57 s;
+    # turned as the route's orientation by 4 cm above, 2.04 s)
+    assert (close - take) * 1e-9 < 1.8, ((close - take) * 1e-9, at_take)
 
 
 def test_the_fetch_grasp_is_the_seen_one_moved_with_the_hand(arm):
     """A grasp seen with the hand at A (its stamp between two hand samples: the hand there
     interpolated), taken once the hand rests at B, the plans over: at B + (grasp - A); turned half if that
-    is nearer the TCP's orientation.  Not before the hand rests, nor a grasp not
-    constrained for this fetch, nor one too far from the hand to be of the tool it holds."""
+    is nearer the TCP's orientation.  Not before the hand rests, nor a grasp not kept
+    clear of the hand, nor one too far from the hand to be of the tool it holds."""
     core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
     core.task, core.subtask = "OHTR_screwdriver", "FO"
     a = HO_POINT + [0.1, 0.0, 0.0]
@@ -376,6 +406,35 @@ def test_the_fetch_grasp_is_the_seen_one_moved_with_the_hand(arm):
     np.testing.assert_allclose(g["pose"]["position"], b + FETCH_OFFSET, atol=1e-9)
     assert quat_angle(g["pose"]["orientation"], core._tcp_o) <= quat_angle(turned, core._tcp_o) + 1e-9
     assert core._fetch_grasp("screwdriver", t + DT) is g  # latched
+
+
+def test_a_tool_seen_held_before_the_fetch_is_decided_is_the_fetchs_grasp(arm):
+    """The grasp service keeps the grasps of a tool the person holds clear of the hand
+    whatever the task (``clear_of_hand``, the fetch not yet decided): the idle executor
+    keeps that grasp, FO takes it in from its own start (not from when it came), and an
+    entry of the tool seen not held (on the table) forgets it."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    a = HO_POINT + [0.1, 0.0, 0.0]
+    core.on_hand(_hand_msg(T0, a), T0)
+    core.on_grasp(_fetch_grasp_msg(T0, a + FETCH_OFFSET, task=None, clear_of_hand=True), T0 + 20_000_000)
+    assert core._seen_fetch() is None  # (no fetch yet)
+    np.testing.assert_allclose(core._fetch_seen["screwdriver"][1], FETCH_OFFSET)
+    fo = T0 + 1_000_000_000
+    core.task, core.subtask, core._offset_from_ns = "OHTR_screwdriver", "FO", fo
+    g, offset, ramp_from = core._seen_fetch()
+    np.testing.assert_allclose(offset, FETCH_OFFSET)
+    assert ramp_from == fo
+    plan = plan_message([fo, fo + 2_000_000_000], [a, a], [down_quat()] * 2, stamp_ns=fo, seq=1,
+                        task="OHTR_screwdriver")
+    presented = core._presented(plan)
+    shifted = np.asarray(presented["positions"])
+    np.testing.assert_allclose(shifted[0], a)  # nothing added at FO's start ...
+    np.testing.assert_allclose(shifted[1], a + FETCH_OFFSET + [0, 0, core.cfg.fetch_approach_height])  # ... all later
+    assert quat_angle(presented["orientations"][0], down_quat()) < 1e-9  # turned from FO's start on
+    assert quat_angle(presented["orientations"][1], g["pose"]["orientation"]) < 1e-6
+    core.on_grasp(_fetch_grasp_msg(T0 + 1_100_000_000, CELL.on_table(CELL.screwdriver_xy, 0.055), task=None,
+                                   clear_of_hand=False), fo + 100_000_000)
+    assert core._seen_fetch() is None and "screwdriver" not in core._fetch_seen
 
 
 def test_a_fetchs_take_keeps_off_the_palm_and_leaves_the_grasp_free(arm):
@@ -447,8 +506,8 @@ def test_the_move_home_goes_to_the_home_joints_however_the_wrist_was_turned(arm)
 
 
 def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm):
-    """No grasp of the held tool constrained for the fetch (the grasp service's are for no
-    task): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``
+    """No grasp of the held tool kept clear of the hand (the grasp service's are for no
+    task, the tool not seen held): FO raises the arm over the resting hand and waits; after ``grasp_timeout_ns``
     it fails, saying why, and never closes the gripper on the hand."""
     cfg = ExecutorConfig(grasp_timeout_ns=2_000_000_000)
     core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))

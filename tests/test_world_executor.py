@@ -40,8 +40,10 @@ def _grasps(truth, task):
             axis = Rotation.from_quat(truth["objects"][name]["orientation"]).as_matrix()[:, 2]
             a = np.cross([0.0, 0.0, 1.0], axis)
             o = grasp_quaternion(a if a[1] <= 1e-9 else -a)  # (as the home orientation closes, along -y)
+        held = truth.get("hand") is not None and np.linalg.norm(p - np.asarray(truth["hand"])) < 0.15
         objs.append({"object": name, "candidates": [
-            {"pose": {"position": p.tolist(), "orientation": list(o)}, "width": width, "score": 0.9}]})
+            {"pose": {"position": p.tolist(), "orientation": list(o)}, "width": width, "score": 0.9}],
+            "clear_of_hand": bool(held)})  # (as the grasp service says of a tool the person holds)
     return {"schema_version": 1, "stamp_ns": truth["stamp_ns"], "seq": 0, "inputs": SRC, "task": task,
             "objects": objs}
 

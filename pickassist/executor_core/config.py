@@ -83,7 +83,7 @@ class ExecutorConfig:
     release_hold_ns: int = 300_000_000
     fetch_approach_height: float = 0.10
     """A fetch (FO) takes the tool from the person's hand as a pick-up takes it from the
-    table, by a grasp of ``grasp/pose`` constrained for the fetch (clear of the glove):
+    table, by a grasp of ``grasp/pose`` kept clear of the hand (``clear_of_hand``):
     down onto it from this far (m) above it.  The plans and the meetings of a resting hand
     take the TCP there (:meth:`ExecutorCore.hand_offset`).  The grasp service checks the
     gripper's way down from 10 cm above the grasp against the glove's points; from 6 cm
@@ -96,9 +96,10 @@ class ExecutorConfig:
     orientation, whose smoothstep over T needs ``6 (pi / 2) / T^2`` rad/s^2 at its ends,
     4.8 at 1.4 s (the limit is 5.0); turned over FO's 0.4 s ramp, the plans asked
     5.9 rad/s of it and were refused."""
-    fetch_turn_first: float = 0.35
-    """A fetch's take turns to the grasp in place first while it is farther than this (rad)
-    from the TCP's orientation (``stages._ApproachDescend``)."""
+    fetch_turn_until: float = 0.04
+    """A fetch's take turns the gripper to the grasp on its way down, done this far (m)
+    above the grasp, and comes the rest of the way down turned
+    (``ExecutorCore._turning_take``)."""
     fetch_hand_room: float = 0.03
     """The hand a fetch's take is checked against reaches this much less far (m) than the
     grasp is from the palm's centre (``ExecutorCore._fetch_hand``)."""

@@ -73,7 +73,7 @@ from pickassist.executor_core.safety import (HeldObject, ProtectiveStop, SafetyS
                                              plan_arrays)
 from pickassist.executor_core.stages import (_ApproachDescend, _Failed, _FollowPlans, _Gripper, _JointMove,
                                              _Holding, _Lift, _Move, _Stage, _WaitHand)
-from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS, fetched_object
+from pickassist.executor_core.tasks import LAID_ON_OBSTACLE, TASK_OBJECT, TASKS
 from pickassist.geometry import CELL, Box
 from pickassist.robot.arm import HOME_Q, UR5eArm, down_quat, nearer_twin
 from pickassist.robot.model import ARM_JOINT_NAMES
@@ -154,10 +154,10 @@ class ExecutorCore(OwnMoves):
         self.hand_stamp: int | None = None
         self._pending_plan: dict | None = None
         self._offset_from_ns: int | None = None  # HO's or FO's start (_presented)
-        self._fetch_seen: dict[str, tuple[str, dict, np.ndarray, int]] = {}
-        """Per object, the newest grasp of it in the person's hand constrained for a fetch:
-        (the task it was for, the candidate, its offset from the hand then, when the first
-        such grasp came) (:meth:`_see_fetch_grasp`)."""
+        self._fetch_seen: dict[str, tuple[dict, np.ndarray, int]] = {}
+        """Per object, the newest grasp of it in the person's hand kept clear of the hand:
+        (the candidate, its offset from the hand then, when the first such grasp came)
+        (:meth:`_see_fetch_grasp`)."""
         self._blend: tuple[BlendCheck, _CheckedPlan] | None = None
         """A newer plan whose blend is being checked, and that check."""
         self._blend_next: _CheckedPlan | None = None
@@ -318,34 +318,37 @@ class ExecutorCore(OwnMoves):
         (what a held object is checked as, :meth:`_grasped`)."""
         for obj in msg.get("objects", []):
             cands = obj.get("candidates") or []
-            if cands:
-                best = max(cands, key=lambda c: c["score"])
+            best = max(cands, key=lambda c: c["score"]) if cands else None
+            if best is not None:
                 self.grasps[obj["object"]] = best
-                self._see_fetch_grasp(msg, obj["object"], best, now_ns)
+            self._see_fetch_grasp(msg, obj, best, now_ns)
             ext = obj.get("extent")
             if ext is not None:
                 self.extents[obj["object"]] = Box(np.asarray(ext["center"], float), np.asarray(ext["size"], float),
                                                   float(ext["yaw"]))
                 self.extent_stamps[obj["object"]] = int(msg["stamp_ns"])
 
-    def _see_fetch_grasp(self, msg: dict, obj: str, best: dict, now: int) -> None:
-        """Keep ``best`` as the grasp a fetch takes ``obj`` by (:meth:`_fetch_grasp`) if it
-        was constrained for a fetch of it (the message's ``task``: clear of the glove) and
-        lies within ``fetch_grasp_reach`` of the hand at the frame's stamp: held as its
-        offset from the hand then, as the tool moves with the hand."""
-        task = msg.get("task")
-        if fetched_object(task) != obj:
+    def _see_fetch_grasp(self, msg: dict, entry: dict, best: dict | None, now: int) -> None:
+        """Keep ``best`` (None: the entry had no candidate) as the grasp a fetch takes the
+        entry's object by (:meth:`_fetch_grasp`) if the grasp service kept it clear of the
+        person's hand (the entry's ``clear_of_hand``: a fetch's, or the object held by the
+        person, seen so before the fetch is decided) and it lies within
+        ``fetch_grasp_reach`` of the hand at the frame's stamp: held as its offset from
+        the hand then, as the tool moves with the hand.  An entry not kept clear of the
+        hand (the object seen where the person does not hold it) forgets the object's."""
+        obj = entry["object"]
+        if entry.get("clear_of_hand") is False:
+            self._fetch_seen.pop(obj, None)
             return
         then = self._hand_at(int(msg["stamp_ns"]))
-        if then is None:
+        if best is None or not entry.get("clear_of_hand") or then is None:
             return
         offset = np.asarray(best["pose"]["position"], float) - then
         if float(np.linalg.norm(offset)) <= self.cfg.fetch_grasp_reach:
             turned = nearer_twin(best["pose"]["orientation"], self._tcp_o)
             best = dict(best, pose=dict(best["pose"], orientation=turned))
             prior = self._fetch_seen.get(obj)
-            first = prior[3] if prior is not None and prior[0] == task else int(now)
-            self._fetch_seen[obj] = (task, best, offset, first)
+            self._fetch_seen[obj] = (best, offset, int(now) if prior is None else prior[2])
 
     def _hand_at(self, stamp: int) -> np.ndarray | None:
         """The hand at ``stamp``, interpolated between the samples kept either side of it
@@ -361,13 +364,18 @@ class ExecutorCore(OwnMoves):
         w = (stamp - t[k - 1]) / float(t[k] - t[k - 1])
         return (1.0 - w) * p[k - 1] + w * p[k]
 
-    def _seen_fetch(self) -> tuple[str, dict, np.ndarray, int] | None:
-        """This fetch's seen grasp of its tool (:attr:`_fetch_seen`), None when not in FO
-        before the tool is held, or none seen for this task."""
+    def _seen_fetch(self) -> tuple[dict, np.ndarray, int] | None:
+        """This fetch's seen grasp of its tool (:attr:`_fetch_seen`) as (the candidate, its
+        offset from the hand, from when FO's plans take it in: when the first came, or
+        FO's start if that is later); None when not in FO before the tool is held, or none
+        seen."""
         if self.subtask != "FO" or self.held_object is not None:
             return None
         seen = self._fetch_seen.get(TASK_OBJECT.get(self.task))
-        return seen if seen is not None and seen[0] == self.task else None
+        if seen is None:
+            return None
+        best, offset, first = seen
+        return best, offset, max(first, self._offset_from_ns or first)
 
     def _fetch_grasp(self, obj: str, now: int) -> dict | None:
         """FO's grasp of ``obj`` in the person's hand, latched once the person is done
@@ -379,7 +387,7 @@ class ExecutorCore(OwnMoves):
         seen = self._seen_fetch()
         if seen is None or TASK_OBJECT.get(self.task) != obj or self.hand is None or not self.person_done(now):
             return None
-        _, g, offset, _ = seen
+        g, offset, _ = seen
         pos = self.hand + offset
         self._pick = dict(g, pose=dict(g["pose"], position=[float(v) for v in pos]))
         self._event("fetch_grasp", f"taking {obj} from the hand by its {g.get('part', 'grasp')} part, "
@@ -739,7 +747,7 @@ class ExecutorCore(OwnMoves):
         did: a fetch that followed them closed the pads on the palm (28-40 mm into the glove)."""
         if self.subtask == "FO" and self.held_object is None:
             seen = self._seen_fetch()
-            at = np.zeros(3) if seen is None else seen[2]  # (its offset)
+            at = np.zeros(3) if seen is None else seen[1]  # (its offset)
             return at + np.array([0.0, 0.0, self.cfg.fetch_approach_height])
         return self.presentation()
 
@@ -769,8 +777,8 @@ class ExecutorCore(OwnMoves):
         out = dict(msg, positions=(p + shift).tolist())
         seen = self._seen_fetch()
         if seen is not None:
-            turned = self._fetch_turned(msg, seen[1]["pose"]["orientation"],
-                                        _smoothstep(t, seen[3], self.cfg.fetch_turn_ramp_ns))
+            turned = self._fetch_turned(msg, seen[0]["pose"]["orientation"],
+                                        _smoothstep(t, seen[2], self.cfg.fetch_turn_ramp_ns))
             if turned is not None:
                 out["orientations"] = turned
         return out
@@ -788,7 +796,7 @@ class ExecutorCore(OwnMoves):
                       self.cfg.handover_offset_ramp_ns)]
             seen = self._seen_fetch()
             if seen is not None:
-                parts.append((seen[2], seen[3], self.cfg.fetch_offset_ramp_ns))
+                parts.append((seen[1], seen[2], self.cfg.fetch_offset_ramp_ns))
             return parts
         off = self.presentation()
         return [(off, self._offset_from_ns, self.cfg.handover_offset_ramp_ns)] if off.any() else []

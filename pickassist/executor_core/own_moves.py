@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 import pybullet as pb
+from scipy.spatial.transform import Rotation
 
 from pickassist.executor_core.follower import JointTrajectory
 from pickassist.executor_core.plans import plan_message, segment
@@ -516,6 +517,12 @@ class OwnMoves:
                 t0, a, oa, q = int(leg[0][-1]), pt, ob, self.arm.q
         self.arm.set_joints(self.follower.q)
         t, p, o, _ = concat_segments(*legs)
+        return self._checked_start(t, p, o, start, now, label, safety, dry, report, start_speed)
+
+    def _checked_start(self, t, p, o, start: int, now: int, label: str, safety, dry: bool, report: bool,
+                       start_speed: float = 0.0) -> JointTrajectory:
+        """Check the own move ``(t, p, o)`` (TCP poses from ``start``) as a plan, slowed to
+        the limits if need be, and start it (``dry``: only check it); _Failed if refused."""
         self._internal_seq += 1
         msg = plan_message(t, p, o, stamp_ns=now, seq=self._internal_seq, task=self.task or "none",
                            subtask=self.subtask)
@@ -554,6 +561,66 @@ class OwnMoves:
                 self._live_plan = False
             return traj
         return self._refused(v, label, now, report)
+
+    def _tool_axis_turn(self, quat) -> float | None:
+        """The turn (rad) about the TCP's approach axis (its z) that takes its orientation
+        to ``quat``; None if ``quat`` is not such a turn of it (0.02 rad of tilt or more)."""
+        rel = (Rotation.from_quat(self._tcp_o).inv() * Rotation.from_quat(quat)).as_rotvec()
+        return None if float(np.hypot(rel[0], rel[1])) >= 0.02 else float(rel[2])
+
+    def _turning_take(self, pos, turn: float, now: int, dry: bool, report: bool) -> JointTrajectory:
+        """FO's take from rest: over to ``fetch_approach_height`` above the grasp and down
+        onto it, the gripper turning ``turn`` about its approach axis meanwhile.
+
+        The turn is wrist 3 alone (the approach axis is its axis, the TCP on it), so it is
+        timed on its own, rest to rest within the limits (:func:`joint_segment`), and the
+        way down at the TCP's orientation of now (TOPP-RA, :func:`time_path`); the way down
+        waits at the start for as long as it takes for the turn to be done by the time the
+        TCP is ``fetch_turn_until`` above the grasp:
+
+            delay = max(0, T_turn - t(z - z_grasp <= fetch_turn_until)),
+            o(t) = o_0 R_z(turn(t)).
+
+        Turned as the route's orientation instead, coupled to the route's progress, the
+        turn set the pace of the way down: a test's 0.77 rad take took 24 s from the latch
+        to the close turned by the point above the grasp, 2.0 s turned by 4 cm above it,
+        and 1.57 s this way.  A take that also turns the base (the arm behind the grasp)
+        adds the base's turn to wrist 3's, and the check stretches it to the limits.
+        """
+        vmax, amax = self._limits()
+        f = self.cfg.limit_fraction
+        start = now + 20_000_000  # (a control step ahead, from rest, as any own move)
+        # over to the point above the grasp, then straight down; from less than 3 cm beside
+        # it straight to the turn's end and down (through it from 1.4 cm away, the corner's
+        # 7 mm rounding put the elbow at 14.7 rad/s^2 in the check, and the whole move was
+        # stretched 1.7 times; replayed cell run)
+        pos = np.asarray(pos, float)
+        above = pos + np.array([0.0, 0.0, self.cfg.fetch_approach_height])
+        low = pos + np.array([0.0, 0.0, min(self.cfg.fetch_turn_until, self.cfg.fetch_approach_height)])
+        via = [above] if float(np.hypot(*(self._tcp - above)[:2])) > 0.03 else []
+        path = TcpPath([self._tcp, *via, low, pos], [self._tcp_o] * (len(via) + 3), self.cfg.corner_radius)
+        joints = path_joints(self.arm, self.follower.q, path)
+        self.arm.set_joints(self.follower.q)
+        leg = None if joints is None else time_path(path, *joints, start, f * vmax, f * amax, self.cfg.tcp_speed)
+        if leg is None:
+            raise _Failed("approach: no IK or no timing of the way down onto the grasp")
+        times, p, _ = leg
+        # (sampled every ms: interpolated from its 20 ms samples onto the way down's times,
+        # the turn's switch from speeding up to slowing down showed 5.96 rad/s^2 in the check)
+        tt, spin = joint_segment(np.zeros(1), np.array([turn]), start, f * vmax, f * amax, dt_s=0.001)
+        dt = int(times[1] - times[0]) if len(times) > 1 else 20_000_000
+        under = np.flatnonzero(p[:, 2] - pos[2] <= self.cfg.fetch_turn_until)
+        reach = int(times[under[0]] - start) if len(under) else int(times[-1] - start)
+        n_wait = int(np.ceil(max(0, int(tt[-1] - start) - reach) / dt))
+        times = np.concatenate([start + dt * np.arange(n_wait), times + n_wait * dt])
+        p = np.vstack([np.repeat(p[:1], n_wait, axis=0), p])
+        if times[-1] < tt[-1]:  # (the turn outlasts the way down: the TCP waits at the grasp)
+            extra = int(np.ceil((tt[-1] - times[-1]) / dt))
+            times = np.concatenate([times, times[-1] + dt * np.arange(1, extra + 1)])
+            p = np.vstack([p, np.repeat(p[-1:], extra, axis=0)])
+        angle = np.interp(times, tt, spin[:, 0])
+        o = (Rotation.from_quat(self._tcp_o) * Rotation.from_rotvec(np.outer(angle, [0.0, 0.0, 1.0]))).as_quat()
+        return self._checked_start(times, p, o, start, now, "approach", self.cfg.safety, dry, report)
 
     def _move_joints(self, q1, now: int, label: str) -> JointTrajectory:
         """Start a checked rest-to-rest move along the straight joint-space line from the
@@ -608,6 +675,11 @@ class OwnMoves:
         up = [] if self._withdraw_z is None or self._tcp[2] >= self._withdraw_z - 1e-3 \
             else [np.array([self._tcp[0], self._tcp[1], self._withdraw_z])]
         merged = self.gripper_width >= self._pick_width(grasp) - 1e-4 and self.cfg.corner_radius > 0.0
+
+        if self.subtask == "FO" and merged and not up:
+            turn = self._tool_axis_turn(quat)
+            if turn is not None and abs(turn) > 1e-3:
+                return self._turning_take(pos, turn, now, dry, report), True
 
         def approach(lead, turn_at: int, report: bool, start_speed: float = 0.0):
             """Through ``lead`` on down onto the grasp (turned by ``lead[turn_at]``), or only

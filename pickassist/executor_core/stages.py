@@ -210,20 +210,24 @@ class _ApproachDescend(_Stage):
         return core.follower.reached(now)
 
     def _turn_first(self, core, now) -> bool:
-        """A fetch whose grasp is still more than ``fetch_turn_first`` from the TCP's
-        orientation turns there first, in place, from rest (the arm stopped smoothly if it
-        moves), and then goes over and down onto the grasp.  Turned on the way, the route's
-        short first stretch carried the whole turn: TOPP-RA timed a 1.3 rad turn over 16 cm
-        of route at 2.0 s and the check stretched it to 3.6 s (replayed cell run).  True
-        while that is under way."""
+        """A fetch's take starts from rest (the arm stopped smoothly if it moves): it turns
+        to the grasp about the gripper's approach axis on its own way down
+        (``ExecutorCore._turning_take``).  A grasp that is not such a turn of the TCP's
+        orientation is turned to in place first, from rest, and then gone over and down
+        onto: turned on the way as the route's orientation, the route's short first stretch
+        carried the whole turn (TOPP-RA timed a 1.3 rad turn over 16 cm of route at 2.0 s,
+        the check stretched it to 3.6 s; replayed cell run).  True while the arm stops or
+        turns."""
         if core.subtask != "FO" or self.step != "waiting":
             return False
         above = self.above(core)
-        if quat_angle(core._tcp_o, above[1]) <= core.cfg.fetch_turn_first:
+        if quat_angle(core._tcp_o, above[1]) <= 1e-3:
             return False
         if not core.follower.at_rest:
             core.follower.stop()
             return True
+        if core._tool_axis_turn(above[1]) is not None:
+            return False  # (turned on the way down)
         with core.scene.person_hand(core._fetch_hand()):
             core._move_to(core.tcp_position, above[1], now, "turn")
         core._event("turn", f"turning {np.degrees(quat_angle(core._tcp_o, above[1])):.0f} degrees "
@@ -483,7 +487,7 @@ class _FollowPlans(_Stage):
             self.unmet_since = (self.unmet_since or now) if idle else None
             if idle and now - self.unmet_since > core.cfg.grasp_timeout_ns:
                 raise _Failed(f"{self.label}: the hand rested {core.cfg.grasp_timeout_ns / 1e9:.0f} s and "
-                              f"no grasp of what it holds came (grasp/pose constrained for this task)")
+                              f"no grasp of what it holds came (grasp/pose kept clear of the hand)")
         if self.meeting:
             if not core.paused:  # CO-R's release waits for the hand to be near anyway
                 # (FO: over the hand, waiting there for the tool's grasp, ``until``)

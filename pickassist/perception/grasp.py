@@ -49,8 +49,12 @@ task to parts of the object, the parts labelled with affordances as in Myers et 
 6. **Task constraint** by part: for a handover (``OHTH_*``) no point of the part the
    person needs (the screwdriver's ``grasp`` part) may lie within ``part_margin`` of the
    pads or fingers - the robot takes the shaft end and leaves the handle to the person;
-   for a fetch (``OHTR_*``) no point of the person's glove and not the tracked hand
-   position may lie within ``hand_clearance`` of the gripper.
+   for a fetch (``OHTR_*``), and for an object the person holds whatever the task, no
+   point of the person's glove and not the tracked hand position may lie within
+   ``hand_clearance`` of the gripper.  An object is held when its observed points come
+   within ``held_gap`` of the glove's: a tool held out to be fetched is seen in the hand
+   before the fetch is decided, and its grasp, kept clear of the hand then, lets the robot
+   turn to it from the decision on (``grasp/pose`` says so per object, ``clear_of_hand``).
 7. **Score** in [0, 1]: ``0.4 q + 0.2 c + 0.4 k`` with ``q`` the antipodal quality
    ``(min(n1 . a, -n2 . a) - cos theta) / (1 - cos theta)`` (half of that for a rod,
    whose normals are assumed, not measured), ``c = min(1, clearance / 1 cm)`` the
@@ -89,6 +93,11 @@ from pickassist.perception.tracker import glove_mask
 
 __all__ = ["DetectedObject", "GraspCandidate", "GraspConfig", "GraspDetector", "OBJECTS", "ObjectExtent",
            "ObjectSpec", "PartSpec", "grasp_quaternion", "object_extent", "search_regions"]
+
+
+def _is_fetch(task: str | None) -> bool:
+    """A task that takes its tool from the person's hand (``OHTR_*``)."""
+    return bool(task) and task.startswith("OHTR")
 
 
 def _o3d():
@@ -234,6 +243,7 @@ class GraspConfig:
     part_margin: float = 0.01
     hand_clearance: float = 0.04
     hand_radius: float = 0.30
+    held_gap: float = 0.05
     dbscan_eps: float = 0.025
     min_points: int = 12
     max_candidates: int = 10
@@ -309,6 +319,8 @@ class DetectedObject:
 
     candidates: list
     extent: ObjectExtent
+    clear_of_hand: bool = False
+    """The candidates keep ``hand_clearance`` from the person's hand (a fetch, or the object held)."""
 
 
 @dataclass
@@ -456,8 +468,10 @@ class GraspDetector:
     # ---------------------------------------------------------------- candidates
     def candidates(self, frame: Frame, obj: ObjectCloud, spec: ObjectSpec, scene: np.ndarray,
                    task: str | None = None, hand: np.ndarray | None = None,
-                   glove: np.ndarray | None = None, rejected: dict | None = None) -> list[GraspCandidate]:
-        """Ranked, collision-free, task-constrained antipodal grasps of one object.
+                   glove: np.ndarray | None = None, rejected: dict | None = None,
+                   held: bool = False) -> list[GraspCandidate]:
+        """Ranked, collision-free, task-constrained antipodal grasps of one object (kept
+        clear of the hand for a fetch, or if ``held``: the person holds the object).
 
         ``rejected``, if given, counts the candidates turned down per reason (``width``,
         ``antipodal``, ``table``, ``collision``, ``part``, ``hand``).
@@ -479,7 +493,7 @@ class GraspDetector:
         P, N, L = obj.full_points, obj.full_normals, obj.full_labels
         label_names = [pt.label for pt in spec.parts]
         handover = bool(task) and task.startswith("OHTH")
-        fetch = bool(task) and task.startswith("OHTR")
+        clear_of_hand = _is_fetch(task) or held
         person = label_names.index(spec.person_part) if (handover and spec.person_part in label_names) else None
         allowed = np.ones(len(P), bool) if person is None else (L != person)
         seeds_idx = np.flatnonzero(allowed[:len(obj.points)])
@@ -611,12 +625,16 @@ class GraspDetector:
         others = np.vstack([scene[near], P])
         tree = cKDTree(others[:, :2])
         hand_pts = None
-        if fetch:
+        if clear_of_hand:
             hp = [] if glove is None or len(glove) == 0 else [glove]
             if hand is not None:
                 hp.append(np.asarray(hand, float)[None])
             hand_pts = np.vstack(hp) if hp else None
         part_pts = P[~allowed] if person is not None else None
+        # (only points within the gripper's horizontal reach + the margin can come within
+        # the margin of it, as for the scene's points below)
+        part_tree = None if part_pts is None or not len(part_pts) else cKDTree(part_pts[:, :2])
+        hand_tree = None if hand_pts is None or not len(hand_pts) else cKDTree(hand_pts[:, :2])
         centre = P.mean(axis=0)  # the object's centroid: the nearer, the less torque on the grasp
         r_query = g.reach + _CLEAR_SAT
 
@@ -631,23 +649,37 @@ class GraspDetector:
         def grip_checks(es):
             # the gripper tests of the grasps ``es`` at once (one KD-tree query, one
             # clearance call per test), as checking them one by one did (that cost 1.2 ms
-            # of NumPy call overhead per grasp, 120 grasps a frame)
+            # of NumPy call overhead per grasp, 120 grasps a frame); the hand's test (the
+            # glove's points near each grasp) first, the scene's (hundreds of points a
+            # grasp) on the grasps that passed it: the screwdriver alone on the last 400
+            # scene frames of two fetch runs took 7.5-7.9 s of CPU instead of 11.8-12.9,
+            # the same candidates (50 frames of three tasks compared)
             lists = tree.query_ball_point(tcps[es, :2], r_query)
             lens = np.fromiter(map(len, lists), np.int64, len(lists))
             flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(lens.sum()))
             rep = np.repeat(np.arange(len(es)), lens)
+            def points_test(pts, pts_tree, margin, why_):
+                live = es[reason[es] == ""]
+                if pts is None or not len(pts) or not len(live):
+                    return
+                close_by = pts_tree.query_ball_point(tcps[live, :2], g.reach + margin)
+                n_near = np.fromiter(map(len, close_by), np.int64, len(close_by))
+                at = np.fromiter(itertools.chain.from_iterable(close_by), np.int64, int(n_near.sum()))
+                rep_p = np.repeat(np.arange(len(live)), n_near)
+                c = g.clearances(local_frame(pts[at], live[rep_p]), rep_p, k_open[live], margin)
+                reason[live[c < margin]] = why_
+
+            points_test(hand_pts, hand_tree, cfg.hand_clearance, "hand")
+            keep = reason[es[rep]] == ""
+            flat, rep = flat[keep], rep[keep]
             local = local_frame(others[flat], es[rep])
             inner = (np.abs(local[:, 0]) < opening[es][rep] / 2) & (np.abs(local[:, 1]) <= phw) & \
                     (local[:, 2] >= pz0) & (local[:, 2] <= pz1)
-            clear[es] = g.clearances(local[~inner], rep[~inner], k_open[es], _CLEAR_SAT)
+            live = reason[es] == ""
+            cl = g.clearances(local[~inner], rep[~inner], k_open[es], _CLEAR_SAT)
+            clear[es[live]] = cl[live]
             fail(clear < cfg.collision_margin, "collision")
-            for pts, margin, why_ in ((part_pts, cfg.part_margin, "part"), (hand_pts, cfg.hand_clearance, "hand")):
-                live = es[reason[es] == ""]
-                if pts is None or not len(pts) or not len(live):
-                    continue
-                rep = np.repeat(np.arange(len(live)), len(pts))
-                c = g.clearances(local_frame(np.tile(pts, (len(live), 1)), live[rep]), rep, k_open[live], margin)
-                reason[live[c < margin]] = why_
+            points_test(part_pts, part_tree, cfg.part_margin, "part")
 
         # in rounds: each seed's first height that passed the cheap tests, then, where
         # that failed, its next (the cloth's corner: 168 survivors of 3 heights for 60
@@ -735,9 +767,20 @@ class GraspDetector:
                 for m in self._part_masks(hsv, ObjectSpec(spec.name, spec.soft, ())):
                     drop |= m.reshape(-1)
             env = scene[~drop[scene_px]]
-            out[spec.name] = DetectedObject(self.candidates(frame, obj, spec, env, task, hand_arr, glove),
-                                            object_extent(obj.full_points, self.config.table_z))
+            held = self.held_by_person(obj, glove)
+            out[spec.name] = DetectedObject(self.candidates(frame, obj, spec, env, task, hand_arr, glove, held=held),
+                                            object_extent(obj.full_points, self.config.table_z),
+                                            held or _is_fetch(task))
         return out
+
+    def held_by_person(self, obj: ObjectCloud, glove: np.ndarray | None) -> bool:
+        """Whether the object's observed points come within ``held_gap`` of the glove's."""
+        if glove is None or len(glove) == 0 or self.config.held_gap <= 0:
+            return False
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(glove).query(obj.points, k=1, distance_upper_bound=self.config.held_gap)
+        return bool(np.isfinite(d).any())
 
     @staticmethod
     def message(result: dict, frame: Frame, inputs: list[dict], task: str | None = None) -> dict:
@@ -754,5 +797,6 @@ class GraspDetector:
                  "width": float(gc.width), "score": float(gc.score), "part": gc.part} for gc in cands]}
             if isinstance(found, DetectedObject):
                 entry["extent"] = found.extent.message()
+                entry["clear_of_hand"] = bool(found.clear_of_hand)
             objects.append(entry)
         return {"stamp_ns": int(frame.stamp_ns), "inputs": inputs[:64], "task": task, "objects": objects}
