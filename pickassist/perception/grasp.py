@@ -658,6 +658,7 @@ class GraspDetector:
             lens = np.fromiter(map(len, lists), np.int64, len(lists))
             flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(lens.sum()))
             rep = np.repeat(np.arange(len(es)), lens)
+
             def points_test(pts, pts_tree, margin, why_):
                 live = es[reason[es] == ""]
                 if pts is None or not len(pts) or not len(live):

@@ -2,9 +2,10 @@
 
 Subscribes ``camera/<camera>/rgbd`` (default ``scene``), ``task/intent`` (the decided
 task sets the constraint: a handover keeps the person's part free, a fetch keeps clear
-of the hand), ``hands/right`` (the hand to keep clear of) and ``robot/state`` (the object
-the robot holds needs no grasp while it does) and publishes ``grasp/pose``:
-ranked candidates per object seen, from
+of the hand, as do the grasps of an object the person holds whatever the task),
+``hands/right`` (the hand to keep clear of) and ``robot/state`` (the object the robot
+holds needs no grasp while it does) and publishes ``grasp/pose``: ranked candidates per
+object seen, and whether they keep clear of the hand (``clear_of_hand``), from
 :class:`~pickassist.perception.grasp.GraspDetector`.
 
 When it detects (all on frame stamps, DESIGN section 3):
