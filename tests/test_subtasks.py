@@ -398,6 +398,7 @@ def test_the_fetch_grasp_is_the_seen_one_moved_with_the_hand(arm):
     t = T0 + 60_000_000
     core.on_hand(_hand_msg(t, b), t)
     core._newest_plan_path = (np.array([T0]), None)  # the predictor's plans ended at T0
+    core._newest_plan_ns, core._newest_plan_task = T0, "OHTR_screwdriver"
     assert core._fetch_grasp("screwdriver", t) is None  # the hand has not rested
     while t < T0 + 60_000_000 + core.cfg.release_hold_ns + 50_000_000:
         t += 30_000_000
@@ -529,6 +530,27 @@ def test_a_fetch_without_a_grasp_of_the_tool_in_the_hand_waits_then_says_so(arm)
     assert "no grasp of what it holds came" in failed[0]["detail"], failed[0]
     assert not any(e["event"] == "close" for e in events)
     assert _over_the_palm(log) > 0.08
+
+
+def test_another_tasks_plans_do_not_make_the_person_done(arm):
+    """The person is done by the running task's plans only: a fetch's plan, ended, and the
+    hand resting do not make a hand-over's person done before its own plans come (a
+    scripted hand-over right after a fetch on one core took its pick-up's lift on to a
+    hand resting 91 cm away)."""
+    core = ExecutorCore(arm=arm, obstacle=obstacle_box(0.14, 0.185))
+    p, o = HO_POINT, down_quat()
+    core.on_plan(plan_message([T0 - 2_000_000_000, T0 - 1_000_000_000], [p, p], [o, o],
+                              stamp_ns=T0 - 2_000_000_000, seq=1, task="OHTR_screwdriver"), T0)
+    core.task = "OHTH_screwdriver"
+    t = T0
+    while t < T0 + core.cfg.release_hold_ns + 100_000_000:
+        core.on_hand(_hand_msg(t, p), t)
+        t += 30_000_000
+    assert core.hand_resting(t) and not core.plans_stopped(t + core.cfg.plans_gone_ns)
+    assert not core.person_done(t) and core.plan_left(t) == np.inf
+    core.on_plan(plan_message([t - 1_000_000_000, t - 500_000_000], [p, p], [o, o],
+                              stamp_ns=t - 1_000_000_000, seq=2, task="OHTH_screwdriver"), t)
+    assert core.person_done(t)  # its own plan has ended, the hand rests
 
 
 def test_fetch_whose_plans_stopped_coming_meets_the_resting_hand(arm):

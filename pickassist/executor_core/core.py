@@ -166,6 +166,7 @@ class ExecutorCore(OwnMoves):
         """The newest plan that came while the arm was stopping (paused): tried once it is at
         rest (:meth:`_try_plan`)."""
         self._newest_plan_ns: int | None = None  # stamp of the newest plan/robot of any task
+        self._newest_plan_task: str | None = None  # ... and the task it was for
         # and its times and TCP points (None where they do not match the times)
         self._newest_plan_path: tuple[np.ndarray, np.ndarray | None] | None = None
         self._pick: dict | None = None
@@ -292,7 +293,7 @@ class ExecutorCore(OwnMoves):
         """plan/robot: follow it if a plan-following subtask of its task is running."""
         stamp = int(msg.get("stamp_ns", 0))
         if self._newest_plan_ns is None or stamp > self._newest_plan_ns:
-            self._newest_plan_ns = stamp
+            self._newest_plan_ns, self._newest_plan_task = stamp, msg.get("task")
             try:
                 t = np.asarray(as_array(msg["times_ns"]), dtype=np.int64).reshape(-1)
                 p = np.asarray(as_array(msg["positions"]), dtype=float).reshape(-1, 3)
@@ -681,23 +682,32 @@ class ExecutorCore(OwnMoves):
         k = int(far[-1]) + 1 if far.size else 0
         return int(traj.times_ns[min(k, len(traj.times_ns) - 1)])
 
+    def _newest_plan_ours(self) -> bool:
+        """The newest plan is for the running task: what is left of another task's (a
+        fetch's, ended, when a hand-over starts on the same core) says nothing of this
+        person's motion (a scripted hand-over right after a fetch took its pick-up's lift
+        on to a hand resting 91 cm away before its own plans came)."""
+        return self._newest_plan_ns is not None and self.task is not None and self._newest_plan_task == self.task
+
     def plans_stopped(self, now_ns: int) -> bool:
-        """Plans came, and the newest is older than ``plans_gone_ns``: the predictor's
-        motion is over (unknown before the first plan: False)."""
-        return self._newest_plan_ns is not None and now_ns - self._newest_plan_ns > self.cfg.plans_gone_ns
+        """Plans for the running task came, and the newest plan is theirs and older than
+        ``plans_gone_ns``: the predictor's motion is over (unknown before the first: False)."""
+        return self._newest_plan_ours() and now_ns - self._newest_plan_ns > self.cfg.plans_gone_ns
 
     def person_done(self, now_ns: int) -> bool:
-        """The hand rests and no plan is going on: the newest plan has ended (the
-        predictor's own prediction of the motion is over), or the plans have stopped, or
-        what is left of the newest plan moves the TCP less than ``done_plan_left``."""
-        ended = self._newest_plan_path is not None and now_ns > self._newest_plan_path[0][-1]
+        """The hand rests and no plan is going on: the newest plan, the running task's, has
+        ended (the predictor's own prediction of the motion is over), or the plans have
+        stopped, or what is left of it moves the TCP less than ``done_plan_left``."""
+        ended = self._newest_plan_path is not None and self._newest_plan_ours() and \
+            now_ns > self._newest_plan_path[0][-1]
         return ((ended or self.plans_stopped(now_ns) or self.plan_left(now_ns) < self.cfg.done_plan_left)
                 and self.hand_resting(now_ns))
 
     def plan_left(self, now_ns: int) -> float:
         """How far (m) the newest plan's TCP goes from where it is at ``now_ns``: the
-        largest distance to its later waypoints (0 once it has ended, inf with no plan)."""
-        if self._newest_plan_path is None:
+        largest distance to its later waypoints (0 once it has ended, inf with no plan or
+        another task's)."""
+        if self._newest_plan_path is None or not self._newest_plan_ours():
             return np.inf
         t, p = self._newest_plan_path
         if now_ns >= t[-1]:
