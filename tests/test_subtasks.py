@@ -326,7 +326,7 @@ def test_fetch_turns_the_wrist_to_the_grasp_on_the_way(arm):
     """Seen during the reach, the grasp's quarter turn comes into the plans
     (``fetch_turn_ramp_ns``) and its offset too (``fetch_offset_ramp_ns``), from when it
     came: the arm is turned before the take, the plans within the joint limits."""
-    _fetch_turn_test(arm, ExecutorConfig(), 3.0)
+    _fetch_turn_test(arm, ExecutorConfig())
 
 
 def test_a_fetchs_take_turns_what_is_left_on_its_way_down(arm):
@@ -336,10 +336,10 @@ def test_a_fetchs_take_turns_what_is_left_on_its_way_down(arm):
     4 mm from the TCP, a cell run's take of 0.25 rad and 11 cm was timed at 2.5 s; this
     one's 0.77 rad at 24 s)."""
     cfg = ExecutorConfig(fetch_turn_ramp_ns=6_000_000_000)
-    _fetch_turn_test(arm, cfg, 3.0, left_for_the_take=True)
+    _fetch_turn_test(arm, cfg, left_for_the_take=True)
 
 
-def _fetch_turn_test(arm, cfg, reach_s, left_for_the_take=False):
+def _fetch_turn_test(arm, cfg, left_for_the_take=False):
     core = ExecutorCore(arm=arm, config=cfg, obstacle=obstacle_box(0.14, 0.185))
     target = HO_POINT + [-0.02, 0.08, 0.02]
     plan_fn = lambda t0, p0: _waypoint_plan([p0, target], t0, [3.0])  # noqa: E731
@@ -351,7 +351,7 @@ def _fetch_turn_test(arm, cfg, reach_s, left_for_the_take=False):
             core.arm.set_joints(core.follower.q)
             height = None if core._pick is None else core.tcp_position[2] - core._pick["pose"]["position"][2]
             turns.append((t, quat_angle(o, FETCH_ORIENTATION), core._stage().label, height))
-        return _seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, reach_s))(t, core)
+        return _seen_in_hand(_hand_towards(target, target + [0.25, 0, -0.1], 0.0, 3.0))(t, core)
 
     events, diags, _ = run(core, "OHTR_screwdriver", "FO", plan_fn, hand)
     assert _sequence(events) == ["FO", "PD", "CO-R"], (events, diags)

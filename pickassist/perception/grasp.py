@@ -95,11 +95,6 @@ __all__ = ["DetectedObject", "GraspCandidate", "GraspConfig", "GraspDetector", "
            "ObjectSpec", "PartSpec", "grasp_quaternion", "object_extent", "search_regions"]
 
 
-def _is_fetch(task: str | None) -> bool:
-    """A task that takes its tool from the person's hand (``OHTR_*``)."""
-    return bool(task) and task.startswith("OHTR")
-
-
 def _o3d():
     import open3d as o3d
 
@@ -469,9 +464,9 @@ class GraspDetector:
     def candidates(self, frame: Frame, obj: ObjectCloud, spec: ObjectSpec, scene: np.ndarray,
                    task: str | None = None, hand: np.ndarray | None = None,
                    glove: np.ndarray | None = None, rejected: dict | None = None,
-                   held: bool = False) -> list[GraspCandidate]:
-        """Ranked, collision-free, task-constrained antipodal grasps of one object (kept
-        clear of the hand for a fetch, or if ``held``: the person holds the object).
+                   clear_of_hand: bool = False) -> list[GraspCandidate]:
+        """Ranked, collision-free, task-constrained antipodal grasps of one object, kept
+        clear of the hand if ``clear_of_hand`` (a fetch's, or the person holds the object).
 
         ``rejected``, if given, counts the candidates turned down per reason (``width``,
         ``antipodal``, ``table``, ``collision``, ``part``, ``hand``).
@@ -493,7 +488,6 @@ class GraspDetector:
         P, N, L = obj.full_points, obj.full_normals, obj.full_labels
         label_names = [pt.label for pt in spec.parts]
         handover = bool(task) and task.startswith("OHTH")
-        clear_of_hand = _is_fetch(task) or held
         person = label_names.index(spec.person_part) if (handover and spec.person_part in label_names) else None
         allowed = np.ones(len(P), bool) if person is None else (L != person)
         seeds_idx = np.flatnonzero(allowed[:len(obj.points)])
@@ -768,10 +762,10 @@ class GraspDetector:
                 for m in self._part_masks(hsv, ObjectSpec(spec.name, spec.soft, ())):
                     drop |= m.reshape(-1)
             env = scene[~drop[scene_px]]
-            held = self.held_by_person(obj, glove)
-            out[spec.name] = DetectedObject(self.candidates(frame, obj, spec, env, task, hand_arr, glove, held=held),
-                                            object_extent(obj.full_points, self.config.table_z),
-                                            held or _is_fetch(task))
+            clear = (bool(task) and task.startswith("OHTR")) or self.held_by_person(obj, glove)  # (a fetch)
+            out[spec.name] = DetectedObject(
+                self.candidates(frame, obj, spec, env, task, hand_arr, glove, clear_of_hand=clear),
+                object_extent(obj.full_points, self.config.table_z), clear)
         return out
 
     def held_by_person(self, obj: ObjectCloud, glove: np.ndarray | None) -> bool:
